@@ -1,0 +1,165 @@
+"""Tasks: jittable sampling as the reference's `reset` does it, and JSONL task files.
+
+A sampled task holds every command of the goal's recipe tree plus up to
+`MAX_DISTRACTORS` distractors drawn without replacement from the goal's pool (recipes
+that use an ingredient of the tree), in a random order, padded with -1 to
+`world.max_commands`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Iterable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from scope_jax.env.types import Task
+from scope_jax.world.compiled import MAX_DISTRACTORS, World
+from scope_jax.world.recipes import RecipeBook, display_name
+
+
+def goal_index_for_seed(world: World, seed) -> jnp.ndarray:
+    """The reference's goal choice: `goals[seed % n_goals]` (goals sorted by depth)."""
+    return jnp.asarray(seed, jnp.int32) % world.n_goals
+
+
+def sample_task(
+    key: jax.Array, world: World, goal_index=None, n_distractors: int = MAX_DISTRACTORS
+) -> Task:
+    """A task for goal `goals[goal_index]` (uniform over goals when None)."""
+    k_goal, k_pick, k_order = jax.random.split(key, 3)
+    if goal_index is None:
+        goal_index = jax.random.randint(k_goal, (), 0, world.n_goals)
+    goal_index = jnp.asarray(goal_index, jnp.int32)
+    tree = world.goal_tree[goal_index]
+    pool = world.goal_pool[goal_index]
+    # Distractors: the n pool entries of highest uniform priority.
+    priority = jnp.where(pool, jax.random.uniform(k_pick, pool.shape), -1.0)
+    rank = jnp.argsort(-priority)
+    chosen = jnp.zeros_like(pool).at[rank[:n_distractors]].set(True) & pool
+    selected = tree | chosen
+    # Random order of the selected commands, then the padding.
+    order_key = jnp.where(selected, jax.random.uniform(k_order, pool.shape), 2.0)
+    order = jnp.argsort(order_key)[: world.max_commands]
+    n = selected.sum().astype(jnp.int32)
+    commands = jnp.where(jnp.arange(world.max_commands) < n, order, -1).astype(jnp.int32)
+    return Task(goal=world.goals[goal_index], commands=commands, n_commands=n)
+
+
+def make_task(book: RecipeBook, world: World, goal: str, commands: Sequence[str]) -> Task:
+    """A task from a goal display name (or id) and command strings; raises
+    `UnknownTaskItem` naming every unknown goal or command."""
+    problems = task_problems(book, goal, commands)
+    if problems:
+        raise UnknownTaskItem("; ".join(problems))
+    goal_id = goal if goal.startswith("minecraft:") else book.item_for_name(goal)
+    ids = [book.command_index[c] for c in commands]
+    if len(ids) > world.max_commands:
+        raise ValueError(f"{len(ids)} commands exceed the task width {world.max_commands}")
+    padded = np.full(world.max_commands, -1, np.int32)
+    padded[: len(ids)] = ids
+    return Task(
+        goal=jnp.int32(book.items.index(goal_id)),
+        commands=jnp.asarray(padded),
+        n_commands=jnp.int32(len(ids)),
+    )
+
+
+class UnknownTaskItem(ValueError):
+    """A task names a goal or a command that is not in the world."""
+
+
+def task_problems(book: RecipeBook, goal: str, commands: Sequence[str]) -> list[str]:
+    problems = []
+    goal_id = goal if goal.startswith("minecraft:") else book.item_for_name(goal)
+    if not book.is_item(goal_id):
+        problems.append(f"unknown goal {goal!r}")
+    elif goal_id not in book.recipes_of:
+        problems.append(f"goal {goal!r} has no recipe")
+    for c in commands:
+        if c not in book.command_index:
+            problems.append(f"unknown command {c!r}")
+    return problems
+
+
+@dataclasses.dataclass
+class TaskRecord:
+    """One line of a task file, kept with its metadata."""
+
+    line: int
+    goal: str
+    commands: list[str]
+    meta: dict
+
+
+@dataclasses.dataclass
+class TaskFile:
+    records: list[TaskRecord]
+    errors: list[str]  # "line N: ..." for each line that was not loaded
+    path: str = ""
+
+    def stack(self, book: RecipeBook, world: World) -> Task:
+        """All loaded tasks as one batched Task (leading axis = records)."""
+        tasks = [make_task(book, world, r.goal, r.commands) for r in self.records]
+        return jax.tree.map(lambda *xs: jnp.stack(xs), *tasks)
+
+
+def load_task_file(path: str, book: RecipeBook) -> TaskFile:
+    """Read a JSONL task file (`goal`, `commands`, any other fields kept as metadata).
+
+    Never raises on bad content: every malformed line, unknown goal and unknown command
+    is reported by line number and name in `errors`, and every good line still loads.
+    """
+    with open(path, encoding="utf-8") as fp:
+        lines = fp.read().splitlines()
+    return parse_task_lines(lines, book, path)
+
+
+def parse_task_lines(lines: Iterable[str], book: RecipeBook, path: str = "") -> TaskFile:
+    records, errors = [], []
+    where = f"{path}:" if path else "line "
+    for number, text in enumerate(lines, start=1):
+        if not text.strip():
+            continue
+        try:
+            row = json.loads(text)
+        except json.JSONDecodeError as e:
+            errors.append(f"{where}{number}: not JSON ({e.msg})")
+            continue
+        if not isinstance(row, dict):
+            errors.append(f"{where}{number}: expected a JSON object")
+            continue
+        goal, commands = row.get("goal"), row.get("commands")
+        if not isinstance(goal, str):
+            errors.append(f"{where}{number}: missing or non-string field 'goal'")
+            continue
+        if not isinstance(commands, list) or not all(isinstance(c, str) for c in commands):
+            errors.append(f"{where}{number}: field 'commands' must be a list of strings")
+            continue
+        problems = task_problems(book, goal, commands)
+        if problems:
+            errors.extend(f"{where}{number}: {p}" for p in problems)
+            continue
+        meta = {k: v for k, v in row.items() if k not in ("goal", "commands")}
+        records.append(TaskRecord(number, goal, list(commands), meta))
+    return TaskFile(records, errors, path)
+
+
+def task_commands(book: RecipeBook, task: Task) -> list[str]:
+    """The command strings of a (single) task, in its order."""
+    ids = np.asarray(task.commands)[: int(task.n_commands)]
+    return [book.commands[int(k)] for k in ids]
+
+
+def task_goal_name(book: RecipeBook, task: Task) -> str:
+    return display_name(book.items[int(task.goal)])
+
+
+def task_observation(book: RecipeBook, task: Task) -> str:
+    """The reference's reset observation text for a task."""
+    return "Crafting commands:\n{}\n\nGoal: craft {}.".format(
+        "\n".join(task_commands(book, task)), task_goal_name(book, task)
+    )
