@@ -34,6 +34,12 @@ from scope_jax.env.types import (
 from scope_jax.world.compiled import SLOT_EMPTY, SLOT_ITEM, SLOT_TAG, World
 
 
+def _is_item(world: World, name):
+    """Actions name items (0..I-1) or tags (I..I+T-1, as the parser numbers names) or
+    nothing (-1); only items can be held."""
+    return (name >= 0) & (name < world.n_items)
+
+
 def reset(world: World, task: Task) -> EnvState:
     """The empty inventory at the start of `task`."""
     n = world.n_items
@@ -52,8 +58,9 @@ def _match_recipe(world: World, recipe, action: Action):
     """Does the written input list match `recipe` exactly (the reference's greedy rule)?"""
     width = action.inputs.shape[0]
     written = jnp.arange(width) < action.n_inputs
-    safe_inputs = jnp.maximum(action.inputs, 0)
-    input_tags = jnp.where(action.inputs >= 0, world.item_tag[safe_inputs], -1)
+    input_is_item = _is_item(world, action.inputs)
+    safe_inputs = jnp.where(input_is_item, action.inputs, 0)
+    input_tags = jnp.where(input_is_item, world.item_tag[safe_inputs], -1)
     safe_recipe = jnp.maximum(recipe, 0)
     kinds = world.recipe_input_kind[safe_recipe]
     indices = world.recipe_input_index[safe_recipe]
@@ -65,7 +72,7 @@ def _match_recipe(world: World, recipe, action: Action):
         is_item = kinds[j] == SLOT_ITEM
         is_tag = kinds[j] == SLOT_TAG
         matches = (is_item & (action.inputs == indices[j])) | (is_tag & (input_tags == indices[j]))
-        available = matches & written & ~used & (action.inputs >= 0)
+        available = matches & written & ~used & input_is_item
         first = jnp.argmax(available)
         found = available[first]
         slot_ok = found & (action.input_counts[first] == counts[j])
@@ -83,20 +90,22 @@ def step(
     width = action.inputs.shape[0]
     written = jnp.arange(width) < action.n_inputs
     item = action.item
-    safe_item = jnp.maximum(item, 0)
-    safe_inputs = jnp.maximum(action.inputs, 0)
+    item_is_item = _is_item(world, item)
+    safe_item = jnp.where(item_is_item, item, 0)
+    input_is_item = _is_item(world, action.inputs)
+    safe_inputs = jnp.where(input_is_item, action.inputs, 0)
 
     # --- get
-    get_ok = (item >= 0) & world.gettable[safe_item]
+    get_ok = item_is_item & world.gettable[safe_item]
 
     # --- craft: enough items, then an exact recipe match
     held = (
-        (action.inputs >= 0)
+        input_is_item
         & state.present[safe_inputs]
         & (state.counts[safe_inputs] >= action.input_counts)
     )
     have_all = jnp.all(held | ~written)
-    candidates = jnp.where(item >= 0, world.output_recipes[safe_item], -1)
+    candidates = jnp.where(item_is_item, world.output_recipes[safe_item], -1)
     matched = jax.vmap(lambda r: _match_recipe(world, r, action))(candidates)
     if strict_commands:
         commands = state.task.commands

@@ -64,10 +64,11 @@ class EnvState:
 
 @struct.dataclass
 class Action:
-    """A structured action. `inputs` are items as written by the agent (-1 for a tag or
-    an unknown name: such an input is never in the inventory); `item` is the got or
-    crafted item (-1 if unknown or a tag). `bad_input` is the first input written
-    without a count (CRAFT_BAD_INPUT)."""
+    """A structured action. `item` (the got or crafted item) and `inputs` (as written by
+    the agent) are *name* indices: an item index 0..I-1, a tag as I + tag index, or -1
+    for a name the world does not know. Only items can be held, so a tag or unknown
+    input always fails `craft`. `bad_input` is the first input written without a
+    count (CRAFT_BAD_INPUT)."""
 
     kind: jnp.ndarray  # [] int32 ActionKind
     item: jnp.ndarray  # [] int32

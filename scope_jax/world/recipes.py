@@ -338,6 +338,14 @@ class RecipeBook:
     def command_index(self) -> dict[str, int]:
         return {c: k for k, c in enumerate(self.commands)}
 
+    @cached_property
+    def recipes_of_command(self) -> dict[str, int]:
+        """Command string -> the first recipe with that string."""
+        out: dict[str, int] = {}
+        for k, recipe in enumerate(self.recipes):
+            out.setdefault(recipe.command, k)
+        return out
+
     def iter_recipes(self, output: str) -> Iterator[Recipe]:
         for k in self.recipes_of.get(output, ()):
             yield self.recipes[k]

@@ -1,0 +1,45 @@
+import pytest
+
+from scope_jax.reference import reference_env, reference_tree
+from scope_jax.text.tokenizer import default_tokenizer
+from scope_jax.world.compiled import default_book, default_world
+
+ADAPT_FILE = "../shared/data/adapt_textcraft_test200.jsonl"
+
+
+@pytest.fixture(scope="session")
+def book():
+    return default_book()
+
+
+@pytest.fixture(scope="session")
+def world():
+    return default_world()
+
+
+@pytest.fixture(scope="session")
+def tokenizer():
+    return default_tokenizer()
+
+
+@pytest.fixture(scope="session")
+def ref_tree():
+    """The reference CraftingTree over the same (descending) file order, never reset."""
+    return reference_tree()
+
+
+@pytest.fixture()
+def ref_env():
+    """A fresh reference env per test (its reset mutates the tree)."""
+    return reference_env()
+
+
+@pytest.fixture(scope="session")
+def adapt_path():
+    import os
+
+    here = os.path.dirname(__file__)
+    path = os.path.normpath(os.path.join(here, "..", ADAPT_FILE))
+    if not os.path.exists(path):
+        pytest.skip(f"ADaPT task file not found at {path}")
+    return path
