@@ -152,9 +152,7 @@ class TextCraftEnv:
         output_id = PREFIX + lexed.output_text.replace(" ", "_")
         output_is_tag = self.book.is_tag(output_id)
         if outcome == Outcome.MISSING_ITEMS:
-            return "Could not find enough items to craft {}".format(
-                None if output_is_tag else output_id
-            )
+            return f"Could not find enough items to craft {None if output_is_tag else output_id}"
         if outcome == Outcome.NO_RECIPE:
             tag, item_id = (output_id, None) if output_is_tag else (None, output_id)
             return (
