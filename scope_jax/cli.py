@@ -58,6 +58,23 @@ def _play(args) -> int:
     return 0
 
 
+def _plan(args) -> int:
+    import os
+
+    from scope_jax.evaluation.planner_eval import evaluate_planner, format_table, write_result
+
+    if not os.path.exists(args.tasks):
+        print(f"error: task file not found: {args.tasks}", file=sys.stderr)
+        return 2
+    result = evaluate_planner(args.tasks, max_steps=args.max_steps)
+    for error in result["summary"]["load_errors"]:
+        print(f"warning: {error}", file=sys.stderr)
+    print(format_table(result))
+    path = write_result(result, args.out)
+    print(f"\nper-game results: {path}")
+    return 0
+
+
 def _positive_int(text: str) -> int:
     value = int(text)
     if value < 0:
@@ -88,6 +105,22 @@ def build_parser() -> argparse.ArgumentParser:
         "--keep-going", action="store_true", help="keep playing after the goal is crafted"
     )
     play.set_defaults(func=_play)
+
+    plan = sub.add_parser(
+        "plan", help="the expert planner on a task file, in the JAX env (success ceiling)"
+    )
+    plan.add_argument(
+        "--tasks", default=DEFAULT_TASKS, help=f"JSONL task file (default {DEFAULT_TASKS})"
+    )
+    plan.add_argument(
+        "--max-steps", type=_positive_int, default=64, help="step cap per game (default 64)"
+    )
+    plan.add_argument(
+        "--out",
+        default="runs/planner",
+        help="folder for planner_results.json/.md (default runs/planner)",
+    )
+    plan.set_defaults(func=_plan)
     return parser
 
 

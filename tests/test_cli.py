@@ -1,0 +1,84 @@
+"""The command line as a user drives it."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from scope_jax.cli import main
+
+
+def _run(args, stdin=""):
+    return subprocess.run(
+        [sys.executable, "-m", "scope_jax.cli", *args],
+        input=stdin,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+
+
+def test_help_lists_the_subcommands():
+    out = _run(["--help"])
+    assert out.returncode == 0
+    assert "play" in out.stdout and "plan" in out.stdout
+
+
+def test_play_from_stdin_crafts_the_goal():
+    task = {
+        "goal": "stick",
+        "commands": ["craft 4 stick using 2 planks", "craft 4 oak planks using 1 oak logs"],
+    }
+    actions = (
+        "get 1 oak logs\ncraft 4 oak planks using 1 oak logs\nfoo bar\n"
+        "craft 4 stick using 2 oak planks\n"
+    )
+    import tempfile
+
+    with tempfile.NamedTemporaryFile("w", suffix=".jsonl", delete=False) as fp:
+        fp.write(json.dumps(task) + "\n")
+    out = _run(["play", "--tasks", fp.name, "--line", "1"], actions)
+    assert out.returncode == 0, out.stderr
+    assert "Got 1 oak logs" in out.stdout
+    assert "Could not execute foo bar" in out.stdout
+    assert "Crafted 4 minecraft:stick" in out.stdout and "Goal crafted in 4 steps" in out.stdout
+
+
+def test_play_names_a_missing_task_line(tmp_path):
+    path = tmp_path / "t.jsonl"
+    path.write_text('{"goal": "stick", "commands": ["craft 1 moon"]}\n')
+    out = _run(["play", "--tasks", str(path), "--line", "1"])
+    assert out.returncode == 2
+    assert "unknown command 'craft 1 moon'" in out.stderr
+    assert "no loadable task on line 1" in out.stderr
+
+
+def test_plan_solves_a_task_file_and_writes_json(tmp_path, capsys):
+    path = tmp_path / "games.jsonl"
+    lines = [
+        {
+            "goal": "stick",
+            "commands": ["craft 4 stick using 2 planks", "craft 4 oak planks using 1 oak logs"],
+        },
+        {"goal": "oak planks", "commands": ["craft 4 oak planks using 1 oak logs"]},
+    ]
+    path.write_text("\n".join(json.dumps(x) for x in lines) + "\nnot json\n")
+    assert main(["plan", "--tasks", str(path), "--out", str(tmp_path / "out")]) == 0
+    printed = capsys.readouterr()
+    row = next(line for line in printed.out.splitlines() if line.startswith("planner success"))
+    assert row.split("|")[1].strip() == "1.000"
+    assert "games.jsonl:3: not JSON" in printed.err
+    result = json.loads((tmp_path / "out" / "planner_results.json").read_text())
+    assert [g["actions"] for g in result["games"]] == [3, 2]
+
+
+def test_plan_reports_a_missing_file(capsys):
+    assert main(["plan", "--tasks", "/nonexistent.jsonl"]) == 2
+    assert "task file not found" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("bad", [["play", "--seed", "-3"], ["plan", "--max-steps", "x"]])
+def test_bad_arguments_are_named(bad):
+    out = _run(bad)
+    assert out.returncode == 2 and ("--seed" in out.stderr or "--max-steps" in out.stderr)
