@@ -1,0 +1,247 @@
+"""Employee and manager rollouts as pure `lax.scan`s over an abstract transition.
+
+The same code runs in three worlds, chosen by the `transition` argument:
+  * the true JAX env (`env_transition`): evaluation;
+  * the employee world model (EWM: a validity network gating the symbolic step): the
+    employee's CEM rollouts;
+  * for the manager, `manager_rollout` treats one employee episode (itself run in the
+    EWM) as one step: that is the manager world model (MWM) of the paper, §3.2.
+
+Policies are callables of a PRNG key and an `AgentView` (count vectors and ids; the
+callable renders and encodes them as its model needs), so the rollouts are independent of
+the network code and can be tested with scripted policies.
+
+Conventions: an employee episode stops as soon as `f_sg` holds on the *true* subgoal (for
+remapped variants the agent sees another rendering), or after `max_steps` steps. A step
+whose action is invalid may be retried once with a fresh sample (the paper's "one retry
+per failed step"); both attempts count as env steps.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from scope_jax.env import core
+from scope_jax.env.types import Action, EnvState
+from scope_jax.world.compiled import World
+
+
+@struct.dataclass
+class AgentView:
+    """What a policy conditions on."""
+
+    counts: jnp.ndarray  # [I] s_t (count vector)
+    prev_counts: jnp.ndarray  # [I] s_{t-1} (the empty inventory before the first step)
+    target: jnp.ndarray  # [I] the subgoal as the agent sees it (employee); zeros (manager)
+    goal: jnp.ndarray  # [] goal item
+    commands: jnp.ndarray  # [M] task command ids, -1 padded
+
+
+# (key, view) -> (tokens [L], action)
+EmployeeFn = Callable[[jax.Array, AgentView], tuple[jnp.ndarray, Action]]
+# (key, prev_state, state, action, tokens) -> (next_state, valid)
+TransitionFn = Callable[..., tuple[EnvState, jnp.ndarray]]
+
+
+def held(state: EnvState) -> jnp.ndarray:
+    """The count vector the agents see: counts of items present (a present-with-0 key
+    counts 0)."""
+    return jnp.where(state.present, state.counts, 0)
+
+
+def f_sg(counts, subgoal) -> jnp.ndarray:
+    """1 iff every item of the subgoal is held in at least that count."""
+    return jnp.all(counts >= subgoal)
+
+
+def env_transition(world: World, strict_commands: bool = False) -> TransitionFn:
+    """The true env as a transition."""
+
+    def transition(key, prev_state, state, action, tokens):
+        del key, prev_state, tokens
+        new_state, result = core.step(world, state, action, strict_commands)
+        return new_state, result.valid
+
+    return transition
+
+
+@struct.dataclass
+class EmployeeTrace:
+    """One employee episode, step-major ([T] leading axis)."""
+
+    view: AgentView  # what the policy saw at each step (of the attempt that was executed)
+    tokens: jnp.ndarray  # [T, L] the executed action's tokens
+    valid: jnp.ndarray  # [T] its validity
+    retried: jnp.ndarray  # [T] the first attempt failed and a second was executed
+    active: jnp.ndarray  # [T] the step was taken (before the subgoal was reached)
+    reached: jnp.ndarray  # [] f_sg held at the end
+    steps: jnp.ndarray  # [] env steps taken, retries included
+    invalid: jnp.ndarray  # [] invalid attempts, retries included
+    final_state: EnvState
+    final_prev: EnvState
+
+
+def employee_rollout(
+    key: jax.Array,
+    employee: EmployeeFn,
+    transition: TransitionFn,
+    state: EnvState,
+    prev_state: EnvState,
+    seen_subgoal,
+    true_subgoal,
+    max_steps: int = 8,
+    retry: bool = True,
+) -> EmployeeTrace:
+    """The employee pursues one subgoal for at most `max_steps` steps."""
+
+    def attempt(key, prev, current):
+        k_act, k_env = jax.random.split(key)
+        view = AgentView(
+            counts=held(current),
+            prev_counts=held(prev),
+            target=seen_subgoal,
+            goal=current.task.goal,
+            commands=current.task.commands,
+        )
+        tokens, action = employee(k_act, view)
+        next_state, valid = transition(k_env, prev, current, action, tokens)
+        return view, tokens, next_state, valid
+
+    def body(carry, key):
+        prev, current, done, steps, invalid = carry
+        k_first, k_second = jax.random.split(key)
+        view, tokens, next_state, valid = attempt(k_first, prev, current)
+        if retry:
+            view2, tokens2, next2, valid2 = attempt(k_second, prev, current)
+            again = ~valid
+            pick = lambda a, b: jnp.where(again, b, a)  # noqa: E731
+            view = jax.tree.map(pick, view, view2)
+            tokens = pick(tokens, tokens2)
+            next_state = jax.tree.map(pick, next_state, next2)
+            valid = pick(valid, valid2)
+        else:
+            again = jnp.bool_(False)
+        active = ~done
+        attempts = 1 + again.astype(jnp.int32)
+        failures = again.astype(jnp.int32) + (~valid).astype(jnp.int32)
+        keep = lambda new, old: jnp.where(active, new, old)  # noqa: E731
+        # s_{t-1} is the state one step ago, whether or not that step's action was valid
+        # (as in the dataset's two-state context).
+        new_prev = jax.tree.map(keep, current, prev)
+        new_current = jax.tree.map(keep, next_state, current)
+        reached = f_sg(held(new_current), true_subgoal)
+        carry = (
+            new_prev,
+            new_current,
+            done | reached,
+            steps + jnp.where(active, attempts, 0),
+            invalid + jnp.where(active, failures, 0),
+        )
+        return carry, (view, tokens, valid, again & active, active)
+
+    already = f_sg(held(state), true_subgoal)
+    init = (prev_state, state, already, jnp.int32(0), jnp.int32(0))
+    (prev, final, done, steps, invalid), (views, tokens, valid, retried, active) = jax.lax.scan(
+        body, init, jax.random.split(key, max_steps)
+    )
+    return EmployeeTrace(
+        view=views,
+        tokens=tokens,
+        valid=valid,
+        retried=retried,
+        active=active,
+        reached=done,
+        steps=steps,
+        invalid=invalid,
+        final_state=final,
+        final_prev=prev,
+    )
+
+
+# (key, view) -> (tokens [L], seen subgoal counts [I], true subgoal counts [I], ok)
+ManagerFn = Callable[
+    [jax.Array, AgentView], tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray, jnp.ndarray]
+]
+
+
+@struct.dataclass
+class ManagerTrace:
+    view: AgentView  # [S, ...] what the manager saw before each proposal
+    tokens: jnp.ndarray  # [S, L] proposed subgoal tokens
+    ok: jnp.ndarray  # [S] the proposal parsed to a subgoal
+    reached: jnp.ndarray  # [S] the employee reached it
+    active: jnp.ndarray  # [S] the proposal was made (goal not yet held)
+    success: jnp.ndarray  # [] the goal item is held at the end
+    subgoals: jnp.ndarray  # [] proposals made
+    steps: jnp.ndarray  # [] env steps, all employee episodes together
+    invalid: jnp.ndarray  # [] invalid actions, retries included
+    final_state: EnvState
+
+
+def manager_rollout(
+    key: jax.Array,
+    manager: ManagerFn,
+    employee: EmployeeFn,
+    transition: TransitionFn,
+    state: EnvState,
+    budget: int = 10,
+    employee_steps: int = 8,
+    retry: bool = True,
+) -> ManagerTrace:
+    """Manager proposes, employee acts, until the goal item is held or `budget` subgoals
+    have been proposed. With the true env as `transition` this is the hierarchical
+    evaluation; with the EWM it is a rollout in the manager world model."""
+    goal = state.task.goal
+
+    def body(carry, key):
+        prev, current, done, steps, invalid = carry
+        k_manager, k_employee = jax.random.split(key)
+        view = AgentView(
+            counts=held(current),
+            prev_counts=held(prev),
+            target=jnp.zeros_like(current.counts),
+            goal=goal,
+            commands=current.task.commands,
+        )
+        tokens, seen, true, ok = manager(k_manager, view)
+        trace = employee_rollout(
+            k_employee, employee, transition, current, prev, seen, true,
+            employee_steps, retry,
+        )  # fmt: skip
+        active = ~done
+        run = active & ok
+        keep = lambda new, old: jnp.where(run, new, old)  # noqa: E731
+        new_current = jax.tree.map(keep, trace.final_state, current)
+        new_prev = jax.tree.map(keep, trace.final_prev, prev)
+        reached = run & trace.reached
+        holds_goal = held(new_current)[goal] > 0
+        carry = (
+            new_prev,
+            new_current,
+            done | holds_goal,
+            steps + jnp.where(run, trace.steps, 0),
+            invalid + jnp.where(run, trace.invalid, 0),
+        )
+        return carry, (view, tokens, ok, reached, active)
+
+    start_done = held(state)[goal] > 0
+    init = (state, state, start_done, jnp.int32(0), jnp.int32(0))
+    (_, final, done, steps, invalid), (views, tokens, ok, reached, active) = jax.lax.scan(
+        body, init, jax.random.split(key, budget)
+    )
+    return ManagerTrace(
+        view=views,
+        tokens=tokens,
+        ok=ok,
+        reached=reached,
+        active=active,
+        success=done,
+        subgoals=active.sum().astype(jnp.int32),
+        steps=steps,
+        invalid=invalid,
+        final_state=final,
+    )
