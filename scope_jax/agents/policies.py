@@ -1,0 +1,191 @@
+"""The networks wired into the rollouts' callables: text in, text out, in JAX.
+
+`Models` holds the static model wrappers (configs); `AgentParams` the arrays (every
+network's parameters plus the frozen autoencoder's latents of every command, computed
+once). From them:
+
+* `employee_fn`: view -> render s_t, s_{t-1}, the subgoal -> encode -> policy -> action
+  tokens -> JAX parse -> structured action;
+* `manager_fn`: view -> ... -> subgoal tokens -> JAX parse to a count vector (what the
+  employee sees) and, through an optional item remapping, the true subgoal;
+* `ewm_transition`: the employee world model: the validity network gates the symbolic
+  step (count vectors, crafts restricted to the task's commands as in the paper's world
+  model); an unparseable action is invalid without the network.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from scope_jax.agents.rollout import AgentView, held
+from scope_jax.env import core
+from scope_jax.env.types import ActionKind
+from scope_jax.models.autoencoder import Autoencoder
+from scope_jax.models.config import ModelsConfig
+from scope_jax.models.ewm import EWM, EWMInputs
+from scope_jax.models.policy import Policy, PolicyInputs
+from scope_jax.text.parse import parse_action, parse_counts
+from scope_jax.text.render import render_command, render_counts, render_goal
+from scope_jax.text.tokenizer import Tables
+from scope_jax.world.compiled import World
+
+
+@dataclasses.dataclass(frozen=True)
+class Models:
+    """Static: the four model wrappers of a preset (hashable, a jit static)."""
+
+    autoencoder: Autoencoder
+    ewm: EWM
+    employee: Policy
+    manager: Policy
+
+    @classmethod
+    def from_config(cls, config: ModelsConfig) -> Models:
+        return cls(
+            Autoencoder(config.autoencoder),
+            EWM(config.ewm),
+            Policy(config.employee),
+            Policy(config.manager),
+        )
+
+    @property
+    def length(self) -> int:
+        return self.autoencoder.config.max_len
+
+    @property
+    def max_commands(self) -> int:
+        return self.employee.config.max_commands
+
+
+@struct.dataclass
+class AgentParams:
+    autoencoder: dict
+    ewm: dict
+    employee: dict
+    manager: dict
+    command_latents: jnp.ndarray  # [C, d] the frozen autoencoder's latent of each command
+
+
+def init_params(models: Models, key: jax.Array, tables: Tables) -> AgentParams:
+    keys = jax.random.split(key, 4)
+    ae = models.autoencoder.init(keys[0])
+    return AgentParams(
+        autoencoder=ae,
+        ewm=models.ewm.init(keys[1]),
+        employee=models.employee.init(keys[2]),
+        manager=models.manager.init(keys[3]),
+        command_latents=command_latents(models, ae, tables),
+    )
+
+
+def command_latents(models: Models, autoencoder_params, tables: Tables) -> jnp.ndarray:
+    n = tables.command_tokens.shape[0]
+    tokens = jax.vmap(lambda c: render_command(tables, c, models.length))(jnp.arange(n))
+    return models.autoencoder.encode(autoencoder_params, tokens)
+
+
+def task_command_latents(models: Models, params: AgentParams, commands):
+    """[M] command ids (-1 padded) -> ([max_commands, d] latents, mask)."""
+    width = models.max_commands
+    ids = jnp.full(width, -1, jnp.int32).at[: commands.shape[0]].set(commands[:width])
+    mask = ids >= 0
+    latents = jnp.where(mask[:, None], params.command_latents[jnp.maximum(ids, 0)], 0.0)
+    return latents, mask
+
+
+def encode_counts(models: Models, params: AgentParams, tables: Tables, counts):
+    tokens = render_counts(tables, counts, models.length)
+    return models.autoencoder.encode(params.autoencoder, tokens)
+
+
+def encode_tokens(models: Models, params: AgentParams, tokens):
+    return models.autoencoder.encode(params.autoencoder, tokens)
+
+
+def employee_inputs(models: Models, params: AgentParams, tables: Tables, view: AgentView):
+    commands, mask = task_command_latents(models, params, view.commands)
+    return PolicyInputs(
+        commands=commands,
+        command_mask=mask,
+        goal=encode_counts(models, params, tables, view.target),
+        state_prev=encode_counts(models, params, tables, view.prev_counts),
+        state=encode_counts(models, params, tables, view.counts),
+    )
+
+
+def manager_inputs(models: Models, params: AgentParams, tables: Tables, view: AgentView):
+    commands, mask = task_command_latents(models, params, view.commands)
+    goal_tokens = render_goal(tables, view.goal, models.length)
+    return PolicyInputs(
+        commands=commands,
+        command_mask=mask,
+        goal=encode_tokens(models, params, goal_tokens),
+        state_prev=encode_counts(models, params, tables, view.prev_counts),
+        state=encode_counts(models, params, tables, view.counts),
+    )
+
+
+def employee_fn(models: Models, params: AgentParams, tables: Tables, greedy: bool = False):
+    def act(key, view: AgentView):
+        inputs = employee_inputs(models, params, tables, view)
+        if greedy:
+            tokens = models.employee.greedy(params.employee, inputs)
+        else:
+            tokens = models.employee.sample(params.employee, key, inputs)
+        return tokens, parse_action(tables, tokens)
+
+    return act
+
+
+def manager_fn(
+    models: Models,
+    params: AgentParams,
+    tables: Tables,
+    greedy: bool = False,
+    shown_to_true=None,
+):
+    """`shown_to_true` ([I] int32, optional): the true item of each item name the agents
+    see, for the remapped-names variants (completion is checked on the true subgoal)."""
+
+    def propose(key, view: AgentView):
+        inputs = manager_inputs(models, params, tables, view)
+        if greedy:
+            tokens = models.manager.greedy(params.manager, inputs)
+        else:
+            tokens = models.manager.sample(params.manager, key, inputs)
+        seen, ok = parse_counts(tables, tokens)
+        ok = ok & jnp.any(seen > 0)
+        if shown_to_true is None:
+            true = seen
+        else:
+            true = jnp.zeros_like(seen).at[shown_to_true].add(seen)
+        return tokens, seen, true, ok
+
+    return propose
+
+
+def ewm_transition(models: Models, params: AgentParams, world: World, tables: Tables):
+    def transition(key, prev_state, state, action, tokens):
+        del key
+        commands, mask = task_command_latents(models, params, state.task.commands)
+        inputs = EWMInputs(
+            commands=commands,
+            command_mask=mask,
+            state_prev=encode_counts(models, params, tables, held(prev_state)),
+            state=encode_counts(models, params, tables, held(state)),
+            action=encode_tokens(models, params, tokens),
+        )
+        predicted = models.ewm.logit(params.ewm, inputs) > 0
+        parseable = (action.kind == ActionKind.GET) | (action.kind == ActionKind.CRAFT)
+        valid = predicted & parseable
+        next_state, result = core.step(world, state, action, strict_commands=True)
+        # Accepted but not applicable by the symbolic rules: the state stays as it was.
+        apply = valid & result.valid
+        next_state = jax.tree.map(lambda n, o: jnp.where(apply, n, o), next_state, state)
+        return next_state, valid
+
+    return transition

@@ -1,0 +1,73 @@
+"""The networks wired into rollouts: jit, vmap, determinism, EWM gating (random weights)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from scope_jax.agents import policies, rollout
+from scope_jax.env import core, tasks
+from scope_jax.env.types import ActionKind
+from scope_jax.models.config import preset
+
+
+@pytest.fixture(scope="module")
+def setup(tokenizer, world):
+    models = policies.Models.from_config(preset("quick", tokenizer.vocab_size))
+    params = policies.init_params(models, jax.random.key(0), tokenizer.tables)
+    return models, params, tokenizer.tables, world
+
+
+def test_employee_rollout_in_the_ewm_jits_vmaps_and_repeats(setup):
+    models, params, tables, world = setup
+    keys = jax.random.split(jax.random.key(1), 4)
+    batch = jax.vmap(lambda k, g: tasks.sample_task(k, world, g))(keys, jnp.arange(4) * 50)
+    subgoal = jnp.zeros(world.n_items, jnp.int32).at[0].set(1)
+
+    def one(key, task):
+        start = core.reset(world, task)
+        return rollout.employee_rollout(
+            key,
+            policies.employee_fn(models, params, tables),
+            policies.ewm_transition(models, params, world, tables),
+            start, start, subgoal, subgoal, max_steps=2, retry=False,
+        )  # fmt: skip
+
+    run = jax.jit(jax.vmap(one))
+    a, b = run(keys, batch), run(keys, batch)
+    assert a.tokens.shape == (4, 2, models.length)
+    assert (np.asarray(a.tokens) == np.asarray(b.tokens)).all()
+    c = run(jax.random.split(jax.random.key(2), 4), batch)
+    assert not (np.asarray(a.tokens) == np.asarray(c.tokens)).all()
+
+
+def test_ewm_rejects_unparseable_actions_without_the_network(setup, book):
+    models, params, tables, world = setup
+    task = tasks.make_task(book, world, "stick", ["craft 4 stick using 2 planks"])
+    state = core.reset(world, task)
+    transition = policies.ewm_transition(models, params, world, tables)
+    tokens = jnp.zeros(models.length, jnp.int32).at[0].set(3)  # <unk>
+    from scope_jax.text.parse import parse_action
+
+    action = parse_action(tables, tokens)
+    assert int(action.kind) == ActionKind.UNPARSEABLE
+    next_state, valid = jax.jit(transition)(jax.random.key(0), state, state, action, tokens)
+    assert not bool(valid)
+    assert (np.asarray(next_state.counts) == np.asarray(state.counts)).all()
+
+
+def test_manager_proposal_is_parsed_and_unmapped(setup, book):
+    models, params, tables, world = setup
+    n = world.n_items
+    swap = jnp.arange(n).at[0].set(1).at[1].set(0)
+    view = rollout.AgentView(
+        counts=jnp.zeros(n, jnp.int32), prev_counts=jnp.zeros(n, jnp.int32),
+        target=jnp.zeros(n, jnp.int32), goal=jnp.int32(5),
+        commands=jnp.full(world.max_commands, -1, jnp.int32),
+    )  # fmt: skip
+    tokens, seen, true, ok = jax.jit(
+        policies.manager_fn(models, params, tables, shown_to_true=swap)
+    )(jax.random.key(0), view)
+    assert tokens.shape == (models.length,)
+    assert int(seen.sum()) == int(true.sum())
+    assert int(seen[0]) == int(true[1]) and int(seen[1]) == int(true[0])
