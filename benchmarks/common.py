@@ -1,0 +1,47 @@
+"""What every benchmark records beside its figures: the machine, the load, the command."""
+
+from __future__ import annotations
+
+import contextlib
+import datetime
+import json
+import os
+import platform
+import sys
+
+
+def machine_info() -> dict:
+    import jax
+
+    cpu = "unknown"
+    with contextlib.suppress(OSError), open("/proc/cpuinfo") as fp:
+        for line in fp:
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    return {
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "cpu_model": cpu,
+        "cores": os.cpu_count(),
+        "jax_version": jax.__version__,
+        "device": str(jax.devices()[0]),
+        "load_average": list(os.getloadavg()),
+    }
+
+
+def run_header(name: str) -> dict:
+    return {
+        "benchmark": name,
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "command": " ".join(["python", *sys.argv]),
+        "machine": machine_info(),
+    }
+
+
+def write_json(path: str, result: dict) -> None:
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = path + ".tmp"
+    with open(tmp, "w") as fp:
+        json.dump(result, fp, indent=1)
+    os.replace(tmp, path)
