@@ -75,6 +75,67 @@ def _plan(args) -> int:
     return 0
 
 
+def _data(args) -> int:
+    import os
+    import time
+
+    from tqdm import tqdm
+
+    from scope_jax.data.dataset import (
+        PRESETS,
+        build_dataset,
+        check_decompositions,
+        format_summary,
+        save_dataset,
+    )
+
+    try:
+        names = check_decompositions([n.strip() for n in args.decompositions.split(",")])
+    except ValueError as error:
+        print(f"error: --decompositions: {error}", file=sys.stderr)
+        return 2
+    if os.path.exists(args.out) and not args.overwrite:
+        print(f"error: --out {args.out} exists (pass --overwrite to replace it)", file=sys.stderr)
+        return 2
+    preset = PRESETS[args.preset]
+    n_train = preset.n_train if args.n is None else args.n
+    n_valid = preset.n_valid if args.n_valid is None else args.n_valid
+    n_test = preset.n_test if args.n_test is None else args.n_test
+    started = time.perf_counter()
+    with tqdm(total=n_train + n_valid + n_test, unit="traj", desc="generating") as bar:
+        dataset = build_dataset(
+            preset.config, args.seed, n_train, n_valid, n_test, names, preset=args.preset,
+            progress=lambda kept, total: bar.update(kept - bar.n),
+        )  # fmt: skip
+    saving = time.perf_counter()
+    dataset.manifest["stats"]["save_s"] = 0.0
+    path = save_dataset(dataset, args.out, overwrite=args.overwrite)
+    dataset.manifest["stats"]["save_s"] = time.perf_counter() - saving
+    dataset.manifest["stats"]["build_s"] = time.perf_counter() - started
+    print(format_summary(dataset.manifest))
+    print(f"dataset: {path}")
+    return 0
+
+
+def _at_least_one(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text}")
+    return value
+
+
+def _params(args) -> int:
+    import json
+
+    from scope_jax.models.params import count_params, format_param_counts
+    from scope_jax.text.tokenizer import default_tokenizer
+
+    vocab_size = args.vocab_size or default_tokenizer().vocab_size
+    counts = count_params(args.preset, vocab_size)
+    print(json.dumps(counts, indent=1) if args.json else format_param_counts(counts))
+    return 0
+
+
 def _positive_int(text: str) -> int:
     value = int(text)
     if value < 0:
@@ -121,6 +182,42 @@ def build_parser() -> argparse.ArgumentParser:
         help="folder for planner_results.json/.md (default runs/planner)",
     )
     plan.set_defaults(func=_plan)
+
+    data = sub.add_parser(
+        "data", help="generate suboptimal demonstrations with subgoals into a dataset folder"
+    )
+    data.add_argument(
+        "--preset",
+        choices=["smoke", "quick", "cpu", "paper"],
+        default="quick",
+        help="sizes: smoke 64, quick 20K, cpu 100K, paper 500K train trajectories, each "
+        "+1K valid +1K test (smoke: +16 +16) (default quick)",
+    )
+    data.add_argument("--out", required=True, help="dataset folder to write")
+    data.add_argument("--seed", type=_positive_int, default=0, help="PRNG seed (default 0)")
+    data.add_argument("--n", type=_at_least_one, help="train trajectories (default: preset's)")
+    data.add_argument(
+        "--n-valid", type=_positive_int, help="valid trajectories (default: preset's)"
+    )
+    data.add_argument("--n-test", type=_positive_int, help="test trajectories (default: preset's)")
+    data.add_argument(
+        "--decompositions",
+        default="llm,hand,noqty,flat,remap-0.25,remap-0.5,remap-1.0",
+        help="comma-separated subgoal decompositions to compute (default: all)",
+    )
+    data.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    data.set_defaults(func=_data)
+
+    params = sub.add_parser("params", help="parameter counts per model for a preset")
+    params.add_argument("--preset", choices=("quick", "cpu", "paper"), default="paper")
+    params.add_argument(
+        "--vocab-size",
+        type=_positive_int,
+        default=None,
+        help="vocabulary size (default: the world's tokenizer)",
+    )
+    params.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    params.set_defaults(func=_params)
     return parser
 
 

@@ -82,3 +82,12 @@ def test_plan_reports_a_missing_file(capsys):
 def test_bad_arguments_are_named(bad):
     out = _run(bad)
     assert out.returncode == 2 and ("--seed" in out.stderr or "--max-steps" in out.stderr)
+
+
+def test_params_reports_the_paper_preset_near_11_04_million(capsys):
+    assert main(["params", "--preset", "paper", "--json"]) == 0
+    counts = json.loads(capsys.readouterr().out)
+    assert counts["vocab_size"] == 583
+    assert abs(counts["total"] / 11.04e6 - 1) < 0.10
+    assert main(["params", "--preset", "quick"]) == 0
+    assert "total" in capsys.readouterr().out

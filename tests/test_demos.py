@@ -155,6 +155,9 @@ def test_split_by_task_instance(demos):
     assert not (groups[0] & groups[1] or groups[0] & groups[2] or groups[1] & groups[2])
     again = split_by_task(shared, jax.random.key(0), n_valid=100, n_test=100)
     assert all(np.array_equal(again[k], split[k]) for k in split)
+    # Not a multiple of the instance size: test overshoots, valid must still be filled.
+    odd = split_by_task(shared, jax.random.key(0), n_valid=10, n_test=10)
+    assert len(odd["test"]) == 12 and len(odd["valid"]) == 12
     with pytest.raises(ValueError, match="exceeds"):
         split_by_task(shared, jax.random.key(0), n_valid=shared.n, n_test=1)
 

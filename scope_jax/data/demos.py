@@ -537,7 +537,10 @@ def split_by_task(demos: Demos, key: jax.Array, n_valid: int, n_test: int) -> di
     sizes = np.bincount(ids, minlength=n_instances)[order]
     filled = np.cumsum(sizes)
     n_test_inst = int(np.searchsorted(filled, n_test)) + 1 if n_test > 0 else 0
-    n_valid_inst = int(np.searchsorted(filled, n_test + n_valid)) + 1 - n_test_inst
+    # Valid counts from where test actually ended (test may overshoot by part of an
+    # instance), so it too holds at least n_valid trajectories.
+    test_end = int(filled[n_test_inst - 1]) if n_test_inst else 0
+    n_valid_inst = int(np.searchsorted(filled, test_end + n_valid)) + 1 - n_test_inst
     n_valid_inst = n_valid_inst if n_valid > 0 else 0
     split = np.zeros(n_instances, np.int8)  # 0 train, 1 valid, 2 test
     split[order[:n_test_inst]] = 2
