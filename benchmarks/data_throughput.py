@@ -30,7 +30,6 @@ import datetime
 import io
 import json
 import os
-import platform
 import random
 import sys
 import time
@@ -39,7 +38,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from scope_jax.data.dataset import PRESETS, _jitted_generator, compute_subgoals
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from benchmarks.common import machine_info  # noqa: E402
+from scope_jax.data.dataset import PRESETS, _jitted_generator, compute_subgoals  # noqa: E402
 from scope_jax.data.demos import DemoConfig, make_generate
 from scope_jax.data.subgoals import DECOMPOSITIONS
 from scope_jax.env.core import reset
@@ -80,23 +82,6 @@ def parse_args(argv=None) -> argparse.Namespace:
     if args.reference_budget <= 0:
         p.error("--reference-budget must be > 0")
     return args
-
-
-def machine_info() -> dict:
-    cpu = "unknown"
-    with contextlib.suppress(OSError), open("/proc/cpuinfo") as fp:
-        for line in fp:
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    return {
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "cpu_model": cpu,
-        "cores": os.cpu_count(),
-        "jax_version": jax.__version__,
-        "device": str(jax.devices()[0]),
-    }
 
 
 # ---------------------------------------------------------------------------- JAX side
