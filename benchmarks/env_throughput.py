@@ -11,12 +11,13 @@ One process measures, side by side:
   (its reset mutates the recipe tree and slows down when repeated on one instance; the
   build is not timed; the repeated-instance figure is reported too), against a jitted,
   vmapped `sample_task` + `core.reset` over all goals and a larger batch;
-* context: the bytes an env step would move if it read and wrote the whole `EnvState`,
-  this machine's measured memcpy bandwidth, and how many full-state copies XLA leaves in
-  the compiled scan body;
-* a candidate `step` (same results, checked here) that writes each state array with a
-  single scatter whose inputs depend on every read of the old array, so XLA updates the
-  scan carry in place; and int16 counts. These are proposals for `scope_jax/env/core.py`.
+* context: the bytes an env step would move if it read and wrote the whole `EnvState`
+  and if it touched only the cache lines it names, this machine's measured memcpy
+  bandwidth, and how many full-state copies XLA leaves inside the compiled scan loop;
+* before/after: the implementations of `core.step`, `sample_task` and `lookup_name`
+  before the performance pass are kept here (`baseline_step`, `baseline_sample_task`,
+  `baseline_lookup_name`), timed beside the current ones, and checked to give the same
+  step results and states (tests/test_env_fast_paths.py checks the same on more data).
 
 Timing: compile ahead of time (reported separately), `block_until_ready`, repeat each
 timed call at least `--repeats` times and `--min-time` seconds, report the best call
@@ -37,29 +38,48 @@ import json
 import os
 import platform
 import random
+import re
 import statistics
 import sys
 import time
-import warnings
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from scope_jax.env import core, tasks
-from scope_jax.env.types import ActionKind, EnvState, Outcome, StepResult, Task
+from scope_jax.env.types import (
+    COUNT_DTYPE,
+    Action,
+    ActionKind,
+    EnvState,
+    Outcome,
+    StepResult,
+    Task,
+)
 from scope_jax.reference import reference_env, start_episode
+from scope_jax.text import parse
 from scope_jax.text.action_mix import ActionMix
 from scope_jax.text.lexer import Lexer
 from scope_jax.text.parse import parse_action
-from scope_jax.text.tokenizer import default_tokenizer
-from scope_jax.world.compiled import MAX_DISTRACTORS, default_book, default_world
+from scope_jax.text.tokenizer import MAX_NAME_WORDS, PAD, Tables, default_tokenizer
+from scope_jax.world.compiled import (
+    MAX_DISTRACTORS,
+    SLOT_EMPTY,
+    SLOT_ITEM,
+    SLOT_TAG,
+    World,
+    default_book,
+    default_world,
+)
 
 DEFAULT_OUTPUT = os.path.join(os.path.dirname(__file__), "results", "env_throughput.json")
 DEFAULT_BATCHES = (1, 64, 1024, 4096, 16384)
 TOKEN_LENGTH = 32
 REUSED_RESETS_BUDGET_S = 3.0
 MAX_TIME_PER_CONFIG_S = 20.0
+BASELINE_MAX_BATCH = 4096  # the pre-optimisation forms are timed up to this batch
+CACHE_LINE = 64
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -273,9 +293,40 @@ def _scan_runner(step_fn, world, tables=None):
     return jax.jit(run)
 
 
-def _full_state_copies(hlo_text: str, batch: int, n_items: int) -> int:
-    shape = f"[{batch},{n_items}]"
-    return sum(1 for line in hlo_text.splitlines() if " copy(" in line and shape in line)
+def _computations(hlo_text: str) -> dict[str, str]:
+    """HLO module text -> {computation name: its text}."""
+    out, name, lines = {}, None, []
+    for line in hlo_text.splitlines():
+        head = re.match(r"^(?:ENTRY )?%([\w.\-]+) ", line)
+        if head and line.rstrip().endswith("{"):
+            name, lines = head.group(1), []
+        elif name is not None and line.startswith("}"):
+            out[name] = "\n".join(lines)
+            name = None
+        elif name is not None:
+            lines.append(line)
+    return out
+
+
+def _full_state_copies_in_loop(hlo_text: str, batch: int, n_items: int) -> int:
+    """`copy` instructions of a whole [B, I] state array inside the scan's while-loop
+    body (and the computations it calls): each is a full pass over that array on every
+    step. Copies outside the loop (of the non-donated arguments, once per call) are not
+    counted."""
+    comps = _computations(hlo_text)
+    shape = re.compile(rf"\b\w+\[{batch},{n_items}\]")
+    todo = re.findall(r"body=%([\w.\-]+)", hlo_text)
+    seen, copies = set(), 0
+    while todo:
+        name = todo.pop()
+        if name in seen or name not in comps:
+            continue
+        seen.add(name)
+        for line in comps[name].splitlines():
+            if " copy(" in line and shape.search(line.split("=", 1)[-1].split(" copy(")[0]):
+                copies += 1
+        todo.extend(re.findall(r"(?:calls|body|condition|to_apply)=%([\w.\-]+)", comps[name]))
+    return copies
 
 
 def jax_steps(step_fn, world, state, xs, tables, repeats, min_time, hlo_batch=None) -> dict:
@@ -295,10 +346,10 @@ def jax_steps(step_fn, world, state, xs, tables, repeats, min_time, hlo_batch=No
         "best_call_s": best,
     }
     if hlo_batch:
-        row["full_state_copies_in_scan_body"] = _full_state_copies(
+        row["full_state_copies_in_loop_body"] = _full_state_copies_in_loop(
             compiled.as_text(), hlo_batch, world.n_items
         )
-    return row, np.asarray(out[1])
+    return row, [np.asarray(x) for x in jax.tree.leaves(out)]  # final state, checksums
 
 
 def jax_resets(world, batch: int, repeats, min_time, sampler=tasks.sample_task) -> dict:
@@ -324,26 +375,59 @@ def jax_resets(world, batch: int, repeats, min_time, sampler=tasks.sample_task) 
     }
 
 
-def state_bytes(state: EnvState) -> dict:
-    """Bytes of one env's state, by field, and what a step touching all of it moves."""
+def state_bytes(state: EnvState, width: int) -> dict:
+    """Bytes of one env's state, by field; what a step touching all of it moves; and what
+    one touching only the cache lines it names moves (read and written back): a line of
+    `counts` and of `present` per input and for the item, one of `stamp`."""
     one = jax.tree.map(lambda x: x[0], state)
     arrays = {"counts": one.counts, "present": one.present, "stamp": one.stamp}
     sizes = {k: int(v.nbytes) for k, v in arrays.items()}
     total = sum(int(x.nbytes) for x in jax.tree.leaves(one))
-    return {"fields": sizes, "state_total": total, "full_touch_per_step": 2 * total}
+    lines = 2 * (width + 1) + 1
+    return {
+        "fields": sizes,
+        "state_total": total,
+        "full_touch_per_step": 2 * total,
+        "sparse_cache_lines_per_step": lines,
+        "sparse_touch_per_step": 2 * lines * CACHE_LINE,
+    }
 
 
-# ---------------------------------------------------------------------------- candidate
-def candidate_step(world, state, action, strict_commands: bool = False):
-    """`core.step` with the same results, written so the scan carry stays in place.
+# ---------------------------------------------------------------------------- baseline
+def _baseline_match_recipe(world: World, recipe, action: Action):
+    """Does the written input list match `recipe` exactly (the reference's greedy rule)?"""
+    width = action.inputs.shape[0]
+    written = jnp.arange(width) < action.n_inputs
+    input_is_item = core._is_item(world, action.inputs)
+    safe_inputs = jnp.where(input_is_item, action.inputs, 0)
+    input_tags = jnp.where(input_is_item, world.item_tag[safe_inputs], -1)
+    safe_recipe = jnp.maximum(recipe, 0)
+    kinds = world.recipe_input_kind[safe_recipe]
+    indices = world.recipe_input_index[safe_recipe]
+    counts = world.recipe_input_count[safe_recipe]
 
-    XLA:CPU copies a loop-carried array before an in-place scatter unless every other
-    read of that array is an ancestor of the scatter. `core.step` scatters `counts` and
-    `present` twice each and reads them between the scatters (and reads `present[gained]`
-    beside the scatter), so each step copies both [I] vectors twice. Here every value
-    written is computed from one gather of the old arrays (the only item a step can gain
-    is `action.item`), and each array is written by exactly one scatter.
-    """
+    used = jnp.zeros(width, bool)
+    ok = recipe >= 0
+    for j in range(kinds.shape[0]):  # static, K = 5 slots
+        is_item = kinds[j] == SLOT_ITEM
+        is_tag = kinds[j] == SLOT_TAG
+        matches = (is_item & (action.inputs == indices[j])) | (is_tag & (input_tags == indices[j]))
+        available = matches & written & ~used & input_is_item
+        first = jnp.argmax(available)
+        found = available[first]
+        slot_ok = found & (action.input_counts[first] == counts[j])
+        active = kinds[j] != SLOT_EMPTY
+        ok = ok & (~active | slot_ok)
+        used = used | (active & found & (jnp.arange(width) == first))
+    return ok & jnp.all(used | ~written)
+
+
+def baseline_step(
+    world: World, state: EnvState, action: Action, strict_commands: bool = False
+) -> tuple[EnvState, StepResult]:
+    """`core.step` before the performance pass (verbatim): the greedy recipe match over
+    every candidate, and two scatters per state array with reads between them (each
+    forces XLA to copy the whole [B, I] array every step)."""
     width = action.inputs.shape[0]
     written = jnp.arange(width) < action.n_inputs
     item = action.item
@@ -351,15 +435,19 @@ def candidate_step(world, state, action, strict_commands: bool = False):
     safe_item = jnp.where(item_is_item, item, 0)
     input_is_item = core._is_item(world, action.inputs)
     safe_inputs = jnp.where(input_is_item, action.inputs, 0)
+
+    # --- get
     get_ok = item_is_item & world.gettable[safe_item]
 
-    held_counts = state.counts[safe_inputs]
-    present_read = state.present[jnp.concatenate([safe_inputs, safe_item[None]])]
-    held_present, item_present = present_read[:width], present_read[width]
-    held = input_is_item & held_present & (held_counts >= action.input_counts)
+    # --- craft: enough items, then an exact recipe match
+    held = (
+        input_is_item
+        & state.present[safe_inputs]
+        & (state.counts[safe_inputs] >= action.input_counts)
+    )
     have_all = jnp.all(held | ~written)
     candidates = jnp.where(item_is_item, world.output_recipes[safe_item], -1)
-    matched = jax.vmap(lambda r: core._match_recipe(world, r, action))(candidates)
+    matched = jax.vmap(lambda r: _baseline_match_recipe(world, r, action))(candidates)
     if strict_commands:
         commands = state.task.commands
         in_task = jnp.any(
@@ -374,7 +462,8 @@ def candidate_step(world, state, action, strict_commands: bool = False):
     recipe = jnp.where(any_match, candidates[jnp.argmax(allowed)], -1)
 
     kind = action.kind
-    is_get, is_craft = kind == ActionKind.GET, kind == ActionKind.CRAFT
+    is_get = kind == ActionKind.GET
+    is_craft = kind == ActionKind.CRAFT
     craft_ok = is_craft & have_all & any_match
     outcome = jnp.select(
         [
@@ -384,7 +473,7 @@ def candidate_step(world, state, action, strict_commands: bool = False):
             kind == ActionKind.CRAFT_BAD_INPUT,
             is_craft & ~have_all,
             craft_ok,
-            is_craft & jnp.any(matched),
+            is_craft & jnp.any(matched),  # matched, but not a task command (strict)
             is_craft,
         ],
         [
@@ -399,38 +488,41 @@ def candidate_step(world, state, action, strict_commands: bool = False):
         ],
         Outcome.UNPARSEABLE,
     ).astype(jnp.int32)
-    got, crafted = outcome == Outcome.GOT, outcome == Outcome.CRAFTED
-    safe_recipe = jnp.maximum(recipe, 0)
-    gained = jnp.where(got, item, jnp.where(crafted, world.recipe_output[safe_recipe], -1))
-    amount = jnp.where(
-        got, action.count, jnp.where(crafted, world.recipe_output_count[safe_recipe], 0)
+
+    # --- apply: remove the written inputs (a key whose count reaches 0 leaves the dict)
+    counts, present = state.counts, state.present
+    remove = craft_ok & written
+    drop = jnp.where(remove, action.inputs, world.n_items)  # out of range: dropped
+    counts = counts.at[drop].add(-action.input_counts.astype(COUNT_DTYPE), mode="drop")
+    emptied = remove & (counts[safe_inputs] == 0)
+    present = present.at[jnp.where(emptied, action.inputs, world.n_items)].set(False, mode="drop")
+
+    # --- add the got or crafted item; a new key takes the next stamp
+    gained = jnp.select(
+        [outcome == Outcome.GOT, outcome == Outcome.CRAFTED],
+        [item, world.recipe_output[jnp.maximum(recipe, 0)]],
+        -1,
+    )
+    amount = jnp.select(
+        [outcome == Outcome.GOT, outcome == Outcome.CRAFTED],
+        [action.count, world.recipe_output_count[jnp.maximum(recipe, 0)]],
+        0,
     )
     adds = gained >= 0
-    n = world.n_items
+    safe_gained = jnp.maximum(gained, 0)
+    is_new = adds & ~present[safe_gained]
+    target = jnp.where(adds, gained, world.n_items)
+    counts = counts.at[target].add(amount.astype(COUNT_DTYPE), mode="drop")
+    present = present.at[target].set(True, mode="drop")
+    stamp = state.stamp.at[jnp.where(is_new, gained, world.n_items)].set(state.clock, mode="drop")
+    clock = state.clock + is_new.astype(jnp.int32)
 
-    # Removal as core.step does it (all inputs subtracted, then a key at 0 leaves),
-    # computed from the old counts: an input's count after removing every written copy.
-    remove = craft_ok & written
-    same = (action.inputs[:, None] == action.inputs[None, :]) & remove[None, :]
-    removed = jnp.sum(jnp.where(same, action.input_counts[None, :], 0), axis=1)
-    emptied = remove & (held_counts - removed == 0)
-    regained = adds & (action.inputs == gained)  # an emptied input that is also gained
-    is_new = adds & ~(item_present & ~jnp.any(emptied & regained))
-
-    count_at = jnp.concatenate(
-        [jnp.where(remove, action.inputs, n), jnp.where(adds, gained, n)[None]]
-    )
-    count_by = jnp.concatenate([-action.input_counts, amount[None]]).astype(state.counts.dtype)
-    present_at = jnp.concatenate(
-        [jnp.where(emptied & ~regained, action.inputs, n), jnp.where(adds, gained, n)[None]]
-    )
-    present_to = jnp.concatenate([jnp.zeros(width, bool), jnp.ones(1, bool)])
-    terminated = crafted & (gained == state.task.goal)
+    terminated = (outcome == Outcome.CRAFTED) & (gained == state.task.goal)
     new_state = state.replace(
-        counts=state.counts.at[count_at].add(count_by, mode="drop"),
-        present=state.present.at[present_at].set(present_to, mode="drop"),
-        stamp=state.stamp.at[jnp.where(is_new, gained, n)].set(state.clock, mode="drop"),
-        clock=state.clock + is_new.astype(jnp.int32),
+        counts=counts,
+        present=present,
+        stamp=stamp,
+        clock=clock,
         steps=state.steps + 1,
         done=state.done | terminated,
     )
@@ -446,32 +538,80 @@ def candidate_step(world, state, action, strict_commands: bool = False):
     return new_state, result
 
 
-def candidate_sample_task(key, world, goal_index, n_distractors: int = MAX_DISTRACTORS):
-    """`tasks.sample_task` with its two full argsorts over the C commands replaced by
-    `lax.top_k` (the n highest priorities; the first `max_commands` of the order). Same
-    task for the same key (checked by `same_tasks`); XLA:CPU's sort is a generic
-    comparator sort, its top_k a dedicated partial selection."""
-    _, k_pick, k_order = jax.random.split(key, 3)
+def baseline_sample_task(
+    key: jax.Array, world: World, goal_index=None, n_distractors: int = MAX_DISTRACTORS
+) -> Task:
+    """`tasks.sample_task` before the performance pass: uniform priorities over all C
+    commands, two full argsorts."""
+    k_goal, k_pick, k_order = jax.random.split(key, 3)
+    if goal_index is None:
+        goal_index = jax.random.randint(k_goal, (), 0, world.n_goals)
     goal_index = jnp.asarray(goal_index, jnp.int32)
-    tree, pool = world.goal_tree[goal_index], world.goal_pool[goal_index]
+    tree = world.goal_tree[goal_index]
+    pool = world.goal_pool[goal_index]
+    # Distractors: the n pool entries of highest uniform priority.
     priority = jnp.where(pool, jax.random.uniform(k_pick, pool.shape), -1.0)
-    _, top = jax.lax.top_k(priority, n_distractors)
-    selected = tree | (jnp.zeros_like(pool).at[top].set(True) & pool)
+    rank = jnp.argsort(-priority)
+    chosen = jnp.zeros_like(pool).at[rank[:n_distractors]].set(True) & pool
+    selected = tree | chosen
+    # Random order of the selected commands, then the padding.
     order_key = jnp.where(selected, jax.random.uniform(k_order, pool.shape), 2.0)
-    _, order = jax.lax.top_k(-order_key, world.max_commands)
+    order = jnp.argsort(order_key)[: world.max_commands]
     n = selected.sum().astype(jnp.int32)
     commands = jnp.where(jnp.arange(world.max_commands) < n, order, -1).astype(jnp.int32)
     return Task(goal=world.goals[goal_index], commands=commands, n_commands=n)
 
 
-def same_tasks(world, n: int = 397 * 2) -> bool:
+def baseline_lookup_name(tables: Tables, tokens, start, length):
+    """`parse.lookup_name` before the performance pass: the window against every name."""
+    offsets = jnp.arange(MAX_NAME_WORDS)
+    positions = jnp.clip(start + offsets, 0, tokens.shape[0] - 1)
+    window = jnp.where(offsets < length, tokens[positions], PAD)
+    hit = (tables.name_length == length) & jnp.all(tables.name_words == window[None, :], axis=1)
+    found = jnp.any(hit) & (length >= 1) & (length <= MAX_NAME_WORDS)
+    return jnp.where(found, jnp.argmax(hit), -1).astype(jnp.int32)
+
+
+@contextlib.contextmanager
+def baseline_name_lookup():
+    """Trace `parse_action` with the old name lookup (the rest of the parser as it is
+    now): the token form's "before" for the lookup alone."""
+    saved = parse.lookup_name
+    parse.lookup_name = baseline_lookup_name
+    try:
+        yield
+    finally:
+        parse.lookup_name = saved
+
+
+def tasks_are_valid(world, sampler, n: int = 397 * 2) -> bool:
+    """Every sampled task holds its goal's whole tree plus min(10, pool) distinct pool
+    distractors, -1 padded, and the same keys give the same tasks."""
     keys = jax.random.split(jax.random.key(2), n)
     goals = jnp.arange(n, dtype=jnp.int32) % world.n_goals
-    a = jax.jit(jax.vmap(lambda k, g: tasks.sample_task(k, world, g)))(keys, goals)
-    b = jax.jit(jax.vmap(lambda k, g: candidate_sample_task(k, world, g)))(keys, goals)
-    return all(
-        np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True)
-    )
+    draw = jax.jit(jax.vmap(lambda k, g: sampler(k, world, g)))
+    batch, again = draw(keys, goals), draw(keys, goals)
+    if not all(
+        np.array_equal(x, y)
+        for x, y in zip(jax.tree.leaves(batch), jax.tree.leaves(again), strict=True)
+    ):
+        return False
+    tree, pool = np.asarray(world.goal_tree), np.asarray(world.goal_pool)
+    for row, g in enumerate(np.asarray(goals)):
+        k = int(batch.n_commands[row])
+        ids = np.asarray(batch.commands[row])
+        chosen = np.zeros(world.n_commands, bool)
+        chosen[ids[:k]] = True
+        extra = chosen & ~tree[g]
+        if not (
+            (ids[k:] == -1).all()
+            and len(set(ids[:k].tolist())) == k
+            and (chosen >= tree[g]).all()
+            and (extra <= pool[g]).all()
+            and extra.sum() == min(MAX_DISTRACTORS, pool[g].sum())
+        ):
+            return False
+    return True
 
 
 # ---------------------------------------------------------------------------- main
@@ -492,61 +632,62 @@ def main(argv=None) -> dict:
         f"reference: {ref['steps_per_s']:,.0f} steps/s, {ref_reset['resets_per_s']:,.0f} resets/s"
     )
 
+    # form: (step, tables or None, old name lookup?, batch sizes). The baselines (the
+    # code before the performance pass) are slow: they run at the smaller batches only.
+    small = [b for b in args.batch_sizes if b <= BASELINE_MAX_BATCH] or args.batch_sizes[:1]
     forms = {
-        "structured": (core.step, None),
-        "tokens": (core.step, tables),
-        "structured_candidate": (candidate_step, None),
+        "structured": (core.step, None, False, args.batch_sizes),
+        "tokens": (core.step, tables, False, args.batch_sizes),
+        "structured_baseline": (baseline_step, None, False, small),
+        "tokens_baseline": (baseline_step, tables, True, small[-1:]),
     }
     rates: dict[str, dict[str, dict]] = {form: {} for form in forms}
     consistent = True
-    checks_by_batch = {}
     hlo_batch = min(args.batch_sizes, key=lambda b: abs(b - 1024))
     state = None
     for batch in args.batch_sizes:
         task, actions, tokens, values = streams.batch(batch)
         state = jax.vmap(core.reset, in_axes=(None, 0))(world, task)
-        checks = {}
-        for form, (step_fn, form_tables) in forms.items():
+        outcomes = {}
+        for form, (step_fn, form_tables, old_lookup, batches) in forms.items():
+            if batch not in batches:
+                continue
             xs = actions if form_tables is None else (tokens, values)
-            row, checks[form] = jax_steps(
-                step_fn,
-                world,
-                state,
-                xs,
-                form_tables,
-                args.repeats,
-                args.min_time,
-                hlo_batch=batch if batch == hlo_batch and form != "tokens" else None,
-            )
+            with baseline_name_lookup() if old_lookup else contextlib.nullcontext():
+                row, outcomes[form] = jax_steps(
+                    step_fn,
+                    world,
+                    state,
+                    xs,
+                    form_tables,
+                    args.repeats,
+                    args.min_time,
+                    hlo_batch=batch if batch == hlo_batch and form_tables is None else None,
+                )
             rates[form][str(batch)] = row
             print(f"  B={batch:6d} {form:21s} {row['steps_per_s']:14,.0f} steps/s")
-        checks_by_batch[str(batch)] = checks
-        same = all(np.array_equal(checks["structured"], c) for c in checks.values())
-        consistent &= same
+        # Final states and outcome checksums agree across all forms run at this batch.
+        consistent &= all(
+            all(np.array_equal(x, y) for x, y in zip(o, outcomes["structured"], strict=True))
+            for o in outcomes.values()
+        )
         del actions, tokens, values
 
-    # int16 counts, at the batch size where structured actions were fastest.
-    best_batch = max(rates["structured"], key=lambda b: rates["structured"][b]["steps_per_s"])
-    task, actions, _, _ = streams.batch(int(best_batch))
-    state = jax.vmap(core.reset, in_axes=(None, 0))(world, task)
-    narrow = state.replace(counts=state.counts.astype(jnp.int16))
-    int16 = {"batch": int(best_batch)}
-    with warnings.catch_warnings():  # core.step casts its int32 updates into int16
-        warnings.simplefilter("ignore", FutureWarning)
-        for name, fn in (("core", core.step), ("candidate", candidate_step)):
-            row, check = jax_steps(fn, world, narrow, actions, None, args.repeats, args.min_time)
-            consistent &= np.array_equal(check, checks_by_batch[best_batch]["structured"])
-            int16[name] = row
     jax_reset = [
         jax_resets(world, b, args.repeats, args.min_time, sampler)
-        for sampler in (tasks.sample_task, candidate_sample_task)
+        for sampler in (tasks.sample_task, baseline_sample_task)
         for b in (world.n_goals, args.reset_batch)
     ]
-    consistent &= same_tasks(world)
+    consistent &= tasks_are_valid(world, tasks.sample_task)
 
-    sizes = state_bytes(state)
+    sizes = state_bytes(state, streams.width)
     bound = bandwidth / sizes["full_touch_per_step"]
+    sparse_bound = bandwidth / sizes["sparse_touch_per_step"]
     best = {f: max(r.values(), key=lambda x: x["steps_per_s"]) for f, r in rates.items()}
+    resets = {
+        name: max(r["resets_per_s"] for r in jax_reset if r["sampler"] == name)
+        for name in ("sample_task", "baseline_sample_task")
+    }
     result = {
         "benchmark": "env_throughput",
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
@@ -563,6 +704,8 @@ def main(argv=None) -> dict:
             "repeats": args.repeats,
             "min_time_s": args.min_time,
             "timing": "best timed call (median also given), compile excluded",
+            "baselines": "code before the performance pass, kept in this file; "
+            "tokens_baseline = today's parser with the old name lookup",
         },
         "reference_steps_per_s": ref["steps_per_s"],
         "reference": {"steps": ref, "reset": ref_reset},
@@ -570,23 +713,23 @@ def main(argv=None) -> dict:
             f: {b: r["steps_per_s"] for b, r in rs.items()} for f, rs in rates.items()
         },
         "jax_steps": rates,
-        "jax_steps_int16_counts": int16,
         "jax_resets": jax_reset,
         "consistent_outcomes_across_forms": bool(consistent),
         "step_ratio_best": best["structured"]["steps_per_s"] / ref["steps_per_s"],
         "token_step_ratio_best": best["tokens"]["steps_per_s"] / ref["steps_per_s"],
-        "candidate_step_ratio_best": best["structured_candidate"]["steps_per_s"]
+        "baseline_step_ratio_best": best["structured_baseline"]["steps_per_s"] / ref["steps_per_s"],
+        "baseline_token_step_ratio_best": best["tokens_baseline"]["steps_per_s"]
         / ref["steps_per_s"],
-        "reset_ratio": max(r["resets_per_s"] for r in jax_reset if r["sampler"] == "sample_task")
-        / ref_reset["resets_per_s"],
-        "candidate_reset_ratio": max(r["resets_per_s"] for r in jax_reset)
-        / ref_reset["resets_per_s"],
+        "reset_ratio": resets["sample_task"] / ref_reset["resets_per_s"],
+        "baseline_reset_ratio": resets["baseline_sample_task"] / ref_reset["resets_per_s"],
         "memory": {
             "memcpy_bytes_per_s": bandwidth,
             "state_bytes": sizes,
             "bandwidth_bound_steps_per_s": bound,
+            "sparse_bandwidth_bound_steps_per_s": sparse_bound,
             "best_structured_fraction_of_bound": best["structured"]["steps_per_s"] / bound,
-            "best_candidate_fraction_of_bound": best["structured_candidate"]["steps_per_s"] / bound,
+            "best_structured_fraction_of_sparse_bound": best["structured"]["steps_per_s"]
+            / sparse_bound,
         },
         "targets": {"step_ratio": 300, "token_step_ratio": 100, "reset_ratio": 10000},
     }
@@ -610,13 +753,6 @@ def print_table(r: dict) -> None:
             print(
                 f"{form:22s}{batch:>8s}{row['steps_per_s']:16,.0f}{ratio:13.1f}{row['compile_s']:11.2f}"
             )
-    for name in ("core", "candidate"):
-        row = r["jax_steps_int16_counts"][name]
-        print(
-            f"{'int16 ' + name:22s}{r['jax_steps_int16_counts']['batch']:8d}"
-            f"{row['steps_per_s']:16,.0f}{row['steps_per_s'] / r['reference_steps_per_s']:13.1f}"
-            f"{row['compile_s']:11.2f}"
-        )
     ref_reset = r["reference"]["reset"]["resets_per_s"]
     print(f"\n{'resets':28s}{'batch':>8s}{'resets/s':>16s}{'x reference':>13s}")
     print(f"{'reference (fresh env)':28s}{1:8d}{ref_reset:16,.0f}{1:13.1f}")
@@ -629,16 +765,17 @@ def print_table(r: dict) -> None:
     print(
         f"\nmemcpy {m['memcpy_bytes_per_s'] / 1e9:.1f} GB/s; a step touching the whole state "
         f"({m['state_bytes']['full_touch_per_step']} B) is bounded at "
-        f"{m['bandwidth_bound_steps_per_s']:,.0f} steps/s; best structured = "
-        f"{m['best_structured_fraction_of_bound']:.2f}x that, candidate = "
-        f"{m['best_candidate_fraction_of_bound']:.2f}x"
+        f"{m['bandwidth_bound_steps_per_s']:,.0f} steps/s, one touching only the cache lines "
+        f"it names ({m['state_bytes']['sparse_touch_per_step']} B) at "
+        f"{m['sparse_bandwidth_bound_steps_per_s']:,.0f}; best structured = "
+        f"{m['best_structured_fraction_of_sparse_bound']:.2f}x the latter"
     )
     print(
-        f"step ratio {r['step_ratio_best']:.1f}x (target 300), "
-        f"token {r['token_step_ratio_best']:.1f}x (target 100), "
-        f"candidate {r['candidate_step_ratio_best']:.1f}x, reset {r['reset_ratio']:.0f}x "
-        f"(target 10000); outcomes consistent: {r['consistent_outcomes_across_forms']}; "
-        f"wall {r['wall_time_s']:.0f} s"
+        f"step ratio {r['step_ratio_best']:.1f}x (target 300; before "
+        f"{r['baseline_step_ratio_best']:.1f}x), token {r['token_step_ratio_best']:.1f}x "
+        f"(target 100; old lookup {r['baseline_token_step_ratio_best']:.1f}x), reset "
+        f"{r['reset_ratio']:.0f}x (target 10000; before {r['baseline_reset_ratio']:.0f}x); "
+        f"consistent: {r['consistent_outcomes_across_forms']}; wall {r['wall_time_s']:.0f} s"
     )
 
 

@@ -58,19 +58,20 @@ def test_quick_run_writes_the_results(env_throughput, tmp_path):
     for key in ("platform", "cpu_model", "cores", "jax_version", "device"):
         assert result["machine"][key], key
     batches = {str(b) for b in env_throughput.parse_args(["--quick"]).batch_sizes}
-    for form in ("structured", "tokens", "structured_candidate"):
+    for form in ("structured", "tokens", "structured_baseline", "tokens_baseline"):
         assert set(result["jax_steps_per_s"][form]) == batches
         for rate in result["jax_steps_per_s"][form].values():
             assert rate > 0 and math.isfinite(rate)
         for row in result["jax_steps"][form].values():
             assert row["compile_s"] > 0
     assert result["memory"]["bandwidth_bound_steps_per_s"] > 0
+    assert result["memory"]["sparse_bandwidth_bound_steps_per_s"] > 0
     assert result["memory"]["state_bytes"]["fields"]["counts"] == 4 * 676
     assert result["reference"]["reset"]["goals"] == 2
     assert {r["sampler"] for r in result["jax_resets"]} == {
         "sample_task",
-        "candidate_sample_task",
+        "baseline_sample_task",
     }
-    # The structured, token and candidate paths (and int16 counts) stepped the same
-    # streams to the same outcomes, and the top_k sampler drew the same tasks.
+    # The current and baseline steps, structured and from tokens, stepped the same
+    # streams to the same final states and outcomes, and the sampler's tasks are valid.
     assert result["consistent_outcomes_across_forms"] is True

@@ -19,7 +19,6 @@ so a batch of states stays in place inside `lax.scan`.
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
 from scope_jax.env.types import (
@@ -31,7 +30,7 @@ from scope_jax.env.types import (
     StepResult,
     Task,
 )
-from scope_jax.world.compiled import SLOT_EMPTY, SLOT_ITEM, SLOT_TAG, World
+from scope_jax.world.compiled import COUNT_BITS, COUNT_NONE, FILL_BITS, FILL_NONE, World
 
 
 def _is_item(world: World, name):
@@ -54,59 +53,76 @@ def reset(world: World, task: Task) -> EnvState:
     )
 
 
-def _match_recipe(world: World, recipe, action: Action):
-    """Does the written input list match `recipe` exactly (the reference's greedy rule)?"""
-    width = action.inputs.shape[0]
-    written = jnp.arange(width) < action.n_inputs
-    input_is_item = _is_item(world, action.inputs)
-    safe_inputs = jnp.where(input_is_item, action.inputs, 0)
-    input_tags = jnp.where(input_is_item, world.item_tag[safe_inputs], -1)
-    safe_recipe = jnp.maximum(recipe, 0)
-    kinds = world.recipe_input_kind[safe_recipe]
-    indices = world.recipe_input_index[safe_recipe]
-    counts = world.recipe_input_count[safe_recipe]
+def _matched_recipes(world: World, action: Action, written, safe_item):
+    """Which of the item's (up to A) recipes the written input list matches exactly.
 
-    used = jnp.zeros(width, bool)
-    ok = recipe >= 0
-    for j in range(kinds.shape[0]):  # static, K = 5 slots
-        is_item = kinds[j] == SLOT_ITEM
-        is_tag = kinds[j] == SLOT_TAG
-        matches = (is_item & (action.inputs == indices[j])) | (is_tag & (input_tags == indices[j]))
-        available = matches & written & ~used & input_is_item
-        first = jnp.argmax(available)
-        found = available[first]
-        slot_ok = found & (action.input_counts[first] == counts[j])
-        active = kinds[j] != SLOT_EMPTY
-        ok = ok & (~active | slot_ok)
-        used = used | (active & found & (jnp.arange(width) == first))
-    return ok & jnp.all(used | ~written)
+    The reference takes a recipe's slots in order, each by the *first* unused written
+    input of the same item (or, for a tag slot, of a member of the tag), with the same
+    count, and allows no leftover input. In this world no recipe has two slots that one
+    item could fill (`compile_world` refuses such a recipe), so each written input can
+    only ever go to one slot of a recipe and the greedy rule is order-independent: the
+    recipe matches iff it has as many slots as there are written inputs, every written
+    input fills a slot, no slot is filled twice, and every input has its slot's count.
+    (A first candidate of the wrong count is then the only input that could fill that
+    slot.) `world.craft_fill` gives each input's slot per recipe in one lookup; the counts
+    are compared all at once, packed COUNT_BITS per slot.
+    """
+    n_alt = world.craft_n_slots.shape[1]
+    n_names = world.craft_fill.shape[1]
+    name = jnp.where((action.inputs >= 0) & (action.inputs < n_names - 1), action.inputs, -1)
+    fill = world.craft_fill[safe_item, name].astype(jnp.int32)  # [K]; -1: the last column
+    shift = FILL_BITS * jnp.arange(n_alt, dtype=jnp.int32)
+    slot = (fill[:, None] >> shift[None, :]) & FILL_NONE  # [K, A]
+    fills = written[:, None] & (slot != FILL_NONE)
+    count = action.input_counts
+    count = jnp.where((count >= 0) & (count < COUNT_NONE), count, COUNT_NONE)
+    filled = jnp.where(fills, 1 << slot, 0)  # one bit per slot filled
+    code = jnp.where(fills, count[:, None] << (COUNT_BITS * slot), 0)
+    n_slots = world.craft_n_slots[safe_item]
+    every_input = jnp.all(fills | ~written[:, None], axis=0)
+    # Inputs that fill distinct slots have distinct bits, so their sum is their union.
+    every_slot = jnp.sum(filled, axis=0) == (1 << n_slots) - 1
+    return (
+        (n_slots == jnp.sum(written))
+        & every_input
+        & every_slot
+        & (jnp.sum(code, axis=0) == world.craft_count_code[safe_item])
+    )
 
 
 def step(
     world: World, state: EnvState, action: Action, strict_commands: bool = False
 ) -> tuple[EnvState, StepResult]:
     """One action. `strict_commands` (static): a craft also needs its recipe among the
-    task's commands (the paper's world-model definition)."""
+    task's commands (the paper's world-model definition).
+
+    Written for XLA's in-place loop carries: each state array is read by one gather and
+    written by one scatter that depends on that gather, so inside `lax.scan` a batch of
+    states is updated where it lies (a read of the old array that is not an ancestor of
+    its scatter forces a copy of the whole [B, I] array every step)."""
     width = action.inputs.shape[0]
+    n = world.n_items
     written = jnp.arange(width) < action.n_inputs
     item = action.item
     item_is_item = _is_item(world, item)
-    safe_item = jnp.where(item_is_item, item, 0)
+    safe_item = jnp.where(item_is_item, item, n)  # row n of the craft tables: no recipes
     input_is_item = _is_item(world, action.inputs)
     safe_inputs = jnp.where(input_is_item, action.inputs, 0)
 
     # --- get
-    get_ok = item_is_item & world.gettable[safe_item]
+    get_ok = item_is_item & world.gettable[jnp.minimum(safe_item, n - 1)]
 
-    # --- craft: enough items, then an exact recipe match
-    held = (
-        input_is_item
-        & state.present[safe_inputs]
-        & (state.counts[safe_inputs] >= action.input_counts)
-    )
+    # --- craft: enough items (each input checked on its own), then an exact recipe match
+    held_counts = state.counts[safe_inputs]
+    present_read = state.present[
+        jnp.concatenate([safe_inputs, jnp.minimum(safe_item, n - 1)[None]])
+    ]
+    held_present, item_present = present_read[:width], present_read[width] & item_is_item
+    held = input_is_item & held_present & (held_counts >= action.input_counts)
     have_all = jnp.all(held | ~written)
-    candidates = jnp.where(item_is_item, world.output_recipes[safe_item], -1)
-    matched = jax.vmap(lambda r: _match_recipe(world, r, action))(candidates)
+    candidates = world.output_recipes[jnp.minimum(safe_item, n - 1)]
+    candidates = jnp.where(item_is_item, candidates, -1)
+    matched = _matched_recipes(world, action, written, safe_item)
     if strict_commands:
         commands = state.task.commands
         in_task = jnp.any(
@@ -147,41 +163,39 @@ def step(
         ],
         Outcome.UNPARSEABLE,
     ).astype(jnp.int32)
-
-    # --- apply: remove the written inputs (a key whose count reaches 0 leaves the dict)
-    counts, present = state.counts, state.present
-    remove = craft_ok & written
-    drop = jnp.where(remove, action.inputs, world.n_items)  # out of range: dropped
-    counts = counts.at[drop].add(-action.input_counts.astype(COUNT_DTYPE), mode="drop")
-    emptied = remove & (counts[safe_inputs] == 0)
-    present = present.at[jnp.where(emptied, action.inputs, world.n_items)].set(False, mode="drop")
-
-    # --- add the got or crafted item; a new key takes the next stamp
-    gained = jnp.select(
-        [outcome == Outcome.GOT, outcome == Outcome.CRAFTED],
-        [item, world.recipe_output[jnp.maximum(recipe, 0)]],
-        -1,
-    )
-    amount = jnp.select(
-        [outcome == Outcome.GOT, outcome == Outcome.CRAFTED],
-        [action.count, world.recipe_output_count[jnp.maximum(recipe, 0)]],
-        0,
+    got, crafted = outcome == Outcome.GOT, outcome == Outcome.CRAFTED
+    # A craft's recipe is one of the item's own, so the gained item is always `item`.
+    safe_recipe = jnp.maximum(recipe, 0)
+    gained = jnp.where(got | crafted, item, -1)
+    amount = jnp.where(
+        got, action.count, jnp.where(crafted, world.recipe_output_count[safe_recipe], 0)
     )
     adds = gained >= 0
-    safe_gained = jnp.maximum(gained, 0)
-    is_new = adds & ~present[safe_gained]
-    target = jnp.where(adds, gained, world.n_items)
-    counts = counts.at[target].add(amount.astype(COUNT_DTYPE), mode="drop")
-    present = present.at[target].set(True, mode="drop")
-    stamp = state.stamp.at[jnp.where(is_new, gained, world.n_items)].set(state.clock, mode="drop")
-    clock = state.clock + is_new.astype(jnp.int32)
 
-    terminated = (outcome == Outcome.CRAFTED) & (gained == state.task.goal)
+    # --- apply, from the one gather above. The reference removes every written input
+    # (a key whose count reaches 0 leaves the dict), then adds the gained item (a new
+    # key takes the next stamp). An input written twice is removed twice.
+    remove = craft_ok & written
+    same = (action.inputs[:, None] == action.inputs[None, :]) & remove[None, :]
+    removed = jnp.sum(jnp.where(same, action.input_counts[None, :], 0), axis=1)
+    emptied = remove & (held_counts - removed == 0)
+    regained = adds & (action.inputs == gained)  # an emptied input that is also gained
+    is_new = adds & ~(item_present & ~jnp.any(emptied & regained))
+
+    count_at = jnp.concatenate(
+        [jnp.where(remove, action.inputs, n), jnp.where(adds, gained, n)[None]]
+    )
+    count_by = jnp.concatenate([-action.input_counts, amount[None]]).astype(state.counts.dtype)
+    present_at = jnp.concatenate(
+        [jnp.where(emptied & ~regained, action.inputs, n), jnp.where(adds, gained, n)[None]]
+    )
+    present_to = jnp.concatenate([jnp.zeros(width, bool), jnp.ones(1, bool)])
+    terminated = crafted & (gained == state.task.goal)
     new_state = state.replace(
-        counts=counts,
-        present=present,
-        stamp=stamp,
-        clock=clock,
+        counts=state.counts.at[count_at].add(count_by, mode="drop"),
+        present=state.present.at[present_at].set(present_to, mode="drop"),
+        stamp=state.stamp.at[jnp.where(is_new, gained, n)].set(state.clock, mode="drop"),
+        clock=state.clock + is_new.astype(jnp.int32),
         steps=state.steps + 1,
         done=state.done | terminated,
     )

@@ -29,24 +29,62 @@ def goal_index_for_seed(world: World, seed) -> jnp.ndarray:
 def sample_task(
     key: jax.Array, world: World, goal_index=None, n_distractors: int = MAX_DISTRACTORS
 ) -> Task:
-    """A task for goal `goals[goal_index]` (uniform over goals when None)."""
+    """A task for goal `goals[goal_index]` (uniform over goals when None).
+
+    Works on the goal's compact command lists (`world.goal_tree_commands`,
+    `world.goal_pool_commands`), so it draws only as many random numbers as it needs:
+    the distractors are a uniform `min(n_distractors, pool size)`-subset of the pool by
+    Floyd's algorithm (one integer per distractor), then tree + distractors are put in a
+    uniformly random order by sorting random keys (one per command slot)."""
     k_goal, k_pick, k_order = jax.random.split(key, 3)
     if goal_index is None:
         goal_index = jax.random.randint(k_goal, (), 0, world.n_goals)
     goal_index = jnp.asarray(goal_index, jnp.int32)
-    tree = world.goal_tree[goal_index]
-    pool = world.goal_pool[goal_index]
-    # Distractors: the n pool entries of highest uniform priority.
-    priority = jnp.where(pool, jax.random.uniform(k_pick, pool.shape), -1.0)
-    rank = jnp.argsort(-priority)
-    chosen = jnp.zeros_like(pool).at[rank[:n_distractors]].set(True) & pool
-    selected = tree | chosen
-    # Random order of the selected commands, then the padding.
-    order_key = jnp.where(selected, jax.random.uniform(k_order, pool.shape), 2.0)
-    order = jnp.argsort(order_key)[: world.max_commands]
-    n = selected.sum().astype(jnp.int32)
-    commands = jnp.where(jnp.arange(world.max_commands) < n, order, -1).astype(jnp.int32)
+    pool, n_pool = world.goal_pool_commands[goal_index], world.goal_n_pool[goal_index]
+    tree, n_tree = world.goal_tree_commands[goal_index], world.goal_n_tree[goal_index]
+
+    chosen = _floyd_subset(k_pick, n_pool, n_distractors)  # positions in `pool`, -1 unused
+    distractors = jnp.where(chosen >= 0, pool[jnp.maximum(chosen, 0)], -1)
+    pieces = jnp.concatenate([tree, distractors])
+    m = world.max_commands
+    if pieces.shape[0] < m:
+        pieces = jnp.concatenate([pieces, jnp.full(m - pieces.shape[0], -1, pieces.dtype)])
+    shuffled = pieces[_random_order(k_order, pieces >= 0)]
+    n = n_tree + jnp.sum(chosen >= 0).astype(jnp.int32)
+    commands = jnp.where(jnp.arange(m) < n, shuffled[:m], -1).astype(jnp.int32)
     return Task(goal=world.goals[goal_index], commands=commands, n_commands=n)
+
+
+def _random_order(key: jax.Array, valid) -> jnp.ndarray:
+    """Positions of `valid` ([N] bool, N <= 128): the valid ones in a uniformly random
+    order (24 random bits each; equal bits keep position order), then the others.
+
+    One sort of packed uint32 keys (random bits above, the position in the low 7 bits,
+    the top bit set for invalid entries), so XLA sorts a single plain array (a sort with
+    a value operand calls a comparator per comparison, several times slower on CPU)."""
+    n = valid.shape[0]
+    if n > 128:
+        raise ValueError(f"_random_order handles at most 128 entries, got {n}")
+    position = jnp.arange(n, dtype=jnp.uint32)
+    bits = jax.random.bits(key, (n,), jnp.uint32) >> 8 << 7
+    packed = jnp.where(valid, bits, jnp.uint32(2**31)) | position
+    return (jnp.sort(packed) & 127).astype(jnp.int32)
+
+
+def _floyd_subset(key: jax.Array, n, k: int) -> jnp.ndarray:
+    """A uniformly random `min(k, n)`-subset of range(n) (traced n, static k) as [k]
+    positions, -1 padded. Floyd's algorithm: for j = n-k' .. n-1 take t ~ U{0..j}, or j
+    itself if t is already taken."""
+    if k == 0:
+        return jnp.zeros(0, jnp.int32)
+    take = jnp.minimum(k, n)
+    j = n - take + jnp.arange(k, dtype=jnp.int32)  # step i is active iff i < take
+    draws = jax.random.randint(key, (k,), 0, jnp.maximum(j + 1, 1), dtype=jnp.int32)
+    picked = jnp.full(k, -1, jnp.int32)
+    for i in range(k):  # static and short: at most MAX_DISTRACTORS steps
+        t = jnp.where(jnp.any(picked == draws[i]), j[i], draws[i])
+        picked = picked.at[i].set(jnp.where(i < take, t, -1))
+    return picked
 
 
 def make_task(book: RecipeBook, world: World, goal: str, commands: Sequence[str]) -> Task:

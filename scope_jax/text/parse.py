@@ -18,6 +18,7 @@ never raise: they simply match no name.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from scope_jax.env.types import Action, ActionKind
@@ -33,6 +34,7 @@ from scope_jax.text.tokenizer import (
     PAD,
     USING,
     Tables,
+    name_hash,
 )
 
 
@@ -57,19 +59,43 @@ def _strip(tokens, values):
     return tokens, values, end
 
 
+def _comma_positions(commas, width: int, end):
+    """Positions of the first `width` True entries of `commas` ([L] bool), `end` for the
+    missing ones. The (k+1)-th comma sits after exactly as many positions as have fewer
+    than k+1 commas up to and including them (a count, not a scatter like `nonzero`)."""
+    seen = jnp.cumsum(commas)  # commas at or before each position
+    k = jnp.arange(width)
+    at = jnp.sum(seen[None, :] <= k[:, None], axis=1)
+    return jnp.where(k < seen[-1], at, end)
+
+
 def _numbers(tables: Tables, tokens, values):
     value = tables.number_value[tokens]
     return jnp.where(tokens == NUM, values, value)
 
 
 def lookup_name(tables: Tables, tokens, start, length):
-    """Index of the name (items, then tags) written at tokens[start:start+length], or -1."""
+    """Index of the name (items, then tags) written at tokens[start:start+length], or -1.
+
+    Exact: the window's hash bucket holds every name the window can be (at most
+    NAME_BUCKET_SIZE), and each of them is compared with the window word by word."""
     offsets = jnp.arange(MAX_NAME_WORDS)
     positions = jnp.clip(start + offsets, 0, tokens.shape[0] - 1)
     window = jnp.where(offsets < length, tokens[positions], PAD)
-    hit = (tables.name_length == length) & jnp.all(tables.name_words == window[None, :], axis=1)
+    bucket = name_hash(window, length, tables.name_hash_multiplier)
+    candidates = tables.name_hash_table[bucket]  # [NAME_BUCKET_SIZE], -1 padded
+    safe = jnp.maximum(candidates, 0)
+    same = (tables.name_length[safe] == length) & jnp.all(
+        tables.name_words[safe] == window[None, :], axis=1
+    )
+    hit = (candidates >= 0) & same  # names are distinct: at most one hit
     found = jnp.any(hit) & (length >= 1) & (length <= MAX_NAME_WORDS)
-    return jnp.where(found, jnp.argmax(hit), -1).astype(jnp.int32)
+    return jnp.where(found, jnp.max(jnp.where(hit, candidates, -1)), -1).astype(jnp.int32)
+
+
+def _lookup_names(tables: Tables, tokens, starts, lengths):
+    """`lookup_name` of several windows at once ([N] starts and lengths)."""
+    return jax.vmap(lambda s, n: lookup_name(tables, tokens, s, n))(starts, lengths)
 
 
 def parse_action(tables: Tables, tokens, values=None, width: int | None = None) -> Action:
@@ -88,18 +114,16 @@ def parse_action(tables: Tables, tokens, values=None, width: int | None = None) 
 
     # get NUM NAME
     get_form = (verb == GET) & (end >= 3) & second_number
-    get_item = lookup_name(tables, tokens, 2, end - 2)
 
     # craft [NUM] NAME using entries
     using_at = jnp.max(jnp.where((tokens == USING) & inside, position, -1))
     craft_form = (verb == CRAFT) & (using_at >= 2)
     out_counted = second_number & (using_at >= 3)
     out_start = jnp.where(out_counted, 2, 1)
-    out_item = lookup_name(tables, tokens, out_start, using_at - out_start)
     out_count = jnp.where(out_counted, number[1], 1)
 
     commas = (tokens == COMMA) & inside & (position > using_at)
-    (comma_at,) = jnp.nonzero(commas, size=width, fill_value=end)
+    comma_at = _comma_positions(commas, width, end)
     n_entries = jnp.sum(commas) + 1
     starts = jnp.concatenate([jnp.reshape(using_at + 1, (1,)), comma_at[:-1] + 1])
     stops = comma_at
@@ -108,9 +132,12 @@ def parse_action(tables: Tables, tokens, values=None, width: int | None = None) 
     first_token_number = is_number[jnp.clip(starts, 0, length - 1)]
     well_formed = (entry_length >= 2) & first_token_number
     bad = exists & ~well_formed
-    inputs = jnp.stack(
-        [lookup_name(tables, tokens, starts[k] + 1, entry_length[k] - 1) for k in range(width)]
-    )
+    # Every name of the action in one vectorised lookup: the get's item, the craft's
+    # output, then each input entry's name (after its count).
+    name_start = jnp.concatenate([jnp.stack([2, out_start]), starts + 1])
+    name_length = jnp.concatenate([jnp.stack([end - 2, using_at - out_start]), entry_length - 1])
+    names = _lookup_names(tables, tokens, name_start, name_length)
+    get_item, out_item, inputs = names[0], names[1], names[2:]
     input_counts = jnp.where(exists, number[jnp.clip(starts, 0, length - 1)], 0)
 
     kind = jnp.select(
@@ -147,15 +174,13 @@ def parse_counts(tables: Tables, tokens, values=None):
     number = _numbers(tables, tokens, values)
     position = jnp.arange(length)
     commas = (tokens == COMMA) & (position < end)
-    (comma_at,) = jnp.nonzero(commas, size=width, fill_value=end)
+    comma_at = _comma_positions(commas, width, end)
     n_entries = jnp.where(end > 0, jnp.sum(commas) + 1, 0)
     starts = jnp.concatenate([jnp.zeros(1, comma_at.dtype), comma_at[:-1] + 1])
     entry_length = comma_at - starts
     exists = jnp.arange(width) < n_entries
     count = number[jnp.clip(starts, 0, length - 1)]
-    items = jnp.stack(
-        [lookup_name(tables, tokens, starts[k] + 1, entry_length[k] - 1) for k in range(width)]
-    )
+    items = _lookup_names(tables, tokens, starts + 1, entry_length - 1)
     good = (entry_length >= 2) & (count >= 0) & (items >= 0) & (items < tables.n_items)
     ok = jnp.all(good | ~exists) & (jnp.sum(commas) + 1 <= width)
     target = jnp.where(exists & good, items, tables.n_items)

@@ -30,6 +30,9 @@ GRAMMAR = ("craft", "get", "using", "inventory", ",")
 FIRST_NUMBER = len(SPECIALS) + len(GRAMMAR)
 MAX_NUMBER = 256  # counts above this are written as <num> with a side value
 MAX_NAME_WORDS = 5  # longest item or tag name (measured: 5 words)
+NAME_HASH_BITS = 11  # 2**11 buckets of the name hash table, for ~700 names
+NAME_BUCKET_SIZE = 4  # names one bucket can hold (a lookup verifies all of them)
+_FIRST_MULTIPLIER = 0x9E3779B1  # where the search for a hash multiplier starts
 
 
 @struct.dataclass
@@ -42,7 +45,42 @@ class Tables:
     name_length: jnp.ndarray  # [N] int32
     command_tokens: jnp.ndarray  # [C, Lc] int32: each command rendered
     command_length: jnp.ndarray  # [C] int32
+    # Name lookup by hash (`scope_jax.text.parse.lookup_name`): bucket -> its names.
+    name_hash_table: jnp.ndarray = None  # [2**NAME_HASH_BITS, NAME_BUCKET_SIZE] int32, -1 pad
+    name_hash_multiplier: jnp.ndarray = None  # [] uint32
     n_items: int = struct.field(pytree_node=False, default=0)
+
+
+def name_hash(words, length, multiplier):
+    """Polynomial hash (uint32, wrapping) of a PAD-padded [..., MAX_NAME_WORDS] word window
+    and its length, and its bucket in the name hash table. Works on numpy and jax arrays
+    alike (the same arithmetic builds the table and looks names up)."""
+    xp = jnp if isinstance(words, jnp.ndarray) else np
+    h = xp.asarray(length).astype(xp.uint32)
+    m = xp.asarray(multiplier).astype(xp.uint32)
+    for k in range(MAX_NAME_WORDS):
+        h = h * m + words[..., k].astype(xp.uint32)
+    h = h * m  # mix the last word into the high bits the bucket is taken from
+    return (h >> xp.uint32(32 - NAME_HASH_BITS)).astype(xp.int32)
+
+
+def _name_hash_table(name_words: np.ndarray, name_length: np.ndarray) -> tuple[int, np.ndarray]:
+    """A multiplier for which no bucket gets more than NAME_BUCKET_SIZE names, and the
+    table bucket -> its names (-1 padded). Deterministic: the first multiplier that works
+    in a fixed sequence. A lookup compares the window with every name of its bucket, so
+    a window that is no name never matches one."""
+    for attempt in range(10_000):
+        multiplier = (_FIRST_MULTIPLIER + 2 * attempt) % 2**32
+        with np.errstate(over="ignore"):
+            buckets = name_hash(name_words, name_length, multiplier)
+        if np.bincount(buckets).max() <= NAME_BUCKET_SIZE:
+            table = np.full((2**NAME_HASH_BITS, NAME_BUCKET_SIZE), -1, np.int32)
+            fill = np.zeros(2**NAME_HASH_BITS, np.int32)
+            for name, bucket in enumerate(buckets):
+                table[bucket, fill[bucket]] = name
+                fill[bucket] += 1
+            return multiplier, table
+    raise ValueError("no name hash multiplier spreads the names over the buckets")
 
 
 class Tokenizer:
@@ -124,12 +162,15 @@ class Tokenizer:
         for k, ids in enumerate(encoded):
             command_tokens[k, : len(ids)] = ids
             command_length[k] = len(ids)
+        multiplier, hash_table = _name_hash_table(name_words, name_length)
         return Tables(
             number_value=jnp.asarray(number_value),
             name_words=jnp.asarray(name_words),
             name_length=jnp.asarray(name_length),
             command_tokens=jnp.asarray(command_tokens),
             command_length=jnp.asarray(command_length),
+            name_hash_table=jnp.asarray(hash_table),
+            name_hash_multiplier=jnp.asarray(multiplier, jnp.uint32),
             n_items=len(book.items),
         )
 

@@ -42,6 +42,14 @@ class World:
     goals: jnp.ndarray  # [G] int32 items, reference seed order
     goal_tree: jnp.ndarray  # [G, C] bool: commands of the goal's recipe tree
     goal_pool: jnp.ndarray  # [G, C] bool: its distractor pool
+    # --- fast-path tables (derived from the fields above; see `_craft_tables`)
+    craft_fill: jnp.ndarray  # [I+1, I+T+1] int16: slot an input name fills, per recipe
+    craft_count_code: jnp.ndarray  # [I+1, A] int32: a recipe's slot counts, packed
+    craft_n_slots: jnp.ndarray  # [I+1, A] int32: active slots of recipe a, -1 if no recipe a
+    goal_tree_commands: jnp.ndarray  # [G, Nt] int32: the tree's command ids, -1 padded
+    goal_n_tree: jnp.ndarray  # [G] int32
+    goal_pool_commands: jnp.ndarray  # [G, Np] int32: the pool's command ids, -1 padded
+    goal_n_pool: jnp.ndarray  # [G] int32
     max_commands: int = struct.field(pytree_node=False, default=0)
 
     @property
@@ -55,6 +63,70 @@ class World:
     @property
     def n_goals(self) -> int:
         return self.goals.shape[0]
+
+
+FILL_NONE = 7  # `craft_fill` code: the name fills no slot of that recipe
+FILL_BITS = 3  # bits per candidate recipe in a `craft_fill` entry
+COUNT_BITS = 4  # bits per slot in a `craft_count_code` entry
+COUNT_NONE = 2**COUNT_BITS - 1  # a written count no recipe slot has (recipe counts < this)
+
+
+def _craft_tables(kind, index, count, output_recipes, item_tag, n_items, n_tags):
+    """The craft matching problem of every output item, as two small lookups.
+
+    `fill[o, x]` says, for each candidate recipe a of output item o (FILL_BITS bits at
+    bit FILL_BITS * a), which slot the input *name* x (item index, I + tag index, or the
+    last column for an unknown name) fills: the slot of item x, or the tag slot of x's
+    tag; FILL_NONE if none (tags and unknown names fill nothing: only items are held).
+    That slot is unique because no recipe has two slots one item could fill (checked
+    here). Row I is the "not an item" output (no recipes).
+    `count_code[o, a]` packs the slot counts of recipe a (COUNT_BITS bits per slot) and
+    `n_slots[o, a]` its active slots (they come first), -1 where there is no recipe a.
+    """
+    n_alt, width = output_recipes.shape[1], kind.shape[1]
+    if n_alt * FILL_BITS > 15 or width > FILL_NONE or width * COUNT_BITS > 31:
+        raise ValueError("craft tables: too many recipes per item or slots per recipe")
+    n_names = n_items + n_tags + 1
+    fill = np.full((n_items + 1, n_names), 0, np.int32)
+    none = sum(FILL_NONE << (FILL_BITS * a) for a in range(n_alt))
+    fill[:] = none
+    count_code = np.zeros((n_items + 1, n_alt), np.int32)
+    n_slots = np.full((n_items + 1, n_alt), -1, np.int32)
+    for o in range(n_items):
+        for a, r in enumerate(output_recipes[o]):
+            if r < 0:
+                continue
+            active = kind[r] != SLOT_EMPTY
+            if not active[: active.sum()].all():
+                raise ValueError(f"recipe {r}: empty slots must come last")
+            if count[r][active].max() >= COUNT_NONE:
+                raise ValueError(f"recipe {r}: a count of {COUNT_NONE} or more")
+            n_slots[o, a] = int(active.sum())
+            filled_by = np.full(n_names, -1)
+            for j in np.flatnonzero(active):
+                if kind[r, j] == SLOT_ITEM:
+                    names = [index[r, j]]
+                else:
+                    names = np.flatnonzero(item_tag == index[r, j]).tolist()
+                for x in names:
+                    if filled_by[x] >= 0:
+                        raise ValueError(f"recipe {r}: item {x} could fill two slots")
+                    filled_by[x] = j
+                count_code[o, a] |= int(count[r, j]) << (COUNT_BITS * j)
+            field = ~np.int32(FILL_NONE << (FILL_BITS * a))
+            hit = filled_by >= 0
+            fill[o, hit] = (fill[o, hit] & field) | (filled_by[hit] << (FILL_BITS * a))
+    return fill.astype(np.int16), count_code, n_slots
+
+
+def _padded_rows(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The True column indices of each row of `mask`, ascending, -1 padded; and counts."""
+    n = mask.sum(1).astype(np.int32)
+    rows = np.full((mask.shape[0], max(1, int(n.max()))), -1, np.int32)
+    for g, row in enumerate(mask):
+        ids = np.flatnonzero(row)
+        rows[g, : ids.size] = ids
+    return rows, n
 
 
 def compile_world(book: RecipeBook) -> World:
@@ -105,6 +177,11 @@ def compile_world(book: RecipeBook) -> World:
         goal_tree[g, [command[r] for r in book.tree_recipes(goal)]] = True
         goal_pool[g, [command[r] for r in book.distractor_pool(goal)]] = True
     max_commands = int(goal_tree.sum(1).max()) + MAX_DISTRACTORS
+    craft_fill, count_code, n_slots = _craft_tables(
+        kind, index, count, output_recipes, item_tag, n_items, len(book.tags)
+    )
+    tree_commands, n_tree = _padded_rows(goal_tree)
+    pool_commands, n_pool = _padded_rows(goal_pool)
 
     return World(
         item_tag=jnp.asarray(item_tag),
@@ -122,6 +199,13 @@ def compile_world(book: RecipeBook) -> World:
         goals=jnp.asarray(goals),
         goal_tree=jnp.asarray(goal_tree),
         goal_pool=jnp.asarray(goal_pool),
+        craft_fill=jnp.asarray(craft_fill),
+        craft_count_code=jnp.asarray(count_code),
+        craft_n_slots=jnp.asarray(n_slots),
+        goal_tree_commands=jnp.asarray(tree_commands),
+        goal_n_tree=jnp.asarray(n_tree),
+        goal_pool_commands=jnp.asarray(pool_commands),
+        goal_n_pool=jnp.asarray(n_pool),
         max_commands=max_commands,
     )
 
