@@ -56,8 +56,8 @@ import numpy as np
 
 from scope_jax.data import subgoals as sg
 from scope_jax.data.demos import DemoConfig, Demos, demo_stats, make_generate, split_by_task
-from scope_jax.env.core import reset, step
-from scope_jax.env.types import Action, ActionKind, Task
+from scope_jax.env.replay import action_from_fields, replay_counts
+from scope_jax.env.types import ActionKind
 from scope_jax.planning.planner import PLAN_NODES
 from scope_jax.world.compiled import World
 from scope_jax.world.recipes import RecipeBook
@@ -263,22 +263,8 @@ def _replay_states(world: World, goal, kind, item, count, inputs, input_counts, 
     env (`core.step`, no task-command check), frozen after each trajectory's length."""
 
     def one(goal, kind, item, count, inputs, input_counts, n_inputs, length):
-        task = Task(goal=goal, commands=jnp.full((1,), -1, jnp.int32), n_commands=jnp.int32(0))
-
-        def body(state, xs):
-            t, k, it, c, ins, cnts, n = xs
-            action = Action(
-                kind=k, item=it, count=c, inputs=ins, input_counts=cnts, n_inputs=n,
-                bad_input=jnp.int32(-1),
-            )  # fmt: skip
-            new_state, _ = step(world, state, action)
-            state = jax.tree.map(lambda a, b: jnp.where(t < length, a, b), new_state, state)
-            return state, state.counts
-
-        start = reset(world, task)
-        xs = (jnp.arange(steps), kind, item, count, inputs, input_counts, n_inputs)
-        _, after = jax.lax.scan(body, start, xs)
-        return jnp.concatenate([start.counts[None], after])
+        actions = action_from_fields(kind, item, count, inputs, input_counts, n_inputs)
+        return replay_counts(world, goal, actions, length)[0]
 
     i32 = lambda x: jnp.asarray(x, jnp.int32)  # noqa: E731
     args = (goal, kind, item, count, inputs, input_counts, n_inputs, length)

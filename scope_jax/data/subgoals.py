@@ -33,8 +33,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from scope_jax.env.core import reset, step
-from scope_jax.env.types import Action, ActionKind, Task
+from scope_jax.env.replay import action_from_fields, replay_counts
+from scope_jax.env.types import ActionKind
 from scope_jax.world.compiled import SLOT_ITEM, SLOT_TAG, World
 
 # ---------------------------------------------------------------------------------------
@@ -670,24 +670,8 @@ def sparse_subgoals(subgoals: np.ndarray, max_entries: int) -> tuple[np.ndarray,
 
 @jax.jit
 def _replay(world: World, goal, kind, item, count, inputs, input_counts, n_inputs, length):
-    commands = jnp.full((1,), -1, jnp.int32)
-    state = reset(world, Task(goal=goal, commands=commands, n_commands=jnp.int32(0)))
-
-    def body(state, xs):
-        t, k, it, c, ins, cnts, n = xs
-        action = Action(
-            kind=k, item=it, count=c, inputs=ins, input_counts=cnts, n_inputs=n,
-            bad_input=jnp.int32(-1),
-        )  # fmt: skip
-        new_state, result = step(world, state, action)
-        live = t < length
-        state = jax.tree.map(lambda a, b: jnp.where(live, a, b), new_state, state)
-        return state, (state.counts, result.valid & live)
-
-    steps = jnp.arange(kind.shape[0])
-    xs = (steps, kind, item, count, inputs, input_counts, n_inputs)
-    _, (after, valid) = jax.lax.scan(body, state, xs)
-    return jnp.concatenate([state.counts[None], after]), valid
+    actions = action_from_fields(kind, item, count, inputs, input_counts, n_inputs)
+    return replay_counts(world, goal, actions, length)
 
 
 def replay_inventory(world: World, trajectory: Trajectory) -> tuple[np.ndarray, np.ndarray]:
