@@ -56,9 +56,9 @@ def test_fuzz_reaches_every_outcome(env, book):
         goal, commands = env.goal, list(env.commands)
         start_episode(ref, goal)
         for action in mix.actions(commands, 80):
-            obs, *_ = env.step(action)
+            obs, _, _, _, info = env.step(action)
             assert obs == ref.step(action)[0]
-            seen.add(_info_outcome(env, action))
+            seen.add(info["outcome"])
     assert seen >= {
         "got",
         "crafted",
@@ -69,10 +69,6 @@ def test_fuzz_reaches_every_outcome(env, book):
         "bad_input",
         "unparseable",
     }
-
-
-def _info_outcome(env, action):
-    return env._last_outcome
 
 
 def test_goal_crafting_rewards_and_terminates_like_reference(env, book):

@@ -104,7 +104,6 @@ class TextCraftEnv:
         lexed = self.lexer.lex(action)
         refused = self._refuse_overflow(lexed)
         if refused:
-            self._last_outcome = "refused"
             return refused, 0, False, False, {"outcome": "refused"}
         length = max(MIN_TOKENS, 1 << (len(lexed.tokens)).bit_length())
         tokens = np.zeros(length, np.int32)
@@ -120,7 +119,6 @@ class TextCraftEnv:
             self.strict_commands,
         )
         outcome = Outcome(int(result.outcome))
-        self._last_outcome = outcome.name.lower()
         observation = self._message(action, lexed, outcome, result, parsed)
         reward = int(result.reward)
         terminated = bool(result.terminated)
