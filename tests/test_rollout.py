@@ -104,3 +104,18 @@ def test_employee_stops_at_the_subgoal_and_counts_retries(world, tokenizer, book
     assert retried.max() > 0
     assert (np.asarray(noisy.steps) >= 2 + retried).all()
     assert np.asarray(noisy.reached).mean() > 0.9
+
+
+def test_hierarchical_evaluation_summarizes_a_batch(world, tokenizer, book, adapt_path):
+    from scope_jax.evaluation.hierarchical import make_evaluate, timed_evaluation
+
+    loaded = tasks.load_task_file(adapt_path, book)
+    batch = jax.tree.map(lambda x: x[:12], loaded.stack(book, world))
+    employee = _planner_employee(world, tokenizer.tables)
+    evaluate = make_evaluate(world, _goal_manager(world), employee, budget=3, employee_steps=32)
+    summary, trace = timed_evaluation(evaluate, jax.random.key(0), batch)
+    assert summary["games"] == 12 and summary["success"] == 1.0
+    assert summary["subgoal_success"] == 1.0 and summary["subgoals_per_game"] == 1.0
+    assert summary["invalid_action_rate"] == 0.0
+    lengths = np.asarray(trace.steps)
+    assert 1 <= lengths.min() and lengths.max() <= 32

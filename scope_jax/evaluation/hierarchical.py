@@ -1,0 +1,73 @@
+"""The hierarchical agent in the true JAX env, batched over games (SPEC.md §5).
+
+The manager proposes a subgoal, the employee acts for at most `employee_steps` steps (one
+retry per failed step), until the goal item is held or `budget` subgoals have been
+proposed. Policies are any `ManagerFn` / `EmployeeFn` (trained networks through
+`agents.policies`, or scripted ones), so the same evaluation serves SCOPE, its ablations
+and the baselines.
+"""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from scope_jax.agents import rollout
+from scope_jax.env import core
+from scope_jax.env.types import Task
+from scope_jax.world.compiled import World
+
+
+def make_evaluate(world: World, manager, employee, budget: int = 10, employee_steps: int = 8,
+                  retry: bool = True):  # fmt: skip
+    """`evaluate(key, tasks) -> ManagerTrace` batched over the tasks' leading axis."""
+    transition = rollout.env_transition(world)
+
+    def one(key, task: Task):
+        return rollout.manager_rollout(
+            key, manager, employee, transition, core.reset(world, task),
+            budget, employee_steps, retry,
+        )  # fmt: skip
+
+    def evaluate(key, tasks: Task):
+        keys = jax.random.split(key, tasks.goal.shape[0])
+        return jax.vmap(one)(keys, tasks)
+
+    return evaluate
+
+
+def summarize(trace) -> dict:
+    """Ultimate success, subgoal success, env steps, invalid-action rate."""
+    active = np.asarray(trace.active)
+    reached = np.asarray(trace.reached)
+    steps = np.asarray(trace.steps)
+    return {
+        "games": int(active.shape[0]),
+        "success": float(np.asarray(trace.success).mean()),
+        "subgoal_success": float(reached.sum() / max(active.sum(), 1)),
+        "subgoals_per_game": float(active.sum(1).mean()),
+        "mean_env_steps": float(steps.mean()),
+        "invalid_action_rate": float(np.asarray(trace.invalid).sum() / max(steps.sum(), 1)),
+    }
+
+
+def timed_evaluation(evaluate, key, tasks: Task) -> tuple[dict, object]:
+    """Run once to compile, then time a second run; adds wall time per game."""
+    run = jax.jit(evaluate)
+    start = time.perf_counter()
+    jax.block_until_ready(run(key, tasks))
+    compile_s = time.perf_counter() - start
+    start = time.perf_counter()
+    trace = jax.block_until_ready(run(key, tasks))
+    seconds = time.perf_counter() - start
+    summary = summarize(trace)
+    n = int(jnp.shape(tasks.goal)[0])
+    summary |= {
+        "seconds_batched": seconds,
+        "seconds_per_game_batched": seconds / max(n, 1),
+        "first_call_with_compile_s": compile_s,
+    }
+    return summary, trace
