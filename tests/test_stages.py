@@ -1,0 +1,187 @@
+"""The pipeline's stages end to end on a tiny dataset, skipping, exact resume, and the
+evaluation functions on hand-made cases."""
+
+import dataclasses
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from scope_jax.data.dataset import PRESETS, build_dataset
+from scope_jax.models.config import preset
+from scope_jax.pipeline import metrics as M
+from scope_jax.pipeline import stages as S
+
+BUDGET = dataclasses.replace(S.BUDGETS["smoke"], rollout_modes=("sampled",))
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_command_width():
+    """One command-axis width (the tiny tasks list <= 27 commands): one compile per step
+    function instead of one per width bucket."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(S, "COMMAND_WIDTHS", (32,))
+        yield
+
+
+@pytest.fixture(scope="module")
+def tiny_config(tokenizer):
+    c = preset("quick", tokenizer.vocab_size)
+    ae = dataclasses.replace(c.autoencoder, embed_dim=16, hidden_dim=32, latent_dim=16,
+                             max_len=32, batch_size=32)  # fmt: skip
+    ewm = dataclasses.replace(c.ewm, latent_dim=16, d_model=16, n_heads=2, ff_dim=32,
+                              batch_size=32)  # fmt: skip
+    policy = dataclasses.replace(c.employee, latent_dim=16, hidden_dim=32, embed_dim=16,
+                                 decoder_hidden_dim=32, batch_size=32)  # fmt: skip
+    return dataclasses.replace(c, preset="tiny", autoencoder=ae, ewm=ewm, employee=policy,
+                               manager=policy)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset():
+    config = dataclasses.replace(PRESETS["smoke"].config, n_trajectories=64)
+    return build_dataset(config, 3, n_train=16, n_valid=8, n_test=0, decompositions=["llm"],
+                         preset="smoke")  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def pipeline(tiny_config, tiny_dataset, tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("pipeline"))
+    results = S.run_stages(tiny_config, tiny_dataset, out, seed=1, budget=BUDGET,
+                           progress=False)  # fmt: skip
+    return out, results
+
+
+def test_every_stage_writes_its_checkpoint_and_metrics(pipeline):
+    out, results = pipeline
+    assert list(results) == list(S.STAGES)
+    assert not any(r.skipped for r in results.values())
+    for name in ("autoencoder", "ewm", "employee"):
+        folder = os.path.join(out, name)
+        assert os.listdir(os.path.join(folder, "checkpoints"))
+        with open(os.path.join(folder, "metrics.jsonl")) as fp:
+            records = [json.loads(line) for line in fp]
+        assert records and records[-1]["epoch"] >= 1
+        with open(os.path.join(folder, S.RESULT)) as fp:
+            assert json.load(fp)["identity"]["stage"] == name
+    ae = results["autoencoder"].metrics
+    assert 0.0 <= ae["heldout"]["token_accuracy"] <= 1.0
+    assert ae["corpus"]["heldout"] > 0 and ae["corpus"]["lengths"]["cut_share"] == 0.0
+    cache = results["latents"].params
+    # Every id points into the table, and the table's rows are distinct texts.
+    for key in ("train__state_id", "train__action_id", "valid__subgoal_id"):
+        assert cache[key].min() >= 0 and cache[key].max() < cache["texts"].shape[0]
+    assert np.unique(cache["texts"], axis=0).shape[0] == cache["texts"].shape[0]
+    assert cache["latents"].shape == (cache["texts"].shape[0], 16)
+    lat = results["latents"].metrics["splits"]["train"]
+    # The strict symbolic label agrees with the recorded validity of the demonstrations.
+    assert lat["strict_label_differs_from_recorded"] == 0
+    ewm = results["ewm"].metrics["heldout_recorded"]
+    assert ewm["n"] == ewm["true_invalid"] + ewm["false_invalid"] + ewm["missed_invalid"] + (
+        round(ewm["accuracy"] * ewm["n"]) - ewm["true_invalid"]
+    )
+    employee = results["employee"].metrics
+    assert employee["phi0_replay_matches_dataset"]
+    sampled = employee["employee_sampled"]
+    assert 0.0 <= sampled["subgoal_success"] <= 1.0
+    assert sampled["subgoal_success"] >= sampled["already_reached_at_start"]
+    assert 0.0 <= sampled["ewm_replay_divergence"] <= 1.0
+
+
+def test_the_cached_state_latent_is_the_encoders(pipeline, tiny_dataset, tiny_config):
+    """A Φ row's cached state latent equals encoding its rendered state afresh."""
+    _, results = pipeline
+    cache = results["latents"].params
+    ae = results["autoencoder"].params
+    from scope_jax.models.autoencoder import Autoencoder
+
+    rows = cache["texts"][cache["train__state_id"][:8]].astype(np.int32)
+    fresh = np.asarray(Autoencoder(tiny_config.autoencoder).encode(ae, rows))
+    np.testing.assert_allclose(cache["latents"][cache["train__state_id"][:8]], fresh, atol=1e-5)
+
+
+def test_a_second_call_skips_finished_stages(pipeline, tiny_config, tiny_dataset):
+    out, first = pipeline
+    again = S.run_stages(tiny_config, tiny_dataset, out, seed=1, budget=BUDGET, progress=False)
+    assert all(r.skipped for r in again.values())
+    dump = lambda m: json.dumps(m, sort_keys=True)  # noqa: E731  (NaN == NaN as text)
+    assert dump(again["ewm"].metrics) == dump(first["ewm"].metrics)
+    same = jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), first["employee"].params,
+                        again["employee"].params)  # fmt: skip
+    assert all(jax.tree.leaves(same))
+
+
+def test_a_finished_stage_with_another_budget_is_refused(pipeline, tiny_config, tiny_dataset):
+    out, _ = pipeline
+    other = dataclasses.replace(BUDGET, ae_epochs=BUDGET.ae_epochs + 1)
+    with pytest.raises(S.StageMismatchError, match="budget"):
+        S.train_autoencoder(tiny_config, tiny_dataset, out, seed=1, budget=other, progress=False)
+
+
+def test_an_interrupted_stage_resumes_to_the_same_parameters(
+    pipeline, tiny_config, tiny_dataset, tmp_path, monkeypatch
+):
+    _, uninterrupted = pipeline
+    real_fit = S.fit
+
+    def interrupted_fit(*args, **kwargs):
+        def stop(step, metrics):
+            if step == BUDGET.checkpoint_every * 2 + 1:
+                raise KeyboardInterrupt
+
+        return real_fit(*args, **kwargs, on_step=stop)
+
+    monkeypatch.setattr(S, "fit", interrupted_fit)
+    with pytest.raises(KeyboardInterrupt):
+        S.train_autoencoder(tiny_config, tiny_dataset, str(tmp_path), 1, BUDGET, progress=False)
+    assert not os.path.exists(tmp_path / "autoencoder" / S.RESULT)
+    monkeypatch.setattr(S, "fit", real_fit)
+    resumed = S.train_autoencoder(tiny_config, tiny_dataset, str(tmp_path), 1, BUDGET,
+                                  progress=False)  # fmt: skip
+    assert not resumed.skipped
+    same = jax.tree.map(lambda a, b: bool(np.array_equal(a, b)),
+                        uninterrupted["autoencoder"].params, resumed.params)  # fmt: skip
+    assert all(jax.tree.leaves(same))
+    assert resumed.metrics["heldout"] == uninterrupted["autoencoder"].metrics["heldout"]
+
+
+def test_validity_metrics_of_a_perfect_and_an_inverted_world_model():
+    valid = np.array([True, True, False, True, False, False, True])
+    perfect = M.validity_metrics(valid, valid)
+    assert perfect["accuracy"] == 1.0
+    assert perfect["invalid_precision"] == perfect["invalid_recall"] == 1.0
+    assert perfect["true_invalid"] == 3 and perfect["invalid_share"] == pytest.approx(3 / 7)
+    inverted = M.validity_metrics(~valid, valid)
+    assert inverted["accuracy"] == 0.0
+    assert inverted["invalid_precision"] == inverted["invalid_recall"] == 0.0
+    assert inverted["false_invalid"] == 4 and inverted["missed_invalid"] == 3
+    everything_valid = M.validity_metrics(np.ones(7, bool), valid)
+    assert everything_valid["accuracy"] == pytest.approx(4 / 7)
+    assert everything_valid["invalid_recall"] == 0.0
+    assert np.isnan(everything_valid["invalid_precision"])  # never predicts "invalid"
+    with pytest.raises(ValueError, match="predictions"):
+        M.validity_metrics(valid[:3], valid)
+
+
+def test_sequence_metrics_count_the_eos_and_ignore_what_follows():
+    targets = np.array([[11, 12, 0, 0], [13, 0, 0, 0]])
+    right = np.array([[11, 12, 2, 0], [13, 2, 0, 0]])
+    assert M.sequence_metrics(right, targets) == {"n": 2, "exact_match": 1.0,
+                                                  "token_accuracy": 1.0}  # fmt: skip
+    after_eos = np.array([[11, 12, 2, 7], [13, 2, 9, 9]])  # garbage after EOS is no error
+    assert M.sequence_metrics(after_eos, targets)["exact_match"] == 1.0
+    no_eos = np.array([[11, 12, 12, 0], [14, 2, 0, 0]])  # first: no stop; second: wrong word
+    out = M.sequence_metrics(no_eos, targets)
+    assert out["exact_match"] == 0.0 and out["token_accuracy"] == pytest.approx(3 / 5)
+
+
+def test_command_width_buckets_and_rejects_too_many_commands():
+    widths = (16, 32, 48)
+    assert S.command_width(3, 80, widths) == 16
+    assert S.command_width(17, 80, widths) == 32
+    assert S.command_width(49, 80, widths) == 80
+    assert S.command_width(20, 20, widths) == 20
+    with pytest.raises(ValueError, match="max_commands"):
+        S.command_width(81, 80, widths)
