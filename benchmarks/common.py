@@ -26,6 +26,7 @@ def machine_info() -> dict:
         "cores": os.cpu_count(),
         "jax_version": jax.__version__,
         "device": str(jax.devices()[0]),
+        "device_kind": jax.devices()[0].device_kind,
         "load_average": list(os.getloadavg()),
     }
 

@@ -36,7 +36,6 @@ import contextlib
 import datetime
 import json
 import os
-import platform
 import random
 import re
 import statistics
@@ -57,7 +56,11 @@ from scope_jax.env.types import (
     StepResult,
     Task,
 )
-from scope_jax.reference import reference_env, start_episode
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from benchmarks.common import machine_info as common_machine_info  # noqa: E402
+from scope_jax.reference import reference_env, start_episode  # noqa: E402
 from scope_jax.text import parse
 from scope_jax.text.action_mix import ActionMix
 from scope_jax.text.lexer import Lexer
@@ -115,22 +118,9 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 # ---------------------------------------------------------------------------- context
 def machine_info() -> dict:
-    cpu = "unknown"
-    with contextlib.suppress(OSError), open("/proc/cpuinfo") as fp:
-        for line in fp:
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    return {
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "cpu_model": cpu,
-        "cores": os.cpu_count(),
-        "jax_version": jax.__version__,
-        "device": str(jax.devices()[0]),
-        "device_kind": jax.devices()[0].device_kind,
-        "load_average_at_start": list(os.getloadavg()),
-    }
+    info = common_machine_info()
+    info["load_average_at_start"] = info.pop("load_average")
+    return info
 
 
 def memcpy_bandwidth(megabytes: int, repeats: int = 3) -> float:
