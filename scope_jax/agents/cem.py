@@ -24,7 +24,7 @@ from flax import struct
 
 from scope_jax.agents import policies, rollout
 from scope_jax.env import core
-from scope_jax.env.types import EnvState, Task
+from scope_jax.env.types import Task
 from scope_jax.models.policy import is_shared_text_io
 from scope_jax.text.tokenizer import Tables
 from scope_jax.world.compiled import World
@@ -51,20 +51,6 @@ class Starts:
     commands: jnp.ndarray  # [N, M]
 
 
-def state_from_counts(world: World, counts, goal, commands) -> EnvState:
-    """An env state holding `counts` (listing order: item index; only the count vector
-    matters to the agents and to f_sg)."""
-    task = Task(goal=goal, commands=commands, n_commands=jnp.sum(commands >= 0).astype(jnp.int32))
-    state = core.reset(world, task)
-    present = counts > 0
-    return state.replace(
-        counts=counts.astype(state.counts.dtype),
-        present=present,
-        stamp=jnp.arange(world.n_items, dtype=jnp.int32),
-        clock=jnp.int32(world.n_items),
-    )
-
-
 def employee_optimizer(config: EmployeeCEMConfig, policy_config):
     """Adam on the employee's own parameters (the decoder's shared text I/O is frozen)."""
 
@@ -82,8 +68,10 @@ def employee_optimizer(config: EmployeeCEMConfig, policy_config):
 
 def episode(models, world: World, tables: Tables, config: EmployeeCEMConfig, params, key, start):
     """One employee episode in the EWM from one start (a `Starts` row)."""
-    state = state_from_counts(world, start.counts, start.goal, start.commands)
-    prev = state_from_counts(world, start.prev_counts, start.goal, start.commands)
+    n_commands = jnp.sum(start.commands >= 0).astype(jnp.int32)
+    task = Task(goal=start.goal, commands=start.commands, n_commands=n_commands)
+    state = core.state_from_counts(world, task, start.counts)
+    prev = core.state_from_counts(world, task, start.prev_counts)
     return rollout.employee_rollout(
         key,
         policies.employee_fn(models, params, tables),

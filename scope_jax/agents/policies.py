@@ -129,13 +129,16 @@ def manager_inputs(models: Models, params: AgentParams, tables: Tables, view: Ag
     )
 
 
+def _decode(policy, policy_params, key, inputs, greedy: bool):
+    if greedy:
+        return policy.greedy(policy_params, inputs)
+    return policy.sample(policy_params, key, inputs)
+
+
 def employee_fn(models: Models, params: AgentParams, tables: Tables, greedy: bool = False):
     def act(key, view: AgentView):
         inputs = employee_inputs(models, params, tables, view)
-        if greedy:
-            tokens = models.employee.greedy(params.employee, inputs)
-        else:
-            tokens = models.employee.sample(params.employee, key, inputs)
+        tokens = _decode(models.employee, params.employee, key, inputs, greedy)
         return tokens, parse_action(tables, tokens)
 
     return act
@@ -153,10 +156,7 @@ def manager_fn(
 
     def propose(key, view: AgentView):
         inputs = manager_inputs(models, params, tables, view)
-        if greedy:
-            tokens = models.manager.greedy(params.manager, inputs)
-        else:
-            tokens = models.manager.sample(params.manager, key, inputs)
+        tokens = _decode(models.manager, params.manager, key, inputs, greedy)
         seen, ok = parse_counts(tables, tokens)
         ok = ok & jnp.any(seen > 0)
         if shown_to_true is None:

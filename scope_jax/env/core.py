@@ -211,6 +211,20 @@ def step(
     return new_state, result
 
 
+def state_from_counts(world: World, task: Task, counts) -> EnvState:
+    """An env state for `task` holding `counts`, keys listed in item order (the agents,
+    `f_sg` and validity read only the count vector; the order matters only to the text
+    view)."""
+    start = reset(world, task)
+    counts = jnp.asarray(counts, start.counts.dtype)
+    return start.replace(
+        counts=counts,
+        present=counts > 0,
+        stamp=jnp.arange(world.n_items, dtype=jnp.int32),
+        clock=jnp.int32(world.n_items),
+    )
+
+
 def holds(state: EnvState, item) -> jnp.ndarray:
     """The inventory holds at least one of `item`."""
     return state.present[item] & (state.counts[item] > 0)

@@ -22,7 +22,7 @@ import numpy as np
 
 from scope_jax.agents import policies, rollout
 from scope_jax.env import core
-from scope_jax.env.types import Action, EnvState, Task
+from scope_jax.env.types import Action, Task
 from scope_jax.models.config import EOS, PAD
 from scope_jax.text.parse import parse_action
 from scope_jax.world.compiled import World
@@ -79,14 +79,6 @@ def validity_metrics(predicted_valid, valid) -> dict[str, float]:
         "false_invalid": fp,
         "missed_invalid": fn,
     }
-
-
-def state_from_counts(world: World, task: Task, counts) -> EnvState:
-    """An env state holding `counts` for `task` (key order and stamps do not matter for
-    validity or for the agents' count-vector view)."""
-    start = core.reset(world, task)
-    counts = jnp.asarray(counts, start.counts.dtype)
-    return start.replace(counts=counts, present=counts > 0)
 
 
 @functools.partial(jax.jit, static_argnames=("steps",))
@@ -163,7 +155,7 @@ def strict_validity(world: World, task: Task, counts, tokens, tables) -> np.ndar
     symbolic step (a craft must also be one of the task's commands: the EWM's label)."""
 
     def one(task, counts, tokens):
-        state = state_from_counts(world, task, counts)
+        state = core.state_from_counts(world, task, counts)
         _, result = core.step(world, state, parse_action(tables, tokens), strict_commands=True)
         return result.valid
 

@@ -429,7 +429,7 @@ def _render_rows(world, tables, length: int, action_length: int):
         get_tokens = render_action(tables, get, action_length)
         random_tokens = jnp.where(jax.random.bernoulli(k_kind), command_tokens, get_tokens)
 
-        state = M.state_from_counts(world, task, counts)
+        state = core.state_from_counts(world, task, counts)
 
         def strict(tokens):
             _, result = core.step(world, state, parse_action(tables, tokens), True)
