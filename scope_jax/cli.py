@@ -136,6 +136,116 @@ def _params(args) -> int:
     return 0
 
 
+def _run(args) -> int:
+    from scope_jax.pipeline.run import InterruptedStageError, run_pipeline
+    from scope_jax.pipeline.stages import StageMismatchError
+    from scope_jax.training.checkpoint import CheckpointMismatchError
+
+    out = args.out or f"runs/{args.preset}-{args.subgoals}-seed{args.seed}"
+    try:
+        result = run_pipeline(args.preset, out, args.seed, args.subgoals, resume=args.resume,
+                              progress=not args.quiet)  # fmt: skip
+    except (InterruptedStageError, StageMismatchError, CheckpointMismatchError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: rerun with --resume --out {out} to continue", file=sys.stderr)
+        return 130
+    print()
+    print(result["table"])
+    print(f"\nresults: {out}/results.json, {out}/results.md, {out}/timings.json")
+    return 0
+
+
+def _load_run(folder: str):
+    from scope_jax.pipeline.final_eval import UnfinishedRunError, load_run
+
+    try:
+        return load_run(folder)
+    except UnfinishedRunError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return None
+
+
+def _eval(args) -> int:
+    import json
+    import os
+
+    from scope_jax.pipeline.final_eval import evaluate_file
+    from scope_jax.pipeline.run import strip_timings
+
+    if not os.path.exists(args.tasks):
+        print(f"error: task file not found: {args.tasks}", file=sys.stderr)
+        return 2
+    run = _load_run(args.checkpoint)
+    if run is None:
+        return 2
+    try:
+        summary, rows, errors, _, _ = evaluate_file(run, args.tasks)
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    for error in errors:
+        print(f"warning: {error}", file=sys.stderr)
+    out = args.out or os.path.join(args.checkpoint, "eval")
+    os.makedirs(out, exist_ok=True)
+    stem = os.path.splitext(os.path.basename(args.tasks))[0]
+    with open(os.path.join(out, f"{stem}_games.jsonl"), "w") as fp:
+        fp.writelines(json.dumps(r) + "\n" for r in rows)
+    with open(os.path.join(out, f"{stem}_summary.json"), "w") as fp:
+        json.dump({"tasks": args.tasks, "load_errors": errors, **summary}, fp, indent=2)
+    shown = strip_timings(summary)
+    width = max(len(k) for k in shown)
+    print(f"{len(rows)} games from {args.tasks} ({len(errors)} lines not loaded)")
+    for k, v in shown.items():
+        print(f"  {k:<{width}}  {v:.4f}" if isinstance(v, float) else f"  {k:<{width}}  {v}")
+    print(f"  {'seconds_batched':<{width}}  {summary['seconds_batched']:.3f} (after compilation)")
+    print(f"\nper-game results: {out}/{stem}_games.jsonl")
+    return 0
+
+
+def _trace(args) -> int:
+    import jax
+
+    from scope_jax.pipeline import final_eval, rl
+    from scope_jax.pipeline import stages as S
+    from scope_jax.world.compiled import default_book
+
+    run = _load_run(args.checkpoint)
+    if run is None:
+        return 2
+    tokenizer, world, book = S._tokenizer(), S._world(), default_book()
+    if args.tasks:
+        try:
+            summary, rows, errors, trace, task = final_eval.evaluate_file(run, args.tasks)
+        except (ValueError, FileNotFoundError) as error:
+            print(f"error: {error}", file=sys.stderr)
+            return 2
+        n = len(rows)
+    else:
+        seed = run.identity["seed"]
+        starts = rl.split_tasks(run.dataset, "test", world, run.budget.test_games, seed)
+        task = final_eval.as_task(starts)
+        n = int(task.goal.shape[0])
+        if not 0 <= args.game < n:
+            print(f"error: --game must be in 0..{n - 1} (the test split's games)", file=sys.stderr)
+            return 2
+        task = jax.tree.map(lambda x: x[args.game : args.game + 1], task)
+        models = S._rollout_models(run.config, rl._width(run.config, task.commands))
+        key = jax.random.fold_in(jax.random.key(0), 100 + S._STAGE_DOMAIN["evaluation"])
+        evaluate = final_eval.agent_evaluate(
+            models, world, tokenizer.tables, run.budget.subgoal_budget, run.budget.rollout_steps
+        )
+        trace = evaluate(run.agent, key, task)
+        print(final_eval.format_trace(trace, task, 0, tokenizer, book))
+        return 0
+    if not 0 <= args.game < n:
+        print(f"error: --game must be in 0..{n - 1} (the games of {args.tasks})", file=sys.stderr)
+        return 2
+    print(final_eval.format_trace(trace, task, args.game, tokenizer, book))
+    return 0
+
+
 def _positive_int(text: str) -> int:
     value = int(text)
     if value < 0:
@@ -207,6 +317,49 @@ def build_parser() -> argparse.ArgumentParser:
     )
     data.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     data.set_defaults(func=_data)
+
+    run = sub.add_parser(
+        "run",
+        help="the whole pipeline: data, autoencoder, EWM, employee and manager imitation "
+        "and CEM, evaluation; prints the results table",
+    )
+    run.add_argument("--preset", choices=("smoke", "quick", "cpu", "paper"), default="quick",
+                     help="quick: <= 10 min on 2 CPU cores; cpu: the CPU reproduction "
+                     "(<= 90 min); paper: Appendix B, for an accelerator; smoke: toy sizes "
+                     "(default quick)")  # fmt: skip
+    run.add_argument("--subgoals", default="llm",
+                     help="subgoal decomposition: llm (f_dc), hand, noqty, flat, "
+                     "remap-0.25, remap-0.5, remap-1.0 (default llm)")  # fmt: skip
+    run.add_argument("--out", help="run folder (default runs/<preset>-<subgoals>-seed<seed>)")
+    run.add_argument("--seed", type=_positive_int, default=0, help="PRNG seed (default 0)")
+    run.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue a stage that was interrupted, from its checkpoints",
+    )
+    run.add_argument("--quiet", action="store_true", help="no progress bars")
+    run.set_defaults(func=_run)
+
+    evaluate = sub.add_parser("eval", help="evaluate a finished run's agent on a task file")
+    evaluate.add_argument("--checkpoint", required=True, help="a finished `scope-jax run` folder")
+    evaluate.add_argument(
+        "--tasks",
+        default=DEFAULT_TASKS,
+        help=f"JSONL task file: goal, commands (default {DEFAULT_TASKS})",
+    )
+    evaluate.add_argument("--out", help="folder for the results (default <checkpoint>/eval)")
+    evaluate.set_defaults(func=_eval)
+
+    trace = sub.add_parser("trace", help="print one game of a run's agent as in App. C")
+    trace.add_argument("--checkpoint", required=True, help="a finished `scope-jax run` folder")
+    trace.add_argument(
+        "--game",
+        type=_positive_int,
+        default=0,
+        help="game index: in the run's test split, or in --tasks (default 0)",
+    )
+    trace.add_argument("--tasks", help="a JSONL task file instead of the test split")
+    trace.set_defaults(func=_trace)
 
     params = sub.add_parser("params", help="parameter counts per model for a preset")
     params.add_argument("--preset", choices=("quick", "cpu", "paper"), default="paper")

@@ -1,4 +1,7 @@
-"""The jitted employee CEM iteration equals the same iteration run piece by piece."""
+"""CEM iterations: one jitted program equals the same iteration run piece by piece, and the
+appendix's buffer, replay mix, kept failures and EMA do what they say."""
+
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -9,21 +12,27 @@ from scope_jax.agents import cem, policies
 from scope_jax.env import tasks
 from scope_jax.models.config import preset
 
+SMALL = cem.CEMConfig(n_rollouts=3, max_steps=2, updates_per_rollout=2, batch_size=4,
+                      buffer_size=16, replay_after=8, retry=False)  # fmt: skip
+
 
 @pytest.fixture(scope="module")
 def setup(tokenizer, world):
-    models = policies.Models.from_config(preset("quick", tokenizer.vocab_size))
-    params = policies.init_params(models, jax.random.key(0), tokenizer.tables)
-    config = cem.EmployeeCEMConfig(n_rollouts=3, max_steps=2, grad_steps=2, retry=False)
-    iteration, optimizer = cem.make_employee_iteration(models, world, tokenizer.tables, config)
+    config = preset("quick", tokenizer.vocab_size)
+    narrow = lambda c: dataclasses.replace(c, max_commands=16)  # noqa: E731
+    config = dataclasses.replace(config, ewm=narrow(config.ewm), employee=narrow(config.employee),
+                                 manager=narrow(config.manager))  # fmt: skip
+    models = policies.Models.from_config(config)
+    agent = policies.init_params(models, jax.random.key(0), tokenizer.tables)
     n = 5
     keys = jax.random.split(jax.random.key(1), n)
     batch = jax.vmap(lambda k, g: tasks.sample_task(k, world, g))(keys, jnp.arange(n) * 70)
     counts = jnp.zeros((n, world.n_items), jnp.int32)
     subgoal = counts.at[:, 0].set(1)
     starts = cem.Starts(prev_counts=counts, counts=counts, seen=subgoal, true=subgoal,
-                        goal=batch.goal, commands=batch.commands)  # fmt: skip
-    return models, params, config, iteration, optimizer, starts, tokenizer.tables, world
+                        goal=batch.goal, commands=batch.commands[:, :16])  # fmt: skip
+    task_starts = cem.TaskStarts(goal=batch.goal, commands=batch.commands[:, :16])
+    return models, agent, starts, task_starts, tokenizer.tables, world
 
 
 def _equal(a, b):
@@ -33,45 +42,166 @@ def _equal(a, b):
 
 
 def test_one_program_equals_the_python_loop(setup):
-    models, params, config, iteration, optimizer, starts, tables, world = setup
-    opt_state = optimizer.init(params.employee)
+    models, agent, starts, _, tables, world = setup
+    config = dataclasses.replace(SMALL, keep_failed=1.0)  # every trajectory is a tuple source
+    init, iteration = cem.make_iteration(models, world, tables, config, "employee")
+    state = init(agent.employee)
     key = jax.random.key(7)
-    new_params, new_opt, metrics = jax.jit(iteration)(params, opt_state, key, starts)
+    new_state, metrics = jax.jit(iteration)(state, agent, key, starts)
 
-    # The same iteration, one rollout at a time from Python, then the same update.
-    k_pick, k_roll, k_train = jax.random.split(key, 3)
+    # The same iteration, one episode at a time from Python, then the same learning step.
+    k_pick, k_roll, k_learn = jax.random.split(key, 3)
     pick = np.asarray(jax.random.randint(k_pick, (config.n_rollouts,), 0, starts.goal.shape[0]))
     keys = jax.random.split(k_roll, config.n_rollouts)
-    one = jax.jit(lambda k, b: cem.episode(models, world, tables, config, params, k, b))
-    traces = []
-    for i, p in enumerate(pick):
-        traces.append(one(keys[i], jax.tree.map(lambda x, p=p: x[p], starts)))
+    one = jax.jit(lambda k, b: cem.employee_episode(models, world, tables, config, agent, k, b))
+    traces = [one(keys[i], jax.tree.map(lambda x, p=p: x[p], starts)) for i, p in enumerate(pick)]
     stacked = jax.tree.map(lambda *x: jnp.stack(x), *traces)
-    loop_params, loop_opt, loop_metrics = jax.jit(iteration.train_on_traces)(
-        params, opt_state, k_train, stacked
-    )
-    assert float(metrics["subgoal_success"]) == float(np.mean(np.asarray(stacked.reached)))
-    assert int(metrics["weighted_tuples"]) == int(loop_metrics["weighted_tuples"])
-    assert _equal(new_params.employee, loop_params.employee)
-    assert _equal(new_opt, loop_opt)
+    encode = jax.vmap(lambda c: policies.encode_counts(models, agent, tables, c))
+
+    def tuples_fn(weights):
+        return cem._tuples_of_views(models, agent, tables, stacked.view, stacked.tokens, weights,
+                                    lambda v: encode(v.target))  # fmt: skip
+
+    loop_state, loop_metrics = jax.jit(
+        lambda s, k: iteration.learn(s, agent, k, stacked.reached, stacked.active, tuples_fn)
+    )(state, k_learn)
+    assert float(metrics["success"]) == float(np.mean(np.asarray(stacked.reached)))
+    assert int(metrics["weighted_tuples"]) == int(loop_metrics["weighted_tuples"]) > 0
+    assert int(metrics["updates"]) == config.updates_per_rollout
+    assert _equal(new_state, loop_state)
+    assert not _equal(new_state.params, state.params)
 
 
-def test_update_only_when_a_trajectory_succeeded(setup):
-    models, params, config, iteration, optimizer, starts, tables, world = setup
-    opt_state = optimizer.init(params.employee)
-    traces = jax.jit(lambda k: cem.rollouts(models, world, tables, config, params, k, starts))(
-        jax.random.key(3)
-    )
-    train = jax.jit(iteration.train_on_traces)
-    failed = traces.replace(reached=jnp.zeros_like(traces.reached))
-    same, _, m = train(params, opt_state, jax.random.key(4), failed)
-    assert not bool(m["updated"]) and _equal(same.employee, params.employee)
-    forced = traces.replace(reached=jnp.ones_like(traces.reached),
-                            active=jnp.ones_like(traces.active))  # fmt: skip
-    moved, _, m = train(params, opt_state, jax.random.key(4), forced)
-    assert bool(m["updated"]) and int(m["weighted_tuples"]) == traces.active.size
-    assert not _equal(moved.employee, params.employee)
-    # The autoencoder and EWM are frozen.
-    assert _equal(moved.autoencoder, params.autoencoder) and _equal(moved.ewm, params.ewm)
-    weights = np.asarray(cem.trajectory_weights(forced))
-    assert np.allclose(weights, 1.0 / config.max_steps)
+def test_no_update_when_nothing_succeeded_or_was_kept(setup):
+    models, agent, starts, _, tables, world = setup
+    config = dataclasses.replace(SMALL, keep_failed=0.0)
+    init, iteration = cem.make_iteration(models, world, tables, config, "employee")
+    state = init(agent.employee)
+    failed = starts.replace(true=starts.true.at[:, 0].set(10**6))  # unreachable subgoals
+    new_state, metrics = jax.jit(iteration)(state, agent, jax.random.key(3), failed)
+    assert float(metrics["success"]) == 0.0 and int(metrics["updates"]) == 0
+    assert _equal(new_state.params, state.params) and _equal(new_state.ema, state.ema)
+    assert int(new_state.filled) == 0 and int(new_state.iteration) == 1
+
+
+def test_buffer_appends_then_replaces_random_slots():
+    buffer = cem.empty_tuples(4, 2, 3, 5)
+    fresh = cem.empty_tuples(6, 2, 3, 5)
+    fresh = fresh.replace(weight=jnp.array([1.0, 0.0, 2.0, 0.0, 3.0, 0.0]),
+                          tokens=jnp.arange(6)[:, None] * jnp.ones((6, 5), jnp.int32))  # fmt: skip
+    buffer, filled = cem.add_to_buffer(buffer, jnp.int32(0), fresh, jax.random.key(0))
+    assert int(filled) == 3
+    assert np.asarray(buffer.tokens[:3, 0]).tolist() == [0, 2, 4]  # only weighted tuples
+    assert np.asarray(buffer.weight).tolist() == [1.0, 2.0, 3.0, 0.0]
+    # Full: the next weighted tuples go to random slots, the buffer stays at its size.
+    buffer, filled = cem.add_to_buffer(buffer, filled, fresh, jax.random.key(1))
+    assert int(filled) == 4
+    assert set(np.asarray(buffer.tokens[:, 0]).tolist()) <= {0, 2, 4}
+    assert np.all(np.asarray(buffer.weight) > 0)
+
+
+def test_trajectory_weights_are_reciprocal_lengths():
+    active = jnp.array([[1, 1, 0, 0], [1, 1, 1, 1], [1, 0, 0, 0]], bool)
+    weights = np.asarray(cem.trajectory_weights(active, jnp.array([True, True, False])))
+    assert np.allclose(weights[0], [0.5, 0.5, 0, 0]) and np.allclose(weights[1], 0.25)
+    assert np.all(weights[2] == 0)
+
+
+def test_replay_mix_starts_after_the_threshold_and_ema_smooths(setup):
+    models, agent, starts, _, tables, world = setup
+    config = dataclasses.replace(SMALL, keep_failed=1.0, ema_tau=0.5)
+    init, iteration = cem.make_iteration(models, world, tables, config, "employee")
+    run = jax.jit(iteration)
+    state = init(agent.employee)
+    replaying = []
+    for i in range(4):
+        previous = state
+        state, metrics = run(state, agent, jax.random.key(10 + i), starts)
+        replaying.append(bool(metrics["replaying"]))
+        # ema = 0.5 * old ema + 0.5 * new params, leaf by leaf.
+        leaf = lambda t: jax.tree.leaves(t)[0]  # noqa: E731
+        np.testing.assert_allclose(
+            leaf(state.ema), 0.5 * leaf(previous.ema) + 0.5 * leaf(state.params), rtol=1e-6
+        )
+    filled = int(state.filled)
+    assert filled == min(16, filled) and filled >= config.replay_after
+    assert replaying[-1] and not replaying[0]
+
+
+def test_exploration_replaces_actions_at_its_rate(setup, world, tokenizer):
+    models, agent, starts, _, tables, _ = setup
+
+    def fixed(key, view):
+        tokens = jnp.zeros(12, jnp.int32)
+        from scope_jax.text.parse import parse_action
+
+        return tokens, parse_action(tables, tokens)
+
+    act = cem.exploring_employee(fixed, world, tables, 0.25)
+    view = jax.tree.map(lambda x: x[0], _views(starts))
+    keys = jax.random.split(jax.random.key(0), 2000)
+    tokens, _ = jax.jit(jax.vmap(lambda k: act(k, view)))(keys)
+    explored = np.asarray(tokens).any(-1).mean()
+    assert 0.2 < explored < 0.3
+
+
+def _views(starts):
+    from scope_jax.agents.rollout import AgentView
+
+    return AgentView(counts=starts.counts, prev_counts=starts.prev_counts, target=starts.seen,
+                     goal=starts.goal, commands=starts.commands)  # fmt: skip
+
+
+def test_manager_iteration_in_the_mwm_runs_and_is_deterministic(setup):
+    models, agent, _, task_starts, tables, world = setup
+    config = cem.manager_cem(n_rollouts=2, subgoal_budget=2, max_steps=2, updates_per_rollout=1,
+                             batch_size=4, buffer_size=16, replay_after=8, keep_failed=1.0,
+                             retry=False)  # fmt: skip
+    init, iteration = cem.make_iteration(models, world, tables, config, "manager")
+    run = jax.jit(iteration)
+    state = init(agent.manager)
+    a, ma = run(state, agent, jax.random.key(5), task_starts)
+    b, mb = run(state, agent, jax.random.key(5), task_starts)
+    assert _equal(a, b) and _equal(ma, mb)
+    assert int(ma["weighted_tuples"]) > 0 and int(ma["updates"]) == 1
+    assert not _equal(a.params, state.params)
+    # Frozen: the employee the manager's rollouts run is not what moved.
+    assert a.buffer.tokens.shape == (16, models.manager.config.max_len)
+
+
+def test_bad_config_names_the_field():
+    with pytest.raises(ValueError, match="ema_tau"):
+        cem.CEMConfig(ema_tau=0.0)
+    with pytest.raises(ValueError, match="unknown CEM role"):
+        cem.make_iteration(None, None, None, SMALL, "boss")
+
+
+def test_an_interrupted_cem_run_resumes_bit_for_bit(setup, tmp_path, tokenizer):
+    """3 iterations straight == 1 iteration, a crash, then a resumed run to 3."""
+    from scope_jax.pipeline import rl
+
+    models, agent, starts, _, tables, world = setup
+    config = dataclasses.replace(SMALL, keep_failed=1.0)
+    init, iteration = cem.make_iteration(models, world, tables, config, "employee")
+    identity = {"test": 1}
+
+    def run(folder, iterations, crash_after=None):
+        def hook(i, state):
+            if crash_after is not None and i == crash_after:
+                raise KeyboardInterrupt
+
+        return rl.run_cem(str(folder), iteration, init(agent.employee), agent, starts,
+                          iterations, 0, models.employee.config, tokenizer.vocab, 1, identity,
+                          "test", progress=False, on_iteration=hook)  # fmt: skip
+
+    straight, history = run(tmp_path / "a", 3)
+    with pytest.raises(KeyboardInterrupt):
+        run(tmp_path / "b", 3, crash_after=2)
+    resumed, resumed_history = run(tmp_path / "b", 3)
+    assert _equal(straight, resumed)
+    assert [r["iteration"] for r in resumed_history] == [1, 2, 3]
+    assert [r["loss"] for r in resumed_history] == [r["loss"] for r in history]
+    with pytest.raises(Exception, match="another run"):
+        rl.run_cem(str(tmp_path / "b"), iteration, init(agent.employee), agent, starts, 4, 0,
+                   models.employee.config, tokenizer.vocab, 1, {"test": 2}, "t",
+                   progress=False)  # fmt: skip

@@ -96,18 +96,46 @@ def test_paper_preset_is_appendix_b():
     assert (emp.batch_size, man.batch_size) == (256, 16)
 
 
+# What the CPU presets change besides widths, each documented in models/config.py: the
+# autoencoder's batch and lr, imitation's lr, batch and latent-matching term, and the two
+# architectural additions (the latent at every decoder step, the context at every step of
+# the policy's LSTM). The paper preset has none of them.
+CPU_PRESET_FIELDS = {
+    "autoencoder": {"batch_size", "learning_rate", "latent_every_step"},
+    "employee": {
+        "learning_rate",
+        "batch_size",
+        "latent_match_weight",
+        "latent_every_step",
+        "context_every_step",
+    },
+    "manager": {
+        "learning_rate",
+        "batch_size",
+        "latent_match_weight",
+        "latent_every_step",
+        "context_every_step",
+    },
+    "ewm": set(),
+}
+
+
 @pytest.mark.parametrize("name", ["cpu", "quick"])
 def test_small_presets_keep_the_algorithm(name):
-    """Only widths shrink: optimiser settings, depths, dropout and batch sizes stay."""
+    """Widths shrink; depths, dropout, lengths and the EWM's optimiser stay; only the
+    listed, documented CPU settings differ."""
     paper, small = preset("paper", 583), preset(name, 583)
     for part in ("autoencoder", "ewm", "employee", "manager"):
         p, s = getattr(paper, part), getattr(small, part)
         widths = {"embed_dim", "hidden_dim", "latent_dim", "d_model", "n_heads", "ff_dim"}
-        widths |= {"decoder_hidden_dim"}
+        widths |= {"decoder_hidden_dim"} | CPU_PRESET_FIELDS[part]
         for field in dataclasses.fields(p):
             if field.name not in widths:
                 assert getattr(p, field.name) == getattr(s, field.name), (part, field.name)
     assert small.autoencoder.hidden_dim < paper.autoencoder.hidden_dim
+    # The paper preset is Appendix B: the NLL alone, none of the CPU additions.
+    assert paper.employee.latent_match_weight == 0.0
+    assert not paper.employee.context_every_step and not paper.autoencoder.latent_every_step
 
 
 def test_bad_preset_and_vocab_are_named():

@@ -56,7 +56,7 @@ def pipeline(tiny_config, tiny_dataset, tmp_path_factory):
 
 def test_every_stage_writes_its_checkpoint_and_metrics(pipeline):
     out, results = pipeline
-    assert list(results) == list(S.STAGES)
+    assert list(results) == list(S.IMITATION_STAGES)
     assert not any(r.skipped for r in results.values())
     for name in ("autoencoder", "ewm", "employee"):
         folder = os.path.join(out, name)

@@ -1,16 +1,30 @@
-"""The employee's CEM iteration in the EWM as one jitted function (paper §3.1).
+"""CEM in the world models, one jitted program per iteration (paper §3.1-3.2, App. B.3).
 
-One call: sample `n_rollouts` starts from Φ0 -> roll the employee out in the EWM for at
-most `max_steps` steps (`lax.scan`, batched by `vmap`) -> weight every (s, a) of a
-trajectory that reached its subgoal by 1/|traj| -> `grad_steps` optax updates of the
-weighted NLL (skipped when nothing succeeded). Tokens -> encoder -> policy -> decode ->
-JAX parse -> EWM validity -> count-vector update -> f_sg all happen inside it, so the
-whole iteration is one XLA program.
+One `iteration(state, agent, key, starts) -> (state, metrics)`:
 
-The loss is the paper's: -(1/|T_s|) sum_k w_k log pi(a_k | s_k, g_k, I_k), |T_s| the
-number of weighted tuples. Only the employee's parameters move; the autoencoder and EWM
-are frozen. The appendix's refinements (replay buffer, EMA, exploration, kept failures)
-are not in this core yet.
+  1. pick `n_rollouts` starts; roll the policy (its EMA parameters) out in the world model:
+     the employee in the EWM for <= `max_steps` steps, or the manager in the MWM (one
+     subgoal = one employee episode in the EWM) for <= `subgoal_budget` subgoals; with
+     probability `exploration` a step's action (subgoal) is a random one instead;
+  2. weight every (s, a) of a trajectory that succeeded (employee: f_sg on its subgoal;
+     manager: the goal item is held) by 1/|traj|, and a random `keep_failed` share of the
+     failed trajectories likewise;
+  3. put the weighted tuples in a replay buffer of `buffer_size` (appended until full,
+     then written over random slots);
+  4. `updates_per_rollout` Adam steps on the NLL of batches drawn with probability
+     proportional to the weights (the reciprocal weighting): all from this rollout's tuples
+     until the buffer holds `replay_after` tuples, then `replay_share` from the buffer and
+     the rest from this rollout; no update when nothing has a weight;
+  5. EMA: rollout params <- (1 - tau) rollout params + tau trained params.
+
+Tokens -> encoder -> policy -> decode -> JAX parse -> EWM validity -> count-vector update
+-> f_sg all happen inside, so the whole iteration is one XLA program. Only the trained
+policy moves; the autoencoder, the EWM and (for the manager) the employee are frozen.
+
+Drawing tuples in proportion to their weights and averaging their NLL has the same
+expectation as the paper's weighted NLL over all tuples, -(1/|T|) sum_k w_k log pi(a_k|..).
+The appendix does not say which parameters the EMA smooths; here the rollouts (and the
+policy the stage returns) use the smoothed ones, the gradient steps the raw ones.
 """
 
 from __future__ import annotations
@@ -23,25 +37,61 @@ import optax
 from flax import struct
 
 from scope_jax.agents import policies, rollout
+from scope_jax.agents.exploration import random_action_tokens, random_subgoal
 from scope_jax.env import core
 from scope_jax.env.types import Task
-from scope_jax.models.policy import is_shared_text_io
+from scope_jax.models.policy import PolicyInputs, is_shared_text_io
+from scope_jax.text.parse import parse_action
+from scope_jax.text.render import render_counts, render_goal
 from scope_jax.text.tokenizer import Tables
 from scope_jax.world.compiled import World
 
 
 @dataclasses.dataclass(frozen=True)
-class EmployeeCEMConfig:
-    n_rollouts: int = 256  # N_e, the paper's employee batch
-    max_steps: int = 8  # rollout length
-    grad_steps: int = 1  # optax updates per iteration
-    retry: bool = True  # one retry per failed step
+class CEMConfig:
+    """App. B.3's options with its defaults (the manager's batch is 16: `manager_cem`)."""
+
+    n_rollouts: int = 256  # trajectories per rollout phase (N_e)
+    max_steps: int = 8  # employee steps per subgoal
+    subgoal_budget: int = 10  # manager: subgoals per episode
+    updates_per_rollout: int = 10  # "rollouts every 10 update steps"
+    batch_size: int = 256  # tuples per gradient step
     learning_rate: float = 1e-4
+    ema_tau: float = 0.1
+    exploration: float = 0.1  # share of random actions (subgoals) in the rollouts
+    buffer_size: int = 10_000
+    replay_after: int = 4096  # tuples in the buffer before replay is mixed in
+    replay_share: float = 0.9
+    keep_failed: float = 0.15  # share of failed trajectories kept (weighted as successes)
+    retry: bool = True  # one retry per failed step
+    greedy_employee: bool = True  # manager CEM: how the frozen employee decodes in the MWM
+
+    def __post_init__(self):
+        checks = {
+            "n_rollouts": self.n_rollouts >= 1, "max_steps": self.max_steps >= 1,
+            "subgoal_budget": self.subgoal_budget >= 1,
+            "updates_per_rollout": self.updates_per_rollout >= 1,
+            "batch_size": self.batch_size >= 1, "buffer_size": self.buffer_size >= 1,
+            "ema_tau": 0.0 < self.ema_tau <= 1.0, "exploration": 0.0 <= self.exploration <= 1.0,
+            "replay_share": 0.0 <= self.replay_share <= 1.0,
+            "keep_failed": 0.0 <= self.keep_failed <= 1.0,
+        }  # fmt: skip
+        bad = [name for name, ok in checks.items() if not ok]
+        if bad:
+            raise ValueError(f"invalid CEMConfig field(s): {', '.join(bad)} ({self})")
+
+
+def employee_cem(**overrides) -> CEMConfig:
+    return CEMConfig(**overrides)
+
+
+def manager_cem(**overrides) -> CEMConfig:
+    return CEMConfig(**{"n_rollouts": 16, "batch_size": 16, **overrides})
 
 
 @struct.dataclass
 class Starts:
-    """Φ0-like starts, leading axis N: the two states, the subgoal (seen / true), task."""
+    """Employee starts (Φ0 rows), leading axis N: the two states, the subgoal, the task."""
 
     prev_counts: jnp.ndarray  # [N, I]
     counts: jnp.ndarray  # [N, I]
@@ -51,8 +101,48 @@ class Starts:
     commands: jnp.ndarray  # [N, M]
 
 
-def employee_optimizer(config: EmployeeCEMConfig, policy_config):
-    """Adam on the employee's own parameters (the decoder's shared text I/O is frozen)."""
+@struct.dataclass
+class TaskStarts:
+    """Manager starts: tasks, from the empty inventory."""
+
+    goal: jnp.ndarray  # [N]
+    commands: jnp.ndarray  # [N, M]
+
+
+@struct.dataclass
+class Tuples:
+    """(s, a) tuples as the policy reads them: latents, command ids, target tokens, weight."""
+
+    goal: jnp.ndarray  # [..., d]
+    state_prev: jnp.ndarray  # [..., d]
+    state: jnp.ndarray  # [..., d]
+    commands: jnp.ndarray  # [..., M] int32 ids, -1 padded
+    tokens: jnp.ndarray  # [..., L] int32
+    weight: jnp.ndarray  # [...] float32, 0: not a training tuple
+
+    def inputs(self, command_latents) -> PolicyInputs:
+        mask = self.commands >= 0
+        latents = jnp.where(mask[..., None], command_latents[jnp.maximum(self.commands, 0)], 0.0)
+        return PolicyInputs(commands=latents, command_mask=mask, goal=self.goal,
+                            state_prev=self.state_prev, state=self.state)  # fmt: skip
+
+
+@struct.dataclass
+class CEMState:
+    params: dict  # the trained policy's parameters (gradient steps move these)
+    ema: dict  # their EMA: the rollout policy
+    opt_state: optax.OptState
+    buffer: Tuples  # [buffer_size]
+    filled: jnp.ndarray  # [] tuples in the buffer
+    iteration: jnp.ndarray  # []
+
+    @property
+    def step(self):  # what checkpoints call the step: the iterations done
+        return self.iteration
+
+
+def policy_optimizer(config: CEMConfig, policy_config):
+    """Adam on the policy's own parameters (the decoder's shared text I/O is frozen)."""
 
     def labels(params):
         flat = jax.tree_util.tree_flatten_with_path(params)[0]
@@ -66,86 +156,276 @@ def employee_optimizer(config: EmployeeCEMConfig, policy_config):
     )
 
 
-def episode(models, world: World, tables: Tables, config: EmployeeCEMConfig, params, key, start):
-    """One employee episode in the EWM from one start (a `Starts` row)."""
-    n_commands = jnp.sum(start.commands >= 0).astype(jnp.int32)
-    task = Task(goal=start.goal, commands=start.commands, n_commands=n_commands)
-    state = core.state_from_counts(world, task, start.counts)
-    prev = core.state_from_counts(world, task, start.prev_counts)
-    return rollout.employee_rollout(
-        key,
-        policies.employee_fn(models, params, tables),
-        policies.ewm_transition(models, params, world, tables),
-        state, prev, start.seen, start.true, config.max_steps, config.retry,
+def empty_tuples(n: int, latent_dim: int, max_commands: int, length: int) -> Tuples:
+    return Tuples(
+        goal=jnp.zeros((n, latent_dim)), state_prev=jnp.zeros((n, latent_dim)),
+        state=jnp.zeros((n, latent_dim)), commands=jnp.full((n, max_commands), -1, jnp.int32),
+        tokens=jnp.zeros((n, length), jnp.int32), weight=jnp.zeros((n,)),
     )  # fmt: skip
 
 
-def rollouts(models, world: World, tables: Tables, config: EmployeeCEMConfig, params, key, batch):
-    """Employee episodes from a batch of starts ([B] leading axis), keys split from `key`."""
-    keys = jax.random.split(key, batch.goal.shape[0])
-    return jax.vmap(lambda k, b: episode(models, world, tables, config, params, k, b))(keys, batch)
+def add_to_buffer(buffer: Tuples, filled, fresh: Tuples, key):
+    """The weighted tuples of `fresh` ([N]) into the buffer: appended while there is room,
+    then over random slots (the appendix's random replacement)."""
+    size = buffer.weight.shape[0]
+    take = fresh.weight > 0
+    rank = jnp.cumsum(take) - 1
+    slot = jnp.where(filled + rank < size, filled + rank,
+                     jax.random.randint(key, take.shape, 0, size))  # fmt: skip
+    slot = jnp.where(take, slot, size)  # out of range: dropped
+    buffer = jax.tree.map(lambda b, f: b.at[slot].set(f, mode="drop"), buffer, fresh)
+    return buffer, jnp.minimum(filled + jnp.sum(take), size).astype(jnp.int32)
 
 
-def trajectory_weights(traces) -> jnp.ndarray:
-    """[B, T]: 1/|traj| on every step of a trajectory that reached its subgoal, else 0."""
-    length = traces.active.sum(1)
-    per_trajectory = jnp.where(traces.reached & (length > 0), 1.0 / jnp.maximum(length, 1), 0.0)
-    return traces.active * per_trajectory[:, None]
+def _draw(key, tuples: Tuples, n: int):
+    """n indices drawn in proportion to the weights, and whether any weight is positive."""
+    logits = jnp.where(tuples.weight > 0, jnp.log(jnp.maximum(tuples.weight, 1e-30)), -jnp.inf)
+    any_weight = jnp.any(tuples.weight > 0)
+    index = jax.random.categorical(key, jnp.where(any_weight, logits, 0.0), shape=(n,))
+    return index, any_weight
 
 
-def make_employee_iteration(models, world: World, tables: Tables, config: EmployeeCEMConfig):
-    """`iteration(params, opt_state, key, starts) -> (params, opt_state, metrics)`, pure and
-    jittable; `opt_state` comes from `employee_optimizer(config, ...).init(params.employee)`."""
-    optimizer = employee_optimizer(config, models.employee.config)
+def trajectory_weights(active, success) -> jnp.ndarray:
+    """[B, T]: 1/|traj| on every step of a trajectory marked `success`, else 0."""
+    length = active.sum(1)
+    per_trajectory = jnp.where(success & (length > 0), 1.0 / jnp.maximum(length, 1), 0.0)
+    return active * per_trajectory[:, None]
 
-    def loss_fn(employee_params, inputs, tokens, weights, key):
-        logp = models.employee.forward(employee_params, key, inputs, tokens, train=True)["log_prob"]
-        n_tuples = jnp.maximum(jnp.sum(weights > 0), 1)
-        return -jnp.sum(weights * logp) / n_tuples
 
-    def train_on_traces(params, opt_state, key, traces):
-        """`grad_steps` updates of the weighted NLL on the traces' successful steps."""
-        weights = trajectory_weights(traces)
-        flat = lambda x: x.reshape((-1,) + x.shape[2:])  # noqa: E731
-        views = jax.tree.map(flat, traces.view)
-        tokens = flat(traces.tokens)
-        w = flat(weights)
-        inputs = jax.lax.stop_gradient(
-            jax.vmap(lambda v: policies.employee_inputs(models, params, tables, v))(views)
-        )
-        succeeded = jnp.any(w > 0)
+# ---------------------------------------------------------------------------------------
+# Collectors: rollouts in the world models -> tuples
+# ---------------------------------------------------------------------------------------
 
-        def update(carry, step_key):
-            employee_params, opt_state = carry
-            loss, grads = jax.value_and_grad(loss_fn)(employee_params, inputs, tokens, w, step_key)
-            updates, new_opt = optimizer.update(grads, opt_state, employee_params)
-            new_params = optax.apply_updates(employee_params, updates)
-            keep = lambda new, old: jnp.where(succeeded, new, old)  # noqa: E731
-            return (jax.tree.map(keep, new_params, employee_params),
-                    jax.tree.map(keep, new_opt, opt_state)), loss  # fmt: skip
 
-        (employee_params, opt_state), losses = jax.lax.scan(
-            update, (params.employee, opt_state), jax.random.split(key, config.grad_steps)
-        )
+def exploring_employee(act, world: World, tables: Tables, rate: float):
+    """`act` with probability `rate` replaced by a random action of the task."""
+    if rate <= 0:
+        return act
+
+    def explore(key, view):
+        k_act, k_coin, k_random = jax.random.split(key, 3)
+        tokens, action = act(k_act, view)
+        random_tokens = random_action_tokens(world, tables, k_random, view.commands,
+                                             tokens.shape[-1])  # fmt: skip
+        use = jax.random.bernoulli(k_coin, rate)
+        tokens = jnp.where(use, random_tokens, tokens)
+        return tokens, jax.tree.map(lambda a, b: jnp.where(use, a, b),
+                                    parse_action(tables, random_tokens), action)  # fmt: skip
+
+    return explore
+
+
+def exploring_manager(propose, world: World, tables: Tables, rate: float, length: int):
+    """`propose` with probability `rate` replaced by a random subgoal of the task."""
+    if rate <= 0:
+        return propose
+
+    def explore(key, view):
+        k_propose, k_coin, k_random = jax.random.split(key, 3)
+        tokens, seen, true, ok = propose(k_propose, view)
+        subgoal = random_subgoal(world, tables, k_random, view.commands, length)
+        use = jax.random.bernoulli(k_coin, rate)
+        pick = lambda a, b: jnp.where(use, a, b)  # noqa: E731
+        return (pick(render_counts(tables, subgoal, tokens.shape[-1]), tokens),
+                pick(subgoal, seen), pick(subgoal, true), pick(jnp.bool_(True), ok))  # fmt: skip
+
+    return explore
+
+
+def _task_state(world: World, goal, commands, counts):
+    task = Task(goal=goal, commands=commands,
+                n_commands=jnp.sum(commands >= 0).astype(jnp.int32))  # fmt: skip
+    return core.state_from_counts(world, task, counts)
+
+
+def employee_episode(models, world, tables, config: CEMConfig, agent, key, start: Starts):
+    """One employee episode in the EWM from one start, exploring at `config.exploration`."""
+    state = _task_state(world, start.goal, start.commands, start.counts)
+    prev = _task_state(world, start.goal, start.commands, start.prev_counts)
+    act = exploring_employee(policies.employee_fn(models, agent, tables), world, tables,
+                             config.exploration)  # fmt: skip
+    return rollout.employee_rollout(
+        key, act, policies.ewm_transition(models, agent, world, tables), state, prev,
+        start.seen, start.true, config.max_steps, config.retry,
+    )  # fmt: skip
+
+
+def manager_episode(models, world, tables, config: CEMConfig, agent, key, start: TaskStarts):
+    """One manager episode in the MWM: each subgoal is an employee episode in the EWM."""
+    state = _task_state(world, start.goal, start.commands,
+                        jnp.zeros(world.n_items, jnp.int32))  # fmt: skip
+    propose = exploring_manager(policies.manager_fn(models, agent, tables), world, tables,
+                                config.exploration, models.length)  # fmt: skip
+    employee = policies.employee_fn(models, agent, tables, greedy=config.greedy_employee)
+    return rollout.manager_rollout(
+        key, propose, employee, policies.ewm_transition(models, agent, world, tables), state,
+        config.subgoal_budget, config.max_steps, config.retry,
+    )  # fmt: skip
+
+
+def _command_ids(models, commands):
+    width = models.max_commands
+    return (
+        jnp.full(commands.shape[:-1] + (width,), -1, jnp.int32)
+        .at[..., : commands.shape[-1]]
+        .set(commands[..., :width])
+    )
+
+
+def _tuples_of_views(models, agent, tables, views, tokens, weights, goal_latent):
+    """[B, T] views -> flat Tuples ([B*T]), states encoded by the frozen autoencoder."""
+    flat = lambda x: x.reshape((-1,) + x.shape[2:])  # noqa: E731
+    views = jax.tree.map(flat, views)
+    encode = jax.vmap(lambda c: policies.encode_counts(models, agent, tables, c))
+    return Tuples(
+        goal=jax.lax.stop_gradient(goal_latent(views)),
+        state_prev=jax.lax.stop_gradient(encode(views.prev_counts)),
+        state=jax.lax.stop_gradient(encode(views.counts)),
+        commands=_command_ids(models, views.commands),
+        tokens=flat(tokens).astype(jnp.int32),
+        weight=flat(weights),
+    )
+
+
+def employee_collector(models, world: World, tables: Tables, config: CEMConfig):
+    """(agent, key, starts [B]) -> (traces, success [B], active [B, T], tuples builder)."""
+
+    def collect(agent, key, batch: Starts):
+        keys = jax.random.split(key, batch.goal.shape[0])
+        traces = jax.vmap(
+            lambda k, b: employee_episode(models, world, tables, config, agent, k, b)
+        )(keys, batch)
         metrics = {
-            "weighted_tuples": jnp.sum(w > 0),
-            "updated": succeeded,
-            "loss": losses[-1],
-        }
-        return params.replace(employee=employee_params), opt_state, metrics
-
-    def iteration(params, opt_state, key, starts: Starts):
-        k_pick, k_roll, k_train = jax.random.split(key, 3)
-        pick = jax.random.randint(k_pick, (config.n_rollouts,), 0, starts.goal.shape[0])
-        batch = jax.tree.map(lambda x: x[pick], starts)
-        traces = rollouts(models, world, tables, config, params, k_roll, batch)
-        params, opt_state, metrics = train_on_traces(params, opt_state, k_train, traces)
-        metrics |= {
-            "subgoal_success": jnp.mean(traces.reached),
+            "success": jnp.mean(traces.reached),
             "mean_steps": jnp.mean(traces.steps),
             "invalid_rate": jnp.sum(traces.invalid) / jnp.maximum(jnp.sum(traces.steps), 1),
         }
-        return params, opt_state, metrics
 
-    iteration.train_on_traces = train_on_traces
-    return iteration, optimizer
+        def tuples(weights):
+            encode = jax.vmap(lambda c: policies.encode_counts(models, agent, tables, c))
+            return _tuples_of_views(models, agent, tables, traces.view, traces.tokens, weights,
+                                    lambda v: encode(v.target))  # fmt: skip
+
+        return traces.reached, traces.active, tuples, metrics
+
+    return collect
+
+
+def manager_collector(models, world: World, tables: Tables, config: CEMConfig):
+    def collect(agent, key, batch: TaskStarts):
+        keys = jax.random.split(key, batch.goal.shape[0])
+        traces = jax.vmap(lambda k, b: manager_episode(models, world, tables, config, agent, k, b))(
+            keys, batch
+        )
+        metrics = {
+            "success": jnp.mean(traces.success),
+            "subgoal_success": jnp.sum(traces.reached) / jnp.maximum(jnp.sum(traces.active), 1),
+            "mean_steps": jnp.mean(traces.steps),
+            "invalid_rate": jnp.sum(traces.invalid) / jnp.maximum(jnp.sum(traces.steps), 1),
+        }
+
+        def goal_latent(views):
+            tokens = jax.vmap(lambda g: render_goal(tables, g, models.length))(views.goal)
+            return policies.encode_tokens(models, agent, tokens)
+
+        def tuples(weights):
+            return _tuples_of_views(models, agent, tables, traces.view, traces.tokens, weights,
+                                    goal_latent)  # fmt: skip
+
+        return traces.success, traces.active, tuples, metrics
+
+    return collect
+
+
+# ---------------------------------------------------------------------------------------
+# The iteration
+# ---------------------------------------------------------------------------------------
+
+
+def make_iteration(models, world: World, tables: Tables, config: CEMConfig, role: str):
+    """`(init, iteration)` for `role` "employee" (CEM in the EWM) or "manager" (in the MWM).
+
+    `init(policy_params) -> CEMState`; `iteration(state, agent, key, starts) -> (state,
+    metrics)`, pure and jittable, `agent` the `AgentParams` whose other members are frozen.
+    `iteration.learn(state, agent, key, success, active, tuples_fn)` is steps 2-5 alone
+    (the Python-loop reference implementation in the tests calls it)."""
+    if role not in ("employee", "manager"):
+        raise ValueError(f"unknown CEM role {role!r}; valid: employee, manager")
+    policy = getattr(models, role)
+    optimizer = policy_optimizer(config, policy.config)
+    collect = (employee_collector if role == "employee" else manager_collector)(
+        models, world, tables, config
+    )
+    n_replay = int(round(config.replay_share * config.batch_size))
+
+    def init(policy_params) -> CEMState:
+        buffer = empty_tuples(config.buffer_size, policy.config.latent_dim, models.max_commands,
+                              policy.config.max_len)  # fmt: skip
+        return CEMState(params=policy_params, ema=policy_params,
+                        opt_state=optimizer.init(policy_params), buffer=buffer,
+                        filled=jnp.int32(0), iteration=jnp.int32(0))  # fmt: skip
+
+    def loss_fn(params, inputs, tokens, row_weight, key):
+        logp = policy.forward(params, key, inputs, tokens, train=True)["log_prob"]
+        return -jnp.sum(row_weight * logp) / jnp.maximum(jnp.sum(row_weight), 1.0)
+
+    def learn(state: CEMState, agent, key, success, active, tuples_fn):
+        k_keep, k_add, k_updates = jax.random.split(key, 3)
+        kept = jax.random.bernoulli(k_keep, config.keep_failed, success.shape) & ~success
+        weights = trajectory_weights(active, success | kept)
+        fresh = tuples_fn(weights)
+        buffer, filled = add_to_buffer(state.buffer, state.filled, fresh, k_add)
+        replaying = filled >= config.replay_after
+
+        def update(carry, step_key):
+            params, opt_state = carry
+            k_buf, k_fresh, k_loss = jax.random.split(step_key, 3)
+            i_buf, buf_ok = _draw(k_buf, buffer, config.batch_size)
+            i_fresh, fresh_ok = _draw(k_fresh, fresh, config.batch_size)
+            from_buffer = replaying & (jnp.arange(config.batch_size) < n_replay)
+            rows = jax.tree.map(
+                lambda b, f: jnp.where(
+                    from_buffer.reshape((-1,) + (1,) * (b.ndim - 1)), b[i_buf], f[i_fresh]
+                ), buffer, fresh,
+            )  # fmt: skip
+            row_weight = jnp.where(from_buffer, buf_ok, fresh_ok).astype(jnp.float32)
+            inputs = rows.inputs(agent.command_latents)
+            loss, grads = jax.value_and_grad(loss_fn)(params, inputs, rows.tokens, row_weight,
+                                                      k_loss)  # fmt: skip
+            updates, new_opt = optimizer.update(grads, opt_state, params)
+            new_params = optax.apply_updates(params, updates)
+            moved = jnp.any(row_weight > 0)
+            keep = lambda new, old: jnp.where(moved, new, old)  # noqa: E731
+            return (jax.tree.map(keep, new_params, params),
+                    jax.tree.map(keep, new_opt, opt_state)), (loss, moved)  # fmt: skip
+
+        (params, opt_state), (losses, moved) = jax.lax.scan(
+            update, (state.params, state.opt_state),
+            jax.random.split(k_updates, config.updates_per_rollout),
+        )  # fmt: skip
+        tau = config.ema_tau
+        ema = jax.tree.map(lambda e, p: (1 - tau) * e + tau * p, state.ema, params)
+        new_state = CEMState(params=params, ema=ema, opt_state=opt_state, buffer=buffer,
+                             filled=filled, iteration=state.iteration + 1)  # fmt: skip
+        metrics = {
+            "weighted_tuples": jnp.sum(fresh.weight > 0),
+            "kept_failed": jnp.sum(kept),
+            "buffer": filled,
+            "replaying": replaying,
+            "updates": jnp.sum(moved),
+            "loss": losses[-1],
+        }
+        return new_state, metrics
+
+    def iteration(state: CEMState, agent, key, starts):
+        k_pick, k_roll, k_learn = jax.random.split(key, 3)
+        pick = jax.random.randint(k_pick, (config.n_rollouts,), 0, starts.goal.shape[0])
+        batch = jax.tree.map(lambda x: x[pick], starts)
+        rollout_agent = agent.replace(**{role: state.ema})
+        success, active, tuples_fn, roll_metrics = collect(rollout_agent, k_roll, batch)
+        state, metrics = learn(state, agent, k_learn, success, active, tuples_fn)
+        return state, {**roll_metrics, **metrics}
+
+    iteration.learn = learn
+    iteration.collect = collect
+    return init, iteration

@@ -180,6 +180,11 @@ class ManagerTrace:
     steps: jnp.ndarray  # [] env steps, all employee episodes together
     invalid: jnp.ndarray  # [] invalid actions, retries included
     final_state: EnvState
+    # The employee's episode under each proposal ([S, T, ...]), for traces and replays.
+    employee_tokens: jnp.ndarray  # [S, T, L] executed action tokens
+    employee_valid: jnp.ndarray  # [S, T]
+    employee_retried: jnp.ndarray  # [S, T] a first attempt failed before this one
+    employee_active: jnp.ndarray  # [S, T] the step was taken
 
 
 def manager_rollout(
@@ -226,13 +231,16 @@ def manager_rollout(
             steps + jnp.where(run, trace.steps, 0),
             invalid + jnp.where(run, trace.invalid, 0),
         )
-        return carry, (view, tokens, ok, reached, active)
+        steps_taken = trace.active & run
+        episode = (trace.tokens, trace.valid, trace.retried & steps_taken, steps_taken)
+        return carry, (view, tokens, ok, reached, active, episode)
 
     start_done = held(state)[goal] > 0
     init = (state, state, start_done, jnp.int32(0), jnp.int32(0))
-    (_, final, done, steps, invalid), (views, tokens, ok, reached, active) = jax.lax.scan(
+    (_, final, done, steps, invalid), outputs = jax.lax.scan(
         body, init, jax.random.split(key, budget)
     )
+    views, tokens, ok, reached, active, episode = outputs
     return ManagerTrace(
         view=views,
         tokens=tokens,
@@ -244,4 +252,8 @@ def manager_rollout(
         steps=steps,
         invalid=invalid,
         final_state=final,
+        employee_tokens=episode[0],
+        employee_valid=episode[1],
+        employee_retried=episode[2],
+        employee_active=episode[3],
     )

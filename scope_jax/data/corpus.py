@@ -335,14 +335,17 @@ def text_corpus(
     add(jax.vmap(lambda g: render_goal(tables, g, length))(goals), "goal")
     commands = jnp.arange(tables.command_tokens.shape[0])
     add(jax.vmap(lambda c: render_command(tables, c, length))(commands), "command")
+    closed = {row.tobytes() for row in np.concatenate(rows[-2:])}
     # Distinct rows; kinds are sorted so that the first occurrence is the lowest kind.
     tokens, kind = np.concatenate(rows), np.concatenate(kinds)
     order = np.argsort(kind, kind="stable")
     tokens, first = np.unique(tokens[order], axis=0, return_index=True)
     kind = kind[order][first]
-    n_heldout = int(round(heldout_share * tokens.shape[0]))
+    # The goals and commands are closed sets the agents read and write exactly: they are
+    # always trained on; the held-out share is drawn from the other (open-ended) texts.
+    open_rows = np.nonzero([row.tobytes() not in closed for row in tokens])[0]
+    n_heldout = min(int(round(heldout_share * tokens.shape[0])), open_rows.size)
     heldout = np.zeros(tokens.shape[0], bool)
-    heldout[
-        np.asarray(jax.random.permutation(jax.random.key(seed), tokens.shape[0]))[:n_heldout]
-    ] = True
+    pick = np.asarray(jax.random.permutation(jax.random.key(seed), open_rows.size))[:n_heldout]
+    heldout[open_rows[pick]] = True
     return {"tokens": tokens, "kind": kind, "heldout": heldout}

@@ -32,13 +32,15 @@ class AutoencoderModule(nn.Module):
 
     def setup(self):
         c = self.config
-        self.decoder = TextDecoder(c.vocab_size, c.embed_dim, c.hidden_dim)
+        self.decoder = TextDecoder(c.vocab_size, c.embed_dim, c.hidden_dim, c.latent_every_step)
         self.encoder_lstm = MaskedLSTM(c.hidden_dim)
         self.to_latent = nn.Dense(c.latent_dim)
 
     def encode(self, tokens: jax.Array) -> jax.Array:
-        # The masked LSTM stops updating at PAD, so its final h is the state after the last
-        # content token whatever the length.
+        # The masked LSTM skips PAD wherever it is, so its final h is the state after the
+        # last content token it reads, whatever the length.
+        if self.config.reverse_input:
+            tokens = tokens[..., ::-1]
         (_, h), _ = self.encoder_lstm(self.decoder.embed(tokens), content_mask(tokens))
         return self.to_latent(h)
 

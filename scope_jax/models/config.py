@@ -33,6 +33,13 @@ class AutoencoderConfig:
     max_len: int = 30  # token width of the texts; content must leave room for EOS
     learning_rate: float = 1e-3
     batch_size: int = 128
+    # The encoder reads the text back to front (Sutskever et al., 2014), so the first
+    # tokens the decoder must emit are the last the encoder saw. The paper does not say.
+    reverse_input: bool = False
+    # The decoder reads the latent beside every token, not only in its initial state (not
+    # in the paper; the CPU presets. Measured at the quick preset, 3000 steps: held-out
+    # exact match 0.81 against 0.67, actions 0.95 against 0.79).
+    latent_every_step: bool = False
 
 
 @dataclass(frozen=True)
@@ -71,8 +78,15 @@ class PolicyConfig:
     decoder_hidden_dim: int = 512  # decoder, as the autoencoder's
     max_len: int = 30
     share_text_io: bool = True
+    latent_every_step: bool = False  # as the autoencoder's decoder (it is copied from it)
+    # Not in the paper (the CPU presets): each LSTM step also reads the (sub)goal and both
+    # states (models/policy.py).
+    context_every_step: bool = False
     # Not in the paper (its loss is the NLL alone): a weight on KL(q(z|x) || N(0, I)).
     kl_weight: float = 0.0
+    # Not in the paper: a weight on ||mu - y||^2, y the autoencoder's latent of the target
+    # text, during imitation (see models/policy.py). 0 reproduces the paper's loss.
+    latent_match_weight: float = 0.0
     temperature: float = 1.0  # token sampling temperature of `sample`
     learning_rate: float = 1e-4
     batch_size: int = 256
@@ -97,18 +111,41 @@ class _Widths:
     heads: int
     ff: int
     policy_hidden: int
+    # Optimiser settings for the small budgets of a CPU (the paper's where equal).
+    ae_batch: int = 128
+    ae_lr: float = 1e-3
+    imitation_lr: float = 1e-4
+    imitation_batch: int = 256
+    latent_match: float = 0.0
+    # The CPU presets' architectural additions (models/text.py, models/policy.py).
+    latent_every_step: bool = False
+    context_every_step: bool = False
 
 
 _WIDTHS = {
     # Appendix B.
     "paper": _Widths(embed=256, hidden=512, latent=64, d_model=256, heads=8, ff=1024,
                      policy_hidden=512),
-    # Half widths: about a quarter of the paper's compute per token.
+    # Half widths: about a quarter of the paper's compute per token. Batch 32 and lr 3e-3
+    # for the autoencoder (measured: 3x the held-out progress per second of batch 128 on 2
+    # cores; at 3000 quick-preset steps lr 3e-3 reaches 0.67 exact match, 1e-3 0.47),
+    # imitation at lr 1e-3 and batch 32 with the latent-matching term (models/policy.py;
+    # measured at the quick preset, 32K examples: held-out exact match 0.51 at batch 32,
+    # 0.23 at 256).
     "cpu": _Widths(embed=128, hidden=256, latent=64, d_model=128, heads=4, ff=512,
-                   policy_hidden=256),
-    # Smoke-test widths: seconds per stage.
+                   policy_hidden=256, ae_batch=32, ae_lr=3e-3, imitation_lr=1e-3,
+                   latent_match=1.0, imitation_batch=32, latent_every_step=True,
+                   context_every_step=True),
+    # The `quick` run's widths: the whole pipeline in minutes.
     "quick": _Widths(embed=64, hidden=128, latent=32, d_model=64, heads=4, ff=256,
-                     policy_hidden=128),
+                     policy_hidden=128, ae_batch=32, ae_lr=3e-3, imitation_lr=1e-3,
+                     latent_match=1.0, imitation_batch=32, latent_every_step=True,
+                     context_every_step=True),
+    # Toy widths for the test suite's end-to-end run (the `smoke` run preset).
+    "tiny": _Widths(embed=16, hidden=32, latent=16, d_model=16, heads=2, ff=32,
+                    policy_hidden=32, ae_batch=32, ae_lr=3e-3, imitation_lr=1e-3,
+                    latent_match=1.0, imitation_batch=32, latent_every_step=True,
+                    context_every_step=True),
 }  # fmt: skip
 
 PRESETS = tuple(_WIDTHS)
@@ -122,7 +159,13 @@ def preset(name: str, vocab_size: int) -> ModelsConfig:
         raise ValueError(f"vocab_size must exceed the 4 special tokens, got {vocab_size}")
     w = _WIDTHS[name]
     autoencoder = AutoencoderConfig(
-        vocab_size=vocab_size, embed_dim=w.embed, hidden_dim=w.hidden, latent_dim=w.latent
+        vocab_size=vocab_size,
+        embed_dim=w.embed,
+        hidden_dim=w.hidden,
+        latent_dim=w.latent,
+        batch_size=w.ae_batch,
+        learning_rate=w.ae_lr,
+        latent_every_step=w.latent_every_step,
     )
     ewm = EWMConfig(latent_dim=w.latent, d_model=w.d_model, n_heads=w.heads, ff_dim=w.ff)
     employee = PolicyConfig(
@@ -131,7 +174,11 @@ def preset(name: str, vocab_size: int) -> ModelsConfig:
         hidden_dim=w.policy_hidden,
         embed_dim=w.embed,
         decoder_hidden_dim=w.hidden,
-        batch_size=256,
+        batch_size=w.imitation_batch,
+        learning_rate=w.imitation_lr,
+        latent_match_weight=w.latent_match,
+        latent_every_step=w.latent_every_step,
+        context_every_step=w.context_every_step,
     )
     manager = dataclasses.replace(employee, batch_size=16)
     return ModelsConfig(name, vocab_size, autoencoder, ewm, employee, manager)

@@ -1,15 +1,31 @@
 """Variational seq2seq policy (paper App. A, B.3); the employee and the manager share it.
 
 inputs: latents of the task's commands (a masked sequence), the (sub)goal, s_{t-1}, s_t
-  -> one sequence [cmd_1 .. cmd_M, goal, s_{t-1}, s_t] (+ a learned type embedding), read by
-     a unidirectional LSTM; PAD commands are skipped exactly (the carry does not move), so
-     the last three steps always see the goal and the two states
+  -> one sequence [goal, s_{t-1}, s_t, cmd_1 .. cmd_M] (+ a learned type embedding), read
+     by a unidirectional LSTM; PAD commands are skipped exactly (the carry does not move)
   -> dropout on the final hidden state -> mu, log sigma (64-d each)
   -> z = mu + sigma * eps (reparameterisation)
   -> LSTM text decoder (state initialised from z) -> action or subgoal tokens.
 
 The commands are fed as a sequence rather than pooled: order-free pooling would be the
 alternative, but the paper feeds "latents of commands" to an LSTM, so we keep its reading.
+The paper does not say in which order the LSTM reads them. We read the (sub)goal and the
+states first: the action is mostly a choice among the commands, and an LSTM that already
+knows what it is looking for while it reads them learns that choice far faster than one
+that must remember all of them until the goal comes last (measured: see
+experiments/results/models_cpu.md).
+
+`context_every_step` (not in the paper; the CPU presets) gives every step of the LSTM the
+(sub)goal and the two states beside its own latent, so that it can judge each command as
+it reads it instead of carrying the goal through the recurrence (measured at the quick
+preset, 32K imitation examples: held-out exact match 0.33 against 0.18, greedy subgoal
+success from unsolved Φ0 starts 0.29 against 0.06; adding one projection of the context
+instead of concatenating it gave 0.23 / 0.17).
+
+`latent_match_weight` (not in the paper, 0 in the `paper` preset) adds
+w * ||mu - y||^2 to the imitation loss, y the frozen autoencoder's latent of the target
+text: the decoder starts as the autoencoder's, so a mu near y already decodes to the
+target, and the squared error is a dense signal that a small CPU budget learns from.
 `Policy` gives pure functions: `sample`, `log_prob`, `greedy`; no state outside the args.
 """
 
@@ -61,16 +77,23 @@ class PolicyModule(nn.Module):
         self.trunk_dropout = nn.Dropout(c.dropout)
         self.mu = nn.Dense(c.latent_dim)
         self.log_sigma = nn.Dense(c.latent_dim)
-        self.decoder = TextDecoder(c.vocab_size, c.embed_dim, c.decoder_hidden_dim)
+        self.decoder = TextDecoder(
+            c.vocab_size, c.embed_dim, c.decoder_hidden_dim, c.latent_every_step
+        )
 
     def posterior(self, inputs: PolicyInputs, train: bool = False):
         singles = jnp.stack([inputs.goal, inputs.state_prev, inputs.state], axis=-2)
-        latents = jnp.concatenate([inputs.commands, singles], axis=-2)
+        latents = jnp.concatenate([singles, inputs.commands], axis=-2)
         m = inputs.commands.shape[-2]
-        types = jnp.array([TYPE_COMMAND] * m + [TYPE_GOAL, TYPE_STATE_PREV, TYPE_STATE])
+        types = jnp.array([TYPE_GOAL, TYPE_STATE_PREV, TYPE_STATE] + [TYPE_COMMAND] * m)
         ones = jnp.ones(inputs.command_mask.shape[:-1] + (3,), bool)
-        mask = jnp.concatenate([inputs.command_mask.astype(bool), ones], -1)
-        (_, h), _ = self.trunk(latents + self.type_embed(types), mask)
+        mask = jnp.concatenate([ones, inputs.command_mask.astype(bool)], -1)
+        x = latents + self.type_embed(types)
+        if self.config.context_every_step:
+            context = jnp.broadcast_to(singles.reshape(singles.shape[:-2] + (1, -1)),
+                                       x.shape[:-1] + (3 * x.shape[-1],))  # fmt: skip
+            x = jnp.concatenate([x, context], -1)
+        (_, h), _ = self.trunk(x, mask)
         h = self.trunk_dropout(h, deterministic=not train)
         log_sigma = jnp.clip(self.log_sigma(h), LOG_SIGMA_MIN, LOG_SIGMA_MAX)
         return self.mu(h), log_sigma
@@ -188,22 +211,31 @@ class Policy:
             "token_count": mask.sum(-1),
             "exact_match": jnp.all((jnp.argmax(logits, -1) == targets) | ~mask, -1),
             "sigma": jnp.mean(jnp.exp(log_sigma), -1),
+            "mu": mu,
         }
 
     @_jit_method
-    def weighted_loss(self, params, key, inputs, tokens, weight):
-        """Weighted NLL (+ kl_weight * KL), normalised by the total weight, so imitation
-        (all weights 1) is the plain mean and CEM's 1/|trajectory| weights are relative."""
+    def weighted_loss(self, params, key, inputs, tokens, weight, target_latent=None):
+        """Weighted NLL (+ kl_weight * KL, + latent_match_weight * ||mu - target_latent||^2
+        when a target latent is given), normalised by the total weight, so imitation (all
+        weights 1) is the plain mean and CEM's 1/|trajectory| weights are relative."""
         out = self.forward(params, key, inputs, tokens, train=True)
         weight = weight.astype(jnp.float32)
         total = jnp.maximum(weight.sum(), 1e-8)
         nll = -jnp.sum(weight * out["log_prob"]) / total
         kl = jnp.sum(weight * out["kl"]) / total
         loss = nll + self.config.kl_weight * kl
+        if target_latent is not None and self.config.latent_match_weight > 0:
+            sq = jnp.sum((out["mu"] - jax.lax.stop_gradient(target_latent)) ** 2, -1)
+            latent_mse = jnp.sum(weight * sq) / total
+            loss = loss + self.config.latent_match_weight * latent_mse
+        else:
+            latent_mse = jnp.float32(0.0)
         metrics = {
             "loss": loss,
             "nll": nll,
             "kl": kl,
+            "latent_mse": latent_mse,
             "token_accuracy": out["token_correct"].sum() / jnp.maximum(out["token_count"].sum(), 1),
             "exact_match": jnp.mean(out["exact_match"]),
             "sigma": jnp.mean(out["sigma"]),
@@ -224,6 +256,7 @@ def init_decoder_from_autoencoder(policy_params, autoencoder_params, policy_conf
         ("embed_dim", "embed_dim"),
         ("decoder_hidden_dim", "hidden_dim"),
         ("latent_dim", "latent_dim"),
+        ("latent_every_step", "latent_every_step"),
     )
     for policy_field, ae_field in pairs:
         mine, theirs = getattr(policy_config, policy_field), getattr(ae_config, ae_field)

@@ -107,6 +107,9 @@ class TextDecoder(nn.Module):
     vocab_size: int
     embed_dim: int
     hidden_dim: int
+    # Feed the latent beside each token embedding (not only into the initial state), so
+    # the decoder need not carry it through the recurrence.
+    latent_every_step: bool = False
 
     def setup(self):
         self.embed = nn.Embed(self.vocab_size, self.embed_dim)
@@ -115,22 +118,33 @@ class TextDecoder(nn.Module):
         self.lstm = MaskedLSTM(self.hidden_dim)
         self.out = nn.Dense(self.vocab_size)
 
-    def initial_carry(self, latent: jax.Array) -> Carry:
-        return jnp.tanh(self.init_c(latent)), jnp.tanh(self.init_h(latent))
+    def initial_carry(self, latent: jax.Array):
+        carry = (jnp.tanh(self.init_c(latent)), jnp.tanh(self.init_h(latent)))
+        # With `latent_every_step` the latent rides along in the carry of the decode loop.
+        return (*carry, latent) if self.latent_every_step else carry
+
+    def _inputs(self, embedded, latent):
+        if not self.latent_every_step:
+            return embedded
+        latent = jnp.broadcast_to(latent[..., None, :],
+                                  embedded.shape[:-1] + latent.shape[-1:])  # fmt: skip
+        return jnp.concatenate([embedded, latent], -1)
 
     def __call__(self, latent: jax.Array, inputs: jax.Array) -> jax.Array:
         """Teacher-forced logits [..., L, V] for decoder inputs [..., L] (see shift_right)."""
-        carry = self.initial_carry(latent)
+        carry = self.initial_carry(latent)[:2]
         mask = jnp.ones(inputs.shape, bool)
-        _, hidden = self.lstm(self.embed(inputs), mask, carry)
+        _, hidden = self.lstm(self._inputs(self.embed(inputs), latent), mask, carry)
         return self.out(hidden)
 
-    def step(self, carry: Carry, token: jax.Array) -> tuple[Carry, jax.Array]:
+    def step(self, carry, token: jax.Array):
         """One autoregressive step: previous token [...] -> (carry, logits [..., V])."""
-        x = self.embed(token)[..., None, :]
+        latent = carry[2] if self.latent_every_step else None
+        x = self._inputs(self.embed(token)[..., None, :], latent)
         mask = jnp.ones(token.shape + (1,), bool)
-        carry, hidden = self.lstm(x, mask, carry)
-        return carry, self.out(hidden[..., 0, :])
+        lstm_carry, hidden = self.lstm(x, mask, carry[:2])
+        new_carry = (*lstm_carry, latent) if self.latent_every_step else lstm_carry
+        return new_carry, self.out(hidden[..., 0, :])
 
 
 def autoregressive_decode(

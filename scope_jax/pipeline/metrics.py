@@ -107,17 +107,52 @@ def replay_to(world: World, task: Task, actions: Action, stop, steps: int):
 
 def employee_env_rollouts(models, params, tables, world: World, prev, state, seen, true, key,
                           greedy: bool, max_steps: int = 8, retry: bool = True):  # fmt: skip
-    """The employee's episodes ([B] batch) in the true env (non-strict, as the reference)."""
-    employee = policies.employee_fn(models, params, tables, greedy=greedy)
+    """The employee's episodes ([B] batch) in the true env (non-strict, as the reference).
+    The parameters are an argument of the jitted program, so calls with other parameters
+    of the same shapes (before / after a training stage) compile once."""
+    run = _env_rollouts(models, tables, world, greedy, max_steps, retry)
+    return run(params, jax.random.split(key, seen.shape[0]), prev, state, seen, true)
+
+
+def _memo_key(value):
+    try:
+        hash(value)
+    except TypeError:
+        return ("id", id(value))
+    return ("value", value)
+
+
+def cached_by_identity(build):
+    """Memoise `build(*args)`: hashable arguments by value, the others (the world and the
+    token tables: pytrees of arrays, built once per process) by identity. The arguments are
+    kept alive with the result, so an id is never reused for another object."""
+    memo = {}
+
+    @functools.wraps(build)
+    def cached(*args):
+        key = tuple(_memo_key(a) for a in args)
+        if key not in memo:
+            memo[key] = (args, build(*args))
+        return memo[key][1]
+
+    return cached
+
+
+@cached_by_identity
+def _env_rollouts(models, tables, world, greedy, max_steps, retry):
     transition = rollout.env_transition(world)
 
-    def one(key, prev, state, seen, true):
-        return rollout.employee_rollout(
-            key, employee, transition, state, prev, seen, true, max_steps, retry
-        )
+    def batch(params, keys, prev, state, seen, true):
+        employee = policies.employee_fn(models, params, tables, greedy=greedy)
 
-    keys = jax.random.split(key, seen.shape[0])
-    return jax.jit(jax.vmap(one))(keys, prev, state, seen, true)
+        def one(key, prev, state, seen, true):
+            return rollout.employee_rollout(
+                key, employee, transition, state, prev, seen, true, max_steps, retry
+            )
+
+        return jax.vmap(one)(keys, prev, state, seen, true)
+
+    return jax.jit(batch)
 
 
 def ewm_replay(models, params, tables, world: World, prev, state, trace) -> dict[str, np.ndarray]:

@@ -47,28 +47,30 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from scope_jax.agents import policies
+from scope_jax.agents import cem, policies
+from scope_jax.agents.exploration import random_action_tokens
 from scope_jax.agents.rollout import held
 from scope_jax.data import corpus
 from scope_jax.data.dataset import Dataset, shown_items
 from scope_jax.data.subgoals import dense_subgoals
 from scope_jax.env import core
-from scope_jax.env.types import Action, ActionKind, Task
+from scope_jax.env.types import ActionKind, Task
 from scope_jax.models.config import ModelsConfig, config_to_dict, preset
 from scope_jax.models.ewm import EWMInputs
 from scope_jax.models.policy import init_decoder_from_autoencoder
 from scope_jax.pipeline import metrics as M
 from scope_jax.text.parse import parse_action
-from scope_jax.text.render import render_action, render_command, render_counts, render_goal
+from scope_jax.text.render import render_counts, render_goal
 from scope_jax.training import fit, make_training, restore_checkpoint
 from scope_jax.training.loops import CHECKPOINT_DIR, evaluate, init_key
 
-STAGES = ("autoencoder", "latents", "ewm", "employee")
+STAGES = ("autoencoder", "latents", "ewm", "employee", "employee_cem", "manager",
+          "manager_cem", "evaluation")  # fmt: skip
 RESULT = "result.json"
 LATENTS = "latents.npz"
-PIPELINE_MAX_LEN = {"quick": 32, "cpu": 32, "paper": 32}
+PIPELINE_MAX_LEN = 32
 COMMAND_WIDTHS = (16, 32, 48)  # then max_commands
-DECOMPOSITION = "llm"  # SCOPE's subgoals (f_dc)
+DECOMPOSITION = "llm"  # SCOPE's subgoals (f_dc), the default of Budget.decomposition
 HELDOUT = "valid"  # the split every held-out figure is measured on (test stays unseen)
 _STAGE_DOMAIN = {name: k for k, name in enumerate(STAGES)}
 
@@ -92,6 +94,23 @@ class Budget:
     rollout_modes: tuple[str, ...] = ("greedy", "sampled")  # the employee's decoding
     checkpoint_every: int = 200  # steps between mid-epoch checkpoints
     ae_batch_size: int | None = None  # None: the config's
+    decomposition: str = DECOMPOSITION  # the subgoals every stage trains on
+    # Employee CEM in the EWM (stage 5).
+    employee_cem: cem.CEMConfig = cem.employee_cem()
+    employee_cem_iterations: int = 100
+    cem_starts: int = 8192  # train Φ0 starts the employee CEM samples from
+    # Manager imitation (stage 6) and CEM in the MWM (stage 7).
+    manager_examples: int = 40_000  # subset of the train split's subgoal proposals
+    manager_epochs: int = 1
+    manager_cem: cem.CEMConfig = cem.manager_cem()
+    manager_cem_iterations: int = 50
+    cem_tasks: int = 4096  # train task instances the manager CEM samples from
+    cem_checkpoint_every: int = 10  # CEM iterations between checkpoints
+    eval_games: int = 256  # held-out games of the before/after figures of stages 5-7
+    # The final evaluation (stage 8) on the test split and on the ADaPT file.
+    test_games: int = 1000
+    adapt_file: str | None = "default"  # "default": the ADaPT 200 shipped with the data
+    subgoal_budget: int = 10
 
 
 BUDGETS = {
@@ -121,7 +140,7 @@ def pipeline_config(name_or_config, vocab_size: int | None = None) -> ModelsConf
 
         vocab_size = default_tokenizer().vocab_size
     config = preset(name_or_config, vocab_size)
-    ae = dataclasses.replace(config.autoencoder, max_len=PIPELINE_MAX_LEN[name_or_config])
+    ae = dataclasses.replace(config.autoencoder, max_len=PIPELINE_MAX_LEN)
     return dataclasses.replace(config, autoencoder=ae)
 
 
@@ -144,11 +163,21 @@ def _dataset_id(dataset: Dataset) -> dict:
 # not invalidate a finished autoencoder.
 _BUDGET_FIELDS = {
     "autoencoder": ("ae_epochs", "ae_batch_size", "eval_examples"),
-    "latents": (),
+    "latents": ("decomposition",),
     "ewm": ("ewm_examples", "ewm_epochs", "eval_examples"),
     "employee": ("employee_examples", "employee_epochs", "eval_examples", "eval_starts",
                  "rollout_steps", "rollout_modes"),
+    "employee_cem": ("employee_cem", "employee_cem_iterations", "cem_starts", "eval_starts"),
+    "manager": ("manager_examples", "manager_epochs", "eval_examples"),
+    "manager_cem": ("manager_cem", "manager_cem_iterations", "cem_tasks", "eval_games",
+                    "subgoal_budget"),
+    "evaluation": ("test_games", "adapt_file", "subgoal_budget", "rollout_steps"),
 }  # fmt: skip
+# Every later stage reads the earlier ones, so it depends on their budget fields too.
+for _i, _stage in enumerate(STAGES[1:], 1):
+    _BUDGET_FIELDS[_stage] = tuple(dict.fromkeys(
+        sum((_BUDGET_FIELDS[s] for s in STAGES[: _i + 1]), ())
+    ))  # fmt: skip
 
 
 def _identity(stage, config: ModelsConfig, dataset, seed, budget, model_config) -> dict:
@@ -164,6 +193,8 @@ def _identity(stage, config: ModelsConfig, dataset, seed, budget, model_config) 
 
 
 def _jsonable(value):
+    if dataclasses.is_dataclass(value):
+        return {k: _jsonable(v) for k, v in dataclasses.asdict(value).items()}
     return list(value) if isinstance(value, tuple) else value
 
 
@@ -412,22 +443,7 @@ def _render_rows(world, tables, length: int, action_length: int):
         key = jax.random.fold_in(jax.random.fold_in(split_key, trajectory), t)
         n_commands = jnp.sum(commands >= 0)
         task = Task(goal=goal, commands=commands, n_commands=n_commands)
-        k_kind, k_cmd, k_item, k_count = jax.random.split(key, 4)
-        command = commands[jax.random.randint(k_cmd, (), 0, jnp.maximum(n_commands, 1))]
-        command_tokens = render_command(tables, jnp.maximum(command, 0), action_length)
-        craft = parse_action(tables, command_tokens)
-        # A get of the command's output or of one of its inputs that is an item.
-        names = jnp.concatenate([craft.item[None], craft.inputs])
-        named = (names >= 0) & (names < world.n_items)
-        pick = jax.random.categorical(k_item, jnp.where(named, 0.0, -jnp.inf))
-        get = Action(
-            kind=jnp.int32(ActionKind.GET), item=names[pick].astype(jnp.int32),
-            count=jax.random.randint(k_count, (), 1, 5), inputs=jnp.full_like(craft.inputs, -1),
-            input_counts=jnp.zeros_like(craft.inputs), n_inputs=jnp.int32(0),
-            bad_input=jnp.int32(-1),
-        )  # fmt: skip
-        get_tokens = render_action(tables, get, action_length)
-        random_tokens = jnp.where(jax.random.bernoulli(k_kind), command_tokens, get_tokens)
+        random_tokens = random_action_tokens(world, tables, key, commands, action_length)
 
         state = core.state_from_counts(world, task, counts)
 
@@ -502,7 +518,7 @@ def cache_latents(config, dataset: Dataset, out: str, seed: int, budget: Budget 
     key = jax.random.fold_in(jax.random.key(seed), _STAGE_DOMAIN["latents"])
     for split in splits:
         parts: dict[str, list] = {}
-        for rows in corpus.iter_batches(corpus.phi, dataset[split], DECOMPOSITION,
+        for rows in corpus.iter_batches(corpus.phi, dataset[split], budget.decomposition,
                                         trajectories=1024, state_form="counts"):  # fmt: skip
             n = rows["goal"].shape[0]
             # A row's random action depends only on (seed, split, trajectory, t).
@@ -520,7 +536,7 @@ def cache_latents(config, dataset: Dataset, out: str, seed: int, budget: Budget 
                 ("commands", rows["commands"]), ("recorded_valid", rows["valid"]),
                 ("valid", recorded_strict), ("random_valid", random_strict),
                 ("injected", rows["injected"]), ("trajectory", rows["trajectory"]),
-                ("t", rows["t"]),
+                ("t", rows["t"]), ("goal", rows["goal"]),
             ):  # fmt: skip
                 parts.setdefault(name, []).append(np.asarray(value))
         merged = {k: np.concatenate(v) for k, v in parts.items()}
@@ -691,6 +707,8 @@ def _employee_data(cache: dict, split: str, max_commands: int, action_length: in
         "state_prev": Gather(latents, cache[f"{split}__state_prev_id"]),
         "state": Gather(latents, cache[f"{split}__state_id"]),
         "tokens": cache["texts"][cache[f"{split}__action_id"], :action_length].astype(np.int32),
+        # The autoencoder's latent of the target action (the latent-matching term's target).
+        "target_latent": Gather(latents, cache[f"{split}__action_id"]),
     }
 
 
@@ -708,12 +726,23 @@ def _rollout_models(config: ModelsConfig, width: int) -> policies.Models:
     )
 
 
-def _phi0_starts(dataset: Dataset, world, n: int, seed: int):
-    """A seeded subset of the held-out Φ0 (`llm`) starts: env states (prev, current) at
-    each subtrajectory's start, replayed in the true env, with the shown / true subgoal."""
-    split = dataset[HELDOUT]
-    rows = corpus.phi0(split, DECOMPOSITION, state_form="counts")
-    pick = _subset(rows["goal"].shape[0], n, seed)
+def _phi0_starts(dataset: Dataset, world, n: int, seed: int, split_name: str = HELDOUT,
+                 decomposition: str = DECOMPOSITION, exclude_held: bool = False):  # fmt: skip
+    """A seeded subset of a split's Φ0 starts: env states (prev, current) at each
+    subtrajectory's start, replayed in the true env, with the shown / true subgoal. With
+    `exclude_held`, starts that already hold their subgoal are left out."""
+    split = dataset[split_name]
+    rows = corpus.phi0(split, decomposition, state_form="counts")
+    candidates = np.arange(rows["goal"].shape[0])
+    if exclude_held:
+        held_counts = rows["state"]
+        dense = np.zeros_like(held_counts)
+        for j in range(rows["subgoal_items"].shape[1]):
+            item = rows["subgoal_items"][:, j]
+            ok = item >= 0
+            dense[np.nonzero(ok)[0], item[ok]] = rows["subgoal_counts"][ok, j]
+        candidates = candidates[~np.all(held_counts >= dense, -1)]
+    pick = candidates[_subset(candidates.size, n, seed)]
     rows = {k: v[pick] for k, v in rows.items()}
     demos = split.demos
     traj = rows["trajectory"].astype(np.int64)
@@ -727,7 +756,7 @@ def _phi0_starts(dataset: Dataset, world, n: int, seed: int):
     prev, state = M.replay_to(world, task, actions, jnp.asarray(rows["start"]), steps=steps)
     counts = jnp.asarray(rows["subgoal_counts"], jnp.int32)
     true = dense_subgoals(jnp.asarray(rows["subgoal_items"], jnp.int32), counts, world.n_items)
-    shown = shown_items(DECOMPOSITION, rows["subgoal_items"], world.n_items)
+    shown = shown_items(decomposition, rows["subgoal_items"], world.n_items)
     seen = dense_subgoals(jnp.asarray(shown, jnp.int32), counts, world.n_items)
     replayed_ok = bool(np.all(np.asarray(state.counts) == rows["state"]))
     return prev, state, seen, true, rows, replayed_ok
@@ -764,10 +793,12 @@ def train_employee(config, dataset: Dataset, out: str, seed: int, budget: Budget
     start = training.state_from_params(
         init_decoder_from_autoencoder(fresh, ae_params, config.employee, config.autoencoder)
     )
+    batch_size = min(config.employee.batch_size, len(train["tokens"]))
     t0 = time.perf_counter()
     state, history = fit(
         training, train, epochs=budget.employee_epochs, seed=stage_seed, state=start,
-        run_dir=folder, vocabulary=tokenizer.vocab, checkpoint_every=budget.checkpoint_every,
+        batch_size=batch_size, run_dir=folder, vocabulary=tokenizer.vocab,
+        checkpoint_every=budget.checkpoint_every,
         eval_data=_select(held, np.arange(min(256, len(held["tokens"])))), progress=progress,
     )  # fmt: skip
     train_s = time.perf_counter() - t0
@@ -781,7 +812,7 @@ def train_employee(config, dataset: Dataset, out: str, seed: int, budget: Budget
         "train_examples": int(len(train["tokens"])),
         "epochs": budget.employee_epochs,
         "last_epoch": history[-1] if history else None,
-        "train_examples_per_s": _rate(history, config.employee.batch_size, train_s),
+        "train_examples_per_s": _rate(history, batch_size, train_s),
         "seconds": {"train": train_s, "eval_phi": eval_phi_s,
                     "rollouts": time.perf_counter() - t0},
     }  # fmt: skip
@@ -798,7 +829,7 @@ def employee_milestones(
     tokenizer, world = _tokenizer(), _world()
     tables = tokenizer.tables
     prev, state, seen, true, rows, replayed_ok = _phi0_starts(
-        dataset, world, budget.eval_starts, seed
+        dataset, world, budget.eval_starts, seed, decomposition=budget.decomposition
     )
     width = int(np.asarray(rows["commands"]).shape[1])
     models = _rollout_models(config, width)
@@ -819,8 +850,13 @@ def employee_milestones(
         )  # fmt: skip
         active = np.asarray(trace.active)
         steps = np.asarray(trace.steps)
+        not_held = ~np.all(np.asarray(held(state)) >= np.asarray(true), -1)
         entry = {
             "subgoal_success": float(np.asarray(trace.reached).mean()),
+            # The starts that do not hold their subgoal yet: where the employee must act.
+            "subgoal_success_not_held": float(np.asarray(trace.reached)[not_held].mean())
+            if not_held.any()
+            else None,
             "env_steps_mean": float(steps.mean()),
             "invalid_rate": float(np.asarray(trace.invalid).sum() / max(steps.sum(), 1)),
             "already_reached_at_start": float(
@@ -864,18 +900,33 @@ def _ewm_on_views(models, params, tables, trace, active) -> np.ndarray:
 # ---------------------------------------------------------------------------------------
 
 
+IMITATION_STAGES = STAGES[:4]
+
+
+def stage_functions() -> dict:
+    """Every stage's function by name (the later ones live in `rl.py` and `final_eval.py`)."""
+    from scope_jax.pipeline import final_eval, rl
+
+    return {
+        "autoencoder": train_autoencoder, "latents": cache_latents, "ewm": train_ewm,
+        "employee": train_employee, "employee_cem": rl.train_employee_cem,
+        "manager": rl.train_manager, "manager_cem": rl.train_manager_cem,
+        "evaluation": final_eval.run_evaluation,
+    }  # fmt: skip
+
+
 def run_stages(
     config, dataset: Dataset, out: str, seed: int, budget: Budget = Budget(),
-    stages: Sequence[str] = STAGES, progress: bool = True,
+    stages: Sequence[str] = IMITATION_STAGES, progress: bool = True,
 ) -> dict[str, StageResult]:  # fmt: skip
-    """Run (or skip, when finished) each stage in order; returns their results."""
+    """Run (or skip, when finished) each of `stages` in order (a stage runs the earlier
+    ones it needs itself); returns their results."""
     unknown = [s for s in stages if s not in STAGES]
     if unknown:
         raise ValueError(f"unknown stage(s) {', '.join(unknown)}; valid: {', '.join(STAGES)}")
     config = pipeline_config(config)
     results = {}
-    functions = {"autoencoder": train_autoencoder, "latents": cache_latents, "ewm": train_ewm,
-                 "employee": train_employee}  # fmt: skip
+    functions = stage_functions()
     for name in STAGES:
         if name in stages:
             results[name] = functions[name](config, dataset, out, seed, budget,

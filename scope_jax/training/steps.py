@@ -8,7 +8,8 @@ Both steps are pure and jitted. Batches are dicts of arrays with a leading batch
   ewm:         commands [B, M, d], command_mask [B, M], state_prev, state, action [B, d],
                valid [B] bool
   policy:      commands, command_mask, goal, state_prev, state, tokens [B, L],
-               weight [B] (optional: per-example weights of the CEM's weighted NLL)
+               weight [B] (optional: per-example weights of the CEM's weighted NLL),
+               target_latent [B, d] (optional: the latent-matching term's target)
 
 `eval_step` returns {metric: (numerator, denominator)} so that `loops.evaluate` can sum over
 batches and divide once (a mean of per-batch ratios would weight batches wrongly).
@@ -174,7 +175,8 @@ def policy_training(config: PolicyConfig) -> ModelTraining:
     def loss_fn(params, batch, key):
         tokens = batch["tokens"]
         weight = batch.get("weight", jnp.ones(tokens.shape[0]))
-        return model.weighted_loss(params, key, PolicyInputs.from_batch(batch), tokens, weight)
+        inputs = PolicyInputs.from_batch(batch)
+        return model.weighted_loss(params, key, inputs, tokens, weight, batch.get("target_latent"))
 
     def eval_step(params, batch):
         inputs, tokens = PolicyInputs.from_batch(batch), batch["tokens"]

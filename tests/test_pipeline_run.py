@@ -1,0 +1,107 @@
+"""The main job end to end at the `smoke` run preset: every stage through the CLI, the
+results table and files, skipping, determinism of results.json, `--resume`, and the
+`eval` / `trace` commands on a finished run."""
+
+import json
+import os
+import shutil
+
+import pytest
+
+from scope_jax.cli import main
+from scope_jax.pipeline import run as R
+from scope_jax.pipeline import stages as S
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("run") / "smoke")
+    assert main(["run", "--preset", "smoke", "--out", out, "--quiet"]) == 0
+    return out
+
+
+def _read(path):
+    with open(path, "rb") as fp:
+        return fp.read()
+
+
+def test_every_stage_finishes_and_the_run_writes_its_results(finished, capsys):
+    for stage in S.STAGES:
+        with open(os.path.join(finished, stage, S.RESULT)) as fp:
+            assert json.load(fp)["identity"]["stage"] == stage
+    results = json.loads(_read(os.path.join(finished, R.RESULTS_FILE)))
+    assert set(results["stages"]) == set(S.STAGES)
+    evaluation = results["stages"]["evaluation"]["sets"]["test"]
+    assert evaluation["games"] == 8 and 0.0 <= evaluation["success"] <= 1.0
+    # Text replays of the JAX rollouts end the same in our text env and the reference.
+    assert evaluation["text_replay"]["same_outcome"], evaluation["text_replay"]
+    with open(os.path.join(finished, "evaluation", "test_games.jsonl")) as fp:
+        rows = [json.loads(line) for line in fp]
+    assert len(rows) == 8 and {"success", "subgoals", "env_steps"} <= set(rows[0])
+    # No timing leaks into results.json (those go to timings.json).
+    text = _read(os.path.join(finished, R.RESULTS_FILE)).decode()
+    assert "seconds" not in text and "elapsed" not in text
+    table = _read(os.path.join(finished, R.TABLE_FILE)).decode()
+    assert "ultimate success, generated test split" in table and "0.56" in table
+    before = results["stages"]["employee_cem"]["heldout_true_env_before"]
+    assert 0.0 <= before["subgoal_success"] <= 1.0
+
+
+def test_rerun_skips_every_stage_and_gives_the_same_results(finished):
+    first = _read(os.path.join(finished, R.RESULTS_FILE))
+    again = R.run_pipeline("smoke", finished, 0, progress=False)
+    assert set(again["timings"]["skipped"]) == set(S.STAGES)
+    assert _read(os.path.join(finished, R.RESULTS_FILE)) == first
+
+
+def test_same_seed_same_results_json_bit_for_bit(finished, tmp_path):
+    """A second run from scratch (the data too) writes the same results.json."""
+    out = str(tmp_path / "again")
+    R.run_pipeline("smoke", out, 0, progress=False)
+    assert _read(os.path.join(out, R.RESULTS_FILE)) == _read(os.path.join(finished, R.RESULTS_FILE))
+
+
+def test_an_interrupted_stage_needs_resume(finished, tmp_path, capsys):
+    out = str(tmp_path / "copy")
+    shutil.copytree(finished, out)
+    # manager_cem as if killed after its last checkpoint: checkpoints, no result.
+    os.remove(os.path.join(out, "manager_cem", S.RESULT))
+    os.remove(os.path.join(out, "evaluation", S.RESULT))
+    assert main(["run", "--preset", "smoke", "--out", out, "--quiet"]) == 2
+    assert "--resume" in capsys.readouterr().err
+    assert main(["run", "--preset", "smoke", "--out", out, "--quiet", "--resume"]) == 0
+    assert _read(os.path.join(out, R.RESULTS_FILE)) == _read(os.path.join(finished, R.RESULTS_FILE))
+
+
+def test_another_preset_in_the_same_folder_is_refused(finished, capsys):
+    assert main(["run", "--preset", "quick", "--out", finished, "--quiet"]) == 2
+    assert "preset" in capsys.readouterr().err
+
+
+def test_eval_on_a_task_file_with_a_bad_line(finished, adapt_path, tmp_path, capsys):
+    with open(adapt_path) as fp:
+        lines = fp.read().splitlines()[:3]
+    bad = json.dumps({"goal": "golden unicorn", "commands": []})
+    tasks = tmp_path / "tasks.jsonl"
+    tasks.write_text("\n".join(lines + [bad, "not json"]) + "\n")
+    out = str(tmp_path / "eval")
+    assert main(["eval", "--checkpoint", finished, "--tasks", str(tasks), "--out", out]) == 0
+    captured = capsys.readouterr()
+    assert "golden unicorn" in captured.err and "tasks.jsonl:5: not JSON" in captured.err
+    with open(os.path.join(out, "tasks_games.jsonl")) as fp:
+        rows = [json.loads(line) for line in fp]
+    assert len(rows) == 3 and all("adapt_gpt35_success" in r for r in rows)
+    assert "3 games" in captured.out
+
+
+def test_eval_refuses_an_unfinished_run(tmp_path, capsys):
+    assert main(["eval", "--checkpoint", str(tmp_path), "--tasks", __file__]) == 2
+    assert "not a run folder" in capsys.readouterr().err
+
+
+def test_trace_prints_the_game_as_the_appendix(finished, capsys):
+    assert main(["trace", "--checkpoint", finished, "--game", "1"]) == 0
+    text = capsys.readouterr().out
+    assert text.startswith("Final goal: ") and "Available commands:" in text
+    assert "Policy inference:" in text and "Outcome: goal" in text
+    assert main(["trace", "--checkpoint", finished, "--game", "99"]) == 2
