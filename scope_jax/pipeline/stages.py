@@ -735,13 +735,11 @@ def _phi0_starts(dataset: Dataset, world, n: int, seed: int, split_name: str = H
     rows = corpus.phi0(split, decomposition, state_form="counts")
     candidates = np.arange(rows["goal"].shape[0])
     if exclude_held:
-        held_counts = rows["state"]
-        dense = np.zeros_like(held_counts)
-        for j in range(rows["subgoal_items"].shape[1]):
-            item = rows["subgoal_items"][:, j]
-            ok = item >= 0
-            dense[np.nonzero(ok)[0], item[ok]] = rows["subgoal_counts"][ok, j]
-        candidates = candidates[~np.all(held_counts >= dense, -1)]
+        # f_sg on the sparse subgoal: every listed item held in at least its count.
+        items = rows["subgoal_items"]
+        held_counts = np.take_along_axis(rows["state"], np.maximum(items, 0), 1)
+        reached = np.all((items < 0) | (held_counts >= rows["subgoal_counts"]), -1)
+        candidates = candidates[~reached]
     pick = candidates[_subset(candidates.size, n, seed)]
     rows = {k: v[pick] for k, v in rows.items()}
     demos = split.demos
