@@ -142,10 +142,18 @@ def _run(args) -> int:
     from scope_jax.training.checkpoint import CheckpointMismatchError
 
     out = args.out or f"runs/{args.preset}-{args.subgoals}-seed{args.seed}"
+    if args.coordinator is not None:
+        from scope_jax.parallel import initialize_distributed
+
+        if args.num_processes is None or args.process_id is None:
+            print("error: --coordinator needs --num-processes and --process-id", file=sys.stderr)
+            return 2
+        initialize_distributed(args.coordinator, args.num_processes, args.process_id)
     try:
         result = run_pipeline(args.preset, out, args.seed, args.subgoals, resume=args.resume,
-                              progress=not args.quiet)  # fmt: skip
-    except (InterruptedStageError, StageMismatchError, CheckpointMismatchError) as error:
+                              progress=not args.quiet, devices=args.devices)  # fmt: skip
+    except (InterruptedStageError, StageMismatchError, CheckpointMismatchError,
+            ValueError) as error:  # fmt: skip
         print(f"error: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
@@ -234,8 +242,9 @@ def _trace(args) -> int:
         models = S._rollout_models(run.config, rl._width(run.config, task.commands))
         key = jax.random.fold_in(jax.random.key(0), 100 + S._STAGE_DOMAIN["evaluation"])
         evaluate = final_eval.agent_evaluate(
-            models, world, tokenizer.tables, run.budget.subgoal_budget, run.budget.rollout_steps
-        )
+            models, world, tokenizer.tables, run.budget.subgoal_budget,
+            run.budget.rollout_steps, run.budget.decomposition,
+        )  # fmt: skip
         trace = evaluate(run.agent, key, task)
         print(final_eval.format_trace(trace, task, 0, tokenizer, book))
         return 0
@@ -338,6 +347,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="continue a stage that was interrupted, from its checkpoints",
     )
     run.add_argument("--quiet", action="store_true", help="no progress bars")
+    run.add_argument("--devices", type=_positive_int, default=None,
+                     help="data parallel over the first N devices (batches and CEM rollouts "
+                     "split, parameters replicated; default: one device, no mesh); on a "
+                     "CPU, XLA_FLAGS=--xla_force_host_platform_device_count=N gives N")  # fmt: skip
+    multi = run.add_argument_group("several hosts (jax.distributed.initialize)")
+    multi.add_argument("--coordinator", help="address:port of process 0")
+    multi.add_argument("--num-processes", type=_positive_int, help="processes in all")
+    multi.add_argument("--process-id", type=int, help="this process's index, from 0")
     run.set_defaults(func=_run)
 
     evaluate = sub.add_parser("eval", help="evaluate a finished run's agent on a task file")

@@ -91,3 +91,18 @@ def test_params_reports_the_paper_preset_near_11_04_million(capsys):
     assert abs(counts["total"] / 11.04e6 - 1) < 0.10
     assert main(["params", "--preset", "quick"]) == 0
     assert "total" in capsys.readouterr().out
+
+
+def test_run_names_too_many_devices_before_doing_any_work(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["run", "--preset", "smoke", "--out", str(out), "--devices", "64"]) == 2
+    assert "--devices 64: this process sees 1 device(s)" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_run_help_lists_devices_and_the_multi_host_entry(capsys):
+    with pytest.raises(SystemExit):
+        main(["run", "--help"])
+    text = capsys.readouterr().out
+    for option in ("--devices", "--coordinator", "--num-processes", "--process-id"):
+        assert option in text

@@ -588,6 +588,13 @@ def test_remapped_variant_shows_remapped_names_and_checks_true_ones(book, world,
         assert (shown_row != true_row).any() == (perm[item] != item)
     if p == 1.0:
         assert (remapped.shown != remapped.subgoals).any(axis=1).all()
+    # The manager's proposals are unmapped the same way before completion is checked.
+    mapping = sg.shown_to_true(f"remap-{p}", world.n_items)
+    for true_row, shown_row in zip(remapped.subgoals, remapped.shown, strict=True):
+        unmapped = np.zeros_like(shown_row)
+        np.add.at(unmapped, mapping, shown_row)
+        np.testing.assert_array_equal(unmapped, true_row)
+    assert sg.shown_to_true("llm", world.n_items) is None
 
 
 def test_registry_names_and_unknown_name(book, world):

@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from scope_jax import parallel
 from scope_jax.agents import policies, rollout
 from scope_jax.agents.exploration import random_action_tokens, random_subgoal
 from scope_jax.env import core
@@ -250,12 +251,14 @@ def employee_episode(models, world, tables, config: CEMConfig, agent, key, start
     )  # fmt: skip
 
 
-def manager_episode(models, world, tables, config: CEMConfig, agent, key, start: TaskStarts):
+def manager_episode(models, world, tables, config: CEMConfig, agent, key, start: TaskStarts,
+                    shown_to_true=None):  # fmt: skip
     """One manager episode in the MWM: each subgoal is an employee episode in the EWM."""
     state = _task_state(world, start.goal, start.commands,
                         jnp.zeros(world.n_items, jnp.int32))  # fmt: skip
-    propose = exploring_manager(policies.manager_fn(models, agent, tables), world, tables,
-                                config.exploration, models.length)  # fmt: skip
+    propose = exploring_manager(policies.manager_fn(models, agent, tables,
+                                                    shown_to_true=shown_to_true),
+                                world, tables, config.exploration, models.length)  # fmt: skip
     employee = policies.employee_fn(models, agent, tables, greedy=config.greedy_employee)
     return rollout.manager_rollout(
         key, propose, employee, policies.ewm_transition(models, agent, world, tables), state,
@@ -311,12 +314,12 @@ def employee_collector(models, world: World, tables: Tables, config: CEMConfig):
     return collect
 
 
-def manager_collector(models, world: World, tables: Tables, config: CEMConfig):
+def manager_collector(models, world: World, tables: Tables, config: CEMConfig,
+                      shown_to_true=None):  # fmt: skip
     def collect(agent, key, batch: TaskStarts):
         keys = jax.random.split(key, batch.goal.shape[0])
-        traces = jax.vmap(lambda k, b: manager_episode(models, world, tables, config, agent, k, b))(
-            keys, batch
-        )
+        traces = jax.vmap(lambda k, b: manager_episode(models, world, tables, config, agent, k, b,
+                                                       shown_to_true))(keys, batch)  # fmt: skip
         metrics = {
             "success": jnp.mean(traces.success),
             "subgoal_success": jnp.sum(traces.reached) / jnp.maximum(jnp.sum(traces.active), 1),
@@ -342,20 +345,31 @@ def manager_collector(models, world: World, tables: Tables, config: CEMConfig):
 # ---------------------------------------------------------------------------------------
 
 
-def make_iteration(models, world: World, tables: Tables, config: CEMConfig, role: str):
+def make_iteration(models, world: World, tables: Tables, config: CEMConfig, role: str,
+                   mesh=None, shown_to_true=None):  # fmt: skip
     """`(init, iteration)` for `role` "employee" (CEM in the EWM) or "manager" (in the MWM).
 
     `init(policy_params) -> CEMState`; `iteration(state, agent, key, starts) -> (state,
     metrics)`, pure and jittable, `agent` the `AgentParams` whose other members are frozen.
     `iteration.learn(state, agent, key, success, active, tuples_fn)` is steps 2-5 alone
-    (the Python-loop reference implementation in the tests calls it)."""
+    (the Python-loop reference implementation in the tests calls it).
+
+    With a `mesh` (`scope_jax.parallel`), the rollouts and each update's drawn rows are
+    split over its devices along the batch axis and everything else is replicated: the
+    same program, partitioned by XLA, equal to one device's to float tolerance.
+    `shown_to_true` ([I], manager only): the remap-p variants' name mapping, so that the
+    MWM checks completion on the true subgoal (`policies.manager_fn`)."""
     if role not in ("employee", "manager"):
         raise ValueError(f"unknown CEM role {role!r}; valid: employee, manager")
+    if mesh is not None:
+        parallel.check_divisible(config.n_rollouts, mesh, "n_rollouts")
+        parallel.check_divisible(config.batch_size, mesh, "the CEM batch_size")
     policy = getattr(models, role)
     optimizer = policy_optimizer(config, policy.config)
-    collect = (employee_collector if role == "employee" else manager_collector)(
-        models, world, tables, config
-    )
+    if role == "employee":
+        collect = employee_collector(models, world, tables, config)
+    else:
+        collect = manager_collector(models, world, tables, config, shown_to_true)
     n_replay = int(round(config.replay_share * config.batch_size))
 
     def init(policy_params) -> CEMState:
@@ -389,6 +403,7 @@ def make_iteration(models, world: World, tables: Tables, config: CEMConfig, role
                 ), buffer, fresh,
             )  # fmt: skip
             row_weight = jnp.where(from_buffer, buf_ok, fresh_ok).astype(jnp.float32)
+            rows, row_weight = parallel.constrain_batch((rows, row_weight), mesh)
             inputs = rows.inputs(agent.command_latents)
             loss, grads = jax.value_and_grad(loss_fn)(params, inputs, rows.tokens, row_weight,
                                                       k_loss)  # fmt: skip
@@ -403,6 +418,7 @@ def make_iteration(models, world: World, tables: Tables, config: CEMConfig, role
             update, (state.params, state.opt_state),
             jax.random.split(k_updates, config.updates_per_rollout),
         )  # fmt: skip
+        params, opt_state = parallel.constrain_replicated((params, opt_state), mesh)
         tau = config.ema_tau
         ema = jax.tree.map(lambda e, p: (1 - tau) * e + tau * p, state.ema, params)
         new_state = CEMState(params=params, ema=ema, opt_state=opt_state, buffer=buffer,
@@ -420,7 +436,7 @@ def make_iteration(models, world: World, tables: Tables, config: CEMConfig, role
     def iteration(state: CEMState, agent, key, starts):
         k_pick, k_roll, k_learn = jax.random.split(key, 3)
         pick = jax.random.randint(k_pick, (config.n_rollouts,), 0, starts.goal.shape[0])
-        batch = jax.tree.map(lambda x: x[pick], starts)
+        batch = parallel.constrain_batch(jax.tree.map(lambda x: x[pick], starts), mesh)
         rollout_agent = agent.replace(**{role: state.ema})
         success, active, tuples_fn, roll_metrics = collect(rollout_agent, k_roll, batch)
         state, metrics = learn(state, agent, k_learn, success, active, tuples_fn)

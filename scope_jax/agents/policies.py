@@ -141,6 +141,7 @@ def employee_fn(models: Models, params: AgentParams, tables: Tables, greedy: boo
         tokens = _decode(models.employee, params.employee, key, inputs, greedy)
         return tokens, parse_action(tables, tokens)
 
+    act.deterministic = greedy  # the key is unused: a retry would repeat the action
     return act
 
 
@@ -164,6 +165,18 @@ def manager_fn(
         else:
             true = jnp.zeros_like(seen).at[shown_to_true].add(seen)
         return tokens, seen, true, ok
+
+    return propose
+
+
+def fixed_sequence_manager(models: Models, tables: Tables):
+    """The manager of a fixed subgoal sequence (`rollout.manager_rollout(proposals=...)`):
+    it proposes the given subgoal whatever it sees, rendered as text for the trace."""
+
+    def propose(key, view: AgentView, fixed):
+        del key, view
+        tokens = render_counts(tables, fixed, models.length)
+        return tokens, fixed, fixed, jnp.any(fixed > 0)
 
     return propose
 

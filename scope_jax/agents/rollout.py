@@ -95,8 +95,14 @@ def employee_rollout(
     true_subgoal,
     max_steps: int = 8,
     retry: bool = True,
+    skip_done: bool = False,
 ) -> EmployeeTrace:
-    """The employee pursues one subgoal for at most `max_steps` steps."""
+    """The employee pursues one subgoal for at most `max_steps` steps.
+
+    `skip_done`: steps after the subgoal is reached are skipped with `lax.cond` (a real
+    saving for one unbatched episode; under vmap a cond computes both branches and was
+    measured ~7x slower than computing and masking, so batched callers leave it off).
+    The trace is the same either way."""
 
     def attempt(key, prev, current):
         k_act, k_env = jax.random.split(key)
@@ -111,11 +117,14 @@ def employee_rollout(
         next_state, valid = transition(k_env, prev, current, action, tokens)
         return view, tokens, next_state, valid
 
-    def body(carry, key):
-        prev, current, done, steps, invalid = carry
+    # A greedy employee (`deterministic`) would retry with the very same action, so its
+    # retry is the first attempt again: the same trace, half the network calls.
+    deterministic = bool(getattr(employee, "deterministic", False))
+
+    def live(prev, current, key):
         k_first, k_second = jax.random.split(key)
         view, tokens, next_state, valid = attempt(k_first, prev, current)
-        if retry:
+        if retry and not deterministic:
             view2, tokens2, next2, valid2 = attempt(k_second, prev, current)
             again = ~valid
             pick = lambda a, b: jnp.where(again, b, a)  # noqa: E731
@@ -124,10 +133,32 @@ def employee_rollout(
             next_state = jax.tree.map(pick, next_state, next2)
             valid = pick(valid, valid2)
         else:
-            again = jnp.bool_(False)
+            again = ~valid if retry else jnp.bool_(False)
+        return view, tokens, next_state, valid, again
+
+    def idle(prev, current, key):
+        # After the subgoal is reached nothing is computed (a real skip for one game; a
+        # select under vmap): the outputs of an inactive step are zeros / False.
+        shapes = jax.eval_shape(live, prev, current, key)
+        view = AgentView(counts=held(current), prev_counts=held(prev), target=seen_subgoal,
+                         goal=current.task.goal, commands=current.task.commands)  # fmt: skip
+        tokens = jnp.zeros(shapes[1].shape, shapes[1].dtype)
+        return view, tokens, current, jnp.bool_(False), jnp.bool_(False)
+
+    def body(carry, key):
+        prev, current, done, steps, invalid = carry
+        if skip_done:
+            view, tokens, next_state, valid, again = jax.lax.cond(
+                done, idle, live, prev, current, key
+            )  # fmt: skip
+        else:
+            view, tokens, next_state, valid, again = live(prev, current, key)
         active = ~done
+        valid = valid & active
+        again = again & active
+        tokens = jnp.where(active, tokens, 0)
         attempts = 1 + again.astype(jnp.int32)
-        failures = again.astype(jnp.int32) + (~valid).astype(jnp.int32)
+        failures = again.astype(jnp.int32) + (active & ~valid).astype(jnp.int32)
         keep = lambda new, old: jnp.where(active, new, old)  # noqa: E731
         # s_{t-1} is the state one step ago, whether or not that step's action was valid
         # (as in the dataset's two-state context).
@@ -141,7 +172,7 @@ def employee_rollout(
             steps + jnp.where(active, attempts, 0),
             invalid + jnp.where(active, failures, 0),
         )
-        return carry, (view, tokens, valid, again & active, active)
+        return carry, (view, tokens, valid, again, active)
 
     already = f_sg(held(state), true_subgoal)
     init = (prev_state, state, already, jnp.int32(0), jnp.int32(0))
@@ -196,13 +227,24 @@ def manager_rollout(
     budget: int = 10,
     employee_steps: int = 8,
     retry: bool = True,
+    skip_done: bool = False,
+    proposals: jnp.ndarray | None = None,
 ) -> ManagerTrace:
     """Manager proposes, employee acts, until the goal item is held or `budget` subgoals
     have been proposed. With the true env as `transition` this is the hierarchical
-    evaluation; with the EWM it is a rollout in the manager world model."""
-    goal = state.task.goal
+    evaluation; with the EWM it is a rollout in the manager world model.  `skip_done`: as in
+    `employee_rollout`, for one unbatched game.
 
-    def body(carry, key):
+    `proposals` ([budget, I], optional): a fixed subgoal sequence (the paper's "without
+    manager RL" row); proposal k is passed to `manager(key, view, proposals[k])`, which
+    then only renders it (`policies.fixed_sequence_manager`)."""
+    goal = state.task.goal
+    scripted = proposals is not None
+    if not scripted:
+        proposals = jnp.zeros((budget, 0), jnp.int32)
+
+    def body(carry, step_input):
+        key, fixed = step_input
         prev, current, done, steps, invalid = carry
         k_manager, k_employee = jax.random.split(key)
         view = AgentView(
@@ -212,12 +254,30 @@ def manager_rollout(
             goal=goal,
             commands=current.task.commands,
         )
-        tokens, seen, true, ok = manager(k_manager, view)
-        trace = employee_rollout(
-            k_employee, employee, transition, current, prev, seen, true,
-            employee_steps, retry,
-        )  # fmt: skip
+
+        def live(view, current, prev):
+            if scripted:
+                tokens, seen, true, ok = manager(k_manager, view, fixed)
+            else:
+                tokens, seen, true, ok = manager(k_manager, view)
+            trace = employee_rollout(
+                k_employee, employee, transition, current, prev, seen, true,
+                employee_steps, retry, skip_done,
+            )  # fmt: skip
+            return tokens, ok, trace
+
+        def idle(view, current, prev):
+            # The goal is held: no proposal, no employee episode (skipped for one game).
+            shapes = jax.eval_shape(live, view, current, prev)
+            return jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+
+        if skip_done:
+            tokens, ok, trace = jax.lax.cond(done, idle, live, view, current, prev)
+        else:
+            tokens, ok, trace = live(view, current, prev)
         active = ~done
+        ok = ok & active
+        tokens = jnp.where(active, tokens, 0)
         run = active & ok
         keep = lambda new, old: jnp.where(run, new, old)  # noqa: E731
         new_current = jax.tree.map(keep, trace.final_state, current)
@@ -238,7 +298,7 @@ def manager_rollout(
     start_done = held(state)[goal] > 0
     init = (state, state, start_done, jnp.int32(0), jnp.int32(0))
     (_, final, done, steps, invalid), outputs = jax.lax.scan(
-        body, init, jax.random.split(key, budget)
+        body, init, (jax.random.split(key, budget), proposals[:budget])
     )
     views, tokens, ok, reached, active, episode = outputs
     return ManagerTrace(

@@ -236,6 +236,14 @@ def remap_counts(subgoal, permutation) -> jnp.ndarray:
     return jnp.take(jnp.asarray(subgoal), inverse, axis=-1)
 
 
+def shown_to_true(decomposition: str, n_items: int) -> np.ndarray | None:
+    """[I] the true item behind each item name the agents see under `decomposition`
+    (`policies.manager_fn(shown_to_true=...)`), or None where names are not remapped."""
+    if not decomposition.startswith("remap-"):
+        return None
+    return np.argsort(remap_permutation(n_items, float(decomposition.split("-", 1)[1])))
+
+
 def unmap_counts(shown, permutation) -> jnp.ndarray:
     """The true subgoal behind a shown (remapped) one: the inverse of `remap_counts`; this
     is what completion must be checked on."""

@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from scope_jax.agents import cem, policies
+from scope_jax.data.subgoals import shown_to_true
 from scope_jax.env.tasks import load_task_file
 from scope_jax.env.types import Task
 from scope_jax.evaluation.hierarchical import make_evaluate, summarize
@@ -59,14 +60,18 @@ def as_task(starts: cem.TaskStarts) -> Task:
 
 
 @M.cached_by_identity
-def agent_evaluate(models, world, tables, subgoal_budget: int, employee_steps: int):
+def agent_evaluate(models, world, tables, subgoal_budget: int, employee_steps: int,
+                   decomposition: str = S.DECOMPOSITION):  # fmt: skip
     """Jitted `evaluate(agent, key, task) -> ManagerTrace`: greedy manager and employee in
     the true env. The agent's parameters are an argument, so evaluating other parameters
-    of the same shapes (before / after a stage) reuses the compiled program."""
+    of the same shapes (before / after a stage) reuses the compiled program.  Under a
+    remap-p `decomposition` the manager's proposals are unmapped for the completion check."""
+    mapping = shown_to_true(decomposition, world.n_items)
 
     def evaluate(agent, key, task):
         run = make_evaluate(
-            world, policies.manager_fn(models, agent, tables, greedy=True),
+            world, policies.manager_fn(models, agent, tables, greedy=True,
+                                       shown_to_true=mapping),
             policies.employee_fn(models, agent, tables, greedy=True), subgoal_budget,
             employee_steps,
         )  # fmt: skip
@@ -76,10 +81,12 @@ def agent_evaluate(models, world, tables, subgoal_budget: int, employee_steps: i
 
 
 def evaluate_games(models, agent, world, tables, task: Task, key, subgoal_budget: int,
-                   employee_steps: int, single_games: int = 4):  # fmt: skip
+                   employee_steps: int, single_games: int = 4,
+                   decomposition: str = S.DECOMPOSITION):  # fmt: skip
     """(summary with timings, trace) of the agent on a batch of games: compiled ahead of
     time (its own figure), then one timed batched run and a few timed single games."""
-    evaluate = agent_evaluate(models, world, tables, subgoal_budget, employee_steps)
+    evaluate = agent_evaluate(models, world, tables, subgoal_budget, employee_steps,
+                              decomposition)  # fmt: skip
     n = int(task.goal.shape[0])
     t0 = time.perf_counter()
     compiled = evaluate.lower(agent, key, task).compile()
@@ -213,7 +220,8 @@ def run_evaluation(config, dataset, out: str, seed: int, budget: S.Budget = rl.D
     metrics: dict = {"sets": {}, "load_errors": load_errors}
     for set_name, (task, meta) in sets.items():
         summary, trace = evaluate_games(models, agent, world, tokenizer.tables, task, key,
-                                        budget.subgoal_budget, budget.rollout_steps)  # fmt: skip
+                                        budget.subgoal_budget, budget.rollout_steps,
+                                        decomposition=budget.decomposition)  # fmt: skip
         rows = game_rows(trace, meta)
         _write_jsonl(os.path.join(folder, f"{set_name}_games.jsonl"), rows)
         n = len(rows)
@@ -285,7 +293,8 @@ def evaluate_file(run: TrainedRun, path: str, key_seed: int = 0):
     key = jax.random.fold_in(jax.random.key(key_seed), 100 + S._STAGE_DOMAIN["evaluation"])
     b = run.budget
     summary, trace = evaluate_games(models, run.agent, world, tokenizer.tables, task, key,
-                                    b.subgoal_budget, b.rollout_steps)  # fmt: skip
+                                    b.subgoal_budget, b.rollout_steps,
+                                    decomposition=b.decomposition)  # fmt: skip
     rows = game_rows(trace, meta)
     if all("adapt_gpt35_success" in m for m in meta):
         summary["adapt_gpt35_success"] = float(np.mean([m["adapt_gpt35_success"] for m in meta]))

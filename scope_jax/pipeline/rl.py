@@ -30,8 +30,10 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
+from scope_jax import parallel
 from scope_jax.agents import cem, policies
 from scope_jax.agents.rollout import held
+from scope_jax.data.subgoals import shown_to_true
 from scope_jax.evaluation.hierarchical import summarize
 from scope_jax.models.policy import init_decoder_from_autoencoder
 from scope_jax.pipeline import metrics as M
@@ -85,6 +87,10 @@ def run_cem(folder: str, iteration, state: cem.CEMState, agent, starts, iteratio
             )
         state = restored
         _keep_records_upto(metrics_path, int(state.iteration))
+    # On a mesh (`parallel.use_mesh`) the state, agent and start table are replicated and
+    # the iteration splits its rollouts over the devices itself.
+    mesh = parallel.current_mesh()
+    state, agent, starts = parallel.replicate((state, agent, starts), mesh)
     step = jax.jit(iteration)
     base = jax.random.fold_in(jax.random.key(seed), 7919)
     history = _read_records(metrics_path)
@@ -196,7 +202,9 @@ def train_employee_cem(config, dataset, out: str, seed: int, budget: S.Budget = 
     models = S._rollout_models(config, _width(config, train_starts.commands,
                                               held_starts.commands))  # fmt: skip
     cem_config = budget.employee_cem
-    init, iteration = cem.make_iteration(models, world, tables, cem_config, "employee")
+    init, iteration = cem.make_iteration(
+        models, world, tables, cem_config, "employee", mesh=parallel.current_mesh()
+    )
     start_state = init(imitation)
     done = S._finished(folder, identity)
     if done is not None:
@@ -376,7 +384,8 @@ def hierarchical_success(models, agent, world, tables, tasks: cem.TaskStarts, ke
     """Greedy manager and employee in the true env on `tasks`: the paper's metrics."""
     from scope_jax.pipeline.final_eval import agent_evaluate, as_task
 
-    evaluate = agent_evaluate(models, world, tables, budget.subgoal_budget, budget.rollout_steps)
+    evaluate = agent_evaluate(models, world, tables, budget.subgoal_budget, budget.rollout_steps,
+                              budget.decomposition)  # fmt: skip
     return summarize(evaluate(agent, key, as_task(tasks)))
 
 
@@ -398,7 +407,10 @@ def train_manager_cem(config, dataset, out: str, seed: int, budget: S.Budget = D
     models = S._rollout_models(config, _width(config, train_tasks.commands, held_tasks.commands))
     cem_config = dataclasses.replace(budget.manager_cem, max_steps=budget.rollout_steps,
                                      subgoal_budget=budget.subgoal_budget)  # fmt: skip
-    init, iteration = cem.make_iteration(models, world, tables, cem_config, "manager")
+    init, iteration = cem.make_iteration(
+        models, world, tables, cem_config, "manager", mesh=parallel.current_mesh(),
+        shown_to_true=shown_to_true(budget.decomposition, world.n_items),
+    )  # fmt: skip
     start_state = init(imitation)
     done = S._finished(folder, identity)
     if done is not None:

@@ -26,6 +26,7 @@ import time
 
 import jax
 
+from scope_jax import parallel
 from scope_jax.agents import cem
 from scope_jax.pipeline import stages as S
 
@@ -109,6 +110,20 @@ def _run_identity(preset: str, seed: int, subgoals: str) -> dict:
             "model_preset": p.model_preset}  # fmt: skip
 
 
+def _check_share(share_from: str, identity: dict) -> None:
+    path = os.path.join(share_from, RUN_FILE)
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"share_from {share_from!r} holds no run ({RUN_FILE} missing)")
+    with open(path) as fp:
+        found = json.load(fp)
+    differing = sorted(k for k in identity if k != "subgoals" and found.get(k) != identity[k])
+    if differing:
+        raise S.StageMismatchError(
+            f"share_from {share_from!r} is a run with another {', '.join(differing)} "
+            f"({found}); only runs of the same preset and seed can share stages"
+        )
+
+
 def check_preset(preset: str) -> RunPreset:
     if preset not in RUN_PRESETS:
         raise ValueError(f"unknown run preset {preset!r}; choose one of {', '.join(RUN_PRESETS)}")
@@ -119,8 +134,9 @@ def run_budget(preset: str, subgoals: str) -> S.Budget:
     return dataclasses.replace(check_preset(preset).budget, decomposition=subgoals)
 
 
-def prepare_dataset(out: str, preset: str, seed: int, subgoals: str, progress: bool = True):
-    """The run's dataset: loaded from `<out>/data` if there, else generated there."""
+def prepare_dataset(out: str, preset: str, seed: int, subgoals, progress: bool = True):
+    """The run's dataset: loaded from `<out>/data` if there, else generated there with the
+    decomposition(s) `subgoals` (a name or a sequence of names)."""
     from scope_jax.data.dataset import PRESETS, build_dataset, load_dataset, save_dataset
 
     path = os.path.join(out, "data")
@@ -134,24 +150,60 @@ def prepare_dataset(out: str, preset: str, seed: int, subgoals: str, progress: b
     total = n_train + sizes.n_valid + sizes.n_test
     with tqdm(total=total, unit="traj", desc="data", disable=not progress) as bar:
         dataset = build_dataset(
-            sizes.config, seed, n_train, sizes.n_valid, sizes.n_test, [subgoals],
+            sizes.config, seed, n_train, sizes.n_valid, sizes.n_test,
+            [subgoals] if isinstance(subgoals, str) else list(subgoals),
             preset=p.data_preset, progress=lambda kept, _: bar.update(kept - bar.n),
         )  # fmt: skip
     save_dataset(dataset, path)
     return load_dataset(path)
 
 
+# The stages whose results do not depend on the decomposition (the dataset's trajectories
+# and texts, the autoencoder, the EWM: their identities hold no `decomposition`), so that
+# runs of several variants can share one copy (`share_from`).
+SHAREABLE = ("data", "autoencoder", "ewm")
+
+
+def link_shared(out: str, share_from: str) -> list[str]:
+    """Link `<out>/{data,autoencoder,ewm}` to `share_from`'s (a run of the same preset and
+    seed, whose dataset holds this run's decomposition): the linked stages are then found
+    finished and skipped.  A part already in `out` is left alone; returns the linked ones."""
+    linked = []
+    for part in SHAREABLE:
+        source, target = os.path.join(share_from, part), os.path.join(out, part)
+        if os.path.lexists(target) or not os.path.exists(source):
+            continue
+        os.symlink(os.path.relpath(source, out), target)
+        linked.append(part)
+    return linked
+
+
 def run_pipeline(preset: str = "quick", out: str = "runs/quick", seed: int = 0,
                  subgoals: str = S.DECOMPOSITION, resume: bool = False,
-                 progress: bool = True) -> dict:  # fmt: skip
-    """Run (or skip, when finished) every stage; write results.json / results.md."""
+                 progress: bool = True, dataset_subgoals=None,
+                 share_from: str | None = None, devices: int | None = None) -> dict:  # fmt: skip
+    """Run (or skip, when finished) every stage; write results.json / results.md.
+
+    `dataset_subgoals`: the decompositions a freshly generated dataset stores (default:
+    `subgoals` only); several let other variants share it.  `share_from`: a run folder
+    whose data, autoencoder and EWM this run links to instead of rebuilding (`link_shared`);
+    its run must have the same preset and seed.  `devices`: train data parallel over the
+    first N devices (`scope_jax.parallel`); results then match one device's to float
+    tolerance, not bit for bit."""
     from scope_jax.data.subgoals import DECOMPOSITIONS
 
     check_preset(preset)
     if subgoals not in DECOMPOSITIONS:
         raise ValueError(f"unknown subgoals {subgoals!r}; valid: {', '.join(DECOMPOSITIONS)}")
+    dataset_subgoals = [subgoals] if dataset_subgoals is None else list(dataset_subgoals)
+    if subgoals not in dataset_subgoals:
+        raise ValueError(f"dataset_subgoals {dataset_subgoals} must include {subgoals!r}")
+    mesh = None if devices is None else parallel.make_mesh(devices)  # fail before any work
     os.makedirs(out, exist_ok=True)
     identity = _run_identity(preset, seed, subgoals)
+    if share_from is not None:
+        _check_share(share_from, identity)
+        link_shared(out, share_from)
     run_path = os.path.join(out, RUN_FILE)
     if os.path.exists(run_path):
         with open(run_path) as fp:
@@ -173,21 +225,30 @@ def run_pipeline(preset: str = "quick", out: str = "runs/quick", seed: int = 0,
         )
     began = time.perf_counter()
     t0 = time.perf_counter()
-    dataset = prepare_dataset(out, preset, seed, subgoals, progress)
+    dataset = prepare_dataset(out, preset, seed, dataset_subgoals, progress)
+    if subgoals not in dataset.manifest.get("decompositions", [subgoals]):
+        raise ValueError(
+            f"the dataset in {out}/data has no {subgoals!r} subgoals (it has "
+            f"{', '.join(dataset.manifest['decompositions'])}); build it with "
+            f"dataset_subgoals including {subgoals!r}"
+        )
     data_s = time.perf_counter() - t0
     config = S.pipeline_config(check_preset(preset).model_preset)
     budget = run_budget(preset, subgoals)
     functions = S.stage_functions()
     results = {}
-    for name in S.STAGES:
-        if progress:
-            print(f"[{name}]", flush=True)
-        results[name] = functions[name](config, dataset, out, seed, budget, progress=progress)
+    with parallel.use_mesh(mesh):
+        for name in S.STAGES:
+            if progress:
+                print(f"[{name}]", flush=True)
+            results[name] = functions[name](config, dataset, out, seed, budget,
+                                            progress=progress)  # fmt: skip
     timings = {"data": data_s, **{k: r.wall_s for k, r in results.items()},
                "skipped": [k for k, r in results.items() if r.skipped],
                "total_this_call": time.perf_counter() - began,
                "machine": f"{platform.machine()}, {os.cpu_count()} cores, "
-                          f"jax {jax.__version__} on {jax.default_backend()}"}  # fmt: skip
+                          f"jax {jax.__version__} on {jax.default_backend()}",
+               "devices": 1 if mesh is None else int(mesh.devices.size)}  # fmt: skip
     timings["evaluation_sets"] = {
         name: {k: v for k, v in figures.items() if k not in strip_timings(figures)}
         for name, figures in (_get(results["evaluation"].metrics, "sets") or {}).items()

@@ -178,6 +178,10 @@ for _i, _stage in enumerate(STAGES[1:], 1):
     _BUDGET_FIELDS[_stage] = tuple(dict.fromkeys(
         sum((_BUDGET_FIELDS[s] for s in STAGES[: _i + 1]), ())
     ))  # fmt: skip
+# The EWM reads (commands, two states, action) and their validity, never a subgoal: its
+# result does not depend on the decomposition, so variants of one dataset share it
+# (`run.link_shared`).
+_BUDGET_FIELDS["ewm"] = tuple(f for f in _BUDGET_FIELDS["ewm"] if f != "decomposition")
 
 
 def _identity(stage, config: ModelsConfig, dataset, seed, budget, model_config) -> dict:

@@ -91,6 +91,14 @@ def latest_checkpoint_step(directory) -> int | None:
         return manager.latest_step()
 
 
+def checkpoint_steps(directory) -> list[int]:
+    """The steps kept in `directory` (oldest first; empty when there is none)."""
+    if not os.path.isdir(directory):
+        return []
+    with _manager(directory) as manager:
+        return sorted(int(s) for s in manager.all_steps())
+
+
 def read_checkpoint_meta(directory, step: int | None = None) -> dict[str, Any]:
     """The JSON metadata (config, vocabulary, extra) of a step (default: the latest)."""
     step = latest_checkpoint_step(directory) if step is None else step

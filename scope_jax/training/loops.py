@@ -21,6 +21,7 @@ import jax
 import numpy as np
 from tqdm.auto import tqdm
 
+from scope_jax import parallel
 from scope_jax.training.checkpoint import (
     CheckpointMismatchError,
     latest_checkpoint_step,
@@ -158,6 +159,12 @@ def fit(
             checkpoint_dir, state, config=training.config, vocabulary=vocabulary, extra=extra
         )
 
+    # Data parallel on a mesh (`parallel.use_mesh`): batches split over the devices, the
+    # state replicated; XLA reduces the gradients.  No mesh: one device, the same code.
+    mesh = parallel.current_mesh()
+    if mesh is not None:
+        parallel.check_divisible(batch_size, mesh, "the batch size")
+        state = parallel.replicate(state, mesh)
     history: list[dict] = []
     start = int(state.step)
     batches, batches_epoch = None, -1
@@ -169,6 +176,7 @@ def fit(
             if epoch != batches_epoch:
                 batches, batches_epoch = epoch_batches(seed, epoch, n, batch_size), epoch
             batch = {k: np.asarray(v[batches[index]]) for k, v in data.items()}
+            batch = parallel.shard_batch(batch, mesh)
             state, metrics = training.train_step(state, batch, step_key(seed, step))
             metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
             for k, v in metrics.items():
