@@ -1,5 +1,9 @@
 import atexit
+import json
+import os
 import shutil
+import subprocess
+import sys
 import tempfile
 
 import jax
@@ -58,3 +62,31 @@ def adapt_path():
     if not os.path.exists(path):
         pytest.skip(f"ADaPT task file not found at {path}")
     return path
+
+
+# The 4-device check of tests/test_parallel.py runs in its own process (the device count
+# is fixed when JAX starts) and is mostly XLA compilation on one core: started as soon as
+# collection selects it, it runs beside the rest of the suite on the other core instead
+# of adding its minute or two to the wall time.  `sharded_findings` waits for it.
+SHARDED_CHECK = os.path.join(os.path.dirname(__file__), "helpers", "sharded_check.py")
+
+
+def _start_sharded_check() -> subprocess.Popen:
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    return subprocess.Popen([sys.executable, SHARDED_CHECK], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+
+
+def pytest_collection_finish(session):
+    if any(item.nodeid.startswith("tests/test_parallel.py") for item in session.items):
+        session.config._sharded_check = _start_sharded_check()
+
+
+@pytest.fixture(scope="session")
+def sharded_findings(request):
+    process = getattr(request.config, "_sharded_check", None)
+    if process is None:  # selected in a way the hook did not see: run it now
+        process = _start_sharded_check()
+    out, err = process.communicate(timeout=900)
+    assert process.returncode == 0, err[-3000:]
+    return json.loads(out.strip().splitlines()[-1])

@@ -1,12 +1,8 @@
 """Data parallelism (`scope_jax.parallel`): on 4 forced host devices a sharded CEM
 iteration and sharded training equal one device's to float tolerance, and each device
 holds a quarter of the batch.  The device count is fixed when JAX starts, so the check
-runs in a fresh process (`tests/helpers/sharded_check.py`)."""
-
-import json
-import os
-import subprocess
-import sys
+runs in a fresh process (`tests/helpers/sharded_check.py`, started by `conftest.py` as
+soon as collection selects these tests)."""
 
 import jax
 import numpy as np
@@ -14,17 +10,10 @@ import pytest
 
 from scope_jax import parallel
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
 
 @pytest.fixture(scope="module")
-def findings():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
-    done = subprocess.run([sys.executable, os.path.join(ROOT, "tests", "helpers",
-                                                        "sharded_check.py")],
-                          env=env, capture_output=True, text=True, timeout=900)  # fmt: skip
-    assert done.returncode == 0, done.stderr[-3000:]
-    return json.loads(done.stdout.strip().splitlines()[-1])
+def findings(sharded_findings):
+    return sharded_findings
 
 
 def test_a_sharded_cem_iteration_equals_one_device(findings):

@@ -203,9 +203,9 @@ def exploring_employee(act, world: World, tables: Tables, rate: float):
     if rate <= 0:
         return act
 
-    def explore(key, view):
+    def mix(key, view, chosen):
         k_act, k_coin, k_random = jax.random.split(key, 3)
-        tokens, action = act(k_act, view)
+        tokens, action = chosen(k_act)
         random_tokens = random_action_tokens(world, tables, k_random, view.commands,
                                              tokens.shape[-1])  # fmt: skip
         use = jax.random.bernoulli(k_coin, rate)
@@ -213,6 +213,14 @@ def exploring_employee(act, world: World, tables: Tables, rate: float):
         return tokens, jax.tree.map(lambda a, b: jnp.where(use, a, b),
                                     parse_action(tables, random_tokens), action)  # fmt: skip
 
+    def explore(key, view):
+        return mix(key, view, lambda k: act(k, view))
+
+    if hasattr(act, "act_encoded"):  # keep the rollouts' cached-latent fast path
+        explore.encode = act.encode
+        explore.act_encoded = lambda key, view, latents: mix(
+            key, view, lambda k: act.act_encoded(k, view, latents)
+        )  # fmt: skip
     return explore
 
 

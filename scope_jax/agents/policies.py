@@ -136,11 +136,26 @@ def _decode(policy, policy_params, key, inputs, greedy: bool):
 
 
 def employee_fn(models: Models, params: AgentParams, tables: Tables, greedy: bool = False):
-    def act(key, view: AgentView):
-        inputs = employee_inputs(models, params, tables, view)
+    """`act(key, view) -> (tokens, action)`, with the rollouts' fast path: `act.encode`
+    (counts -> latent) and `act.act_encoded(key, view, (subgoal, s_prev, s) latents)`,
+    the same policy given its inputs' latents (`rollout.employee_rollout` caches them)."""
+
+    def act_encoded(key, view: AgentView, latents):
+        commands, mask = task_command_latents(models, params, view.commands)
+        goal, state_prev, state = latents
+        inputs = PolicyInputs(commands=commands, command_mask=mask, goal=goal,
+                              state_prev=state_prev, state=state)  # fmt: skip
         tokens = _decode(models.employee, params.employee, key, inputs, greedy)
         return tokens, parse_action(tables, tokens)
 
+    def encode(counts):
+        return encode_counts(models, params, tables, counts)
+
+    def act(key, view: AgentView):
+        latents = (encode(view.target), encode(view.prev_counts), encode(view.counts))
+        return act_encoded(key, view, latents)
+
+    act.encode, act.act_encoded = encode, act_encoded
     act.deterministic = greedy  # the key is unused: a retry would repeat the action
     return act
 
@@ -182,14 +197,18 @@ def fixed_sequence_manager(models: Models, tables: Tables):
 
 
 def ewm_transition(models: Models, params: AgentParams, world: World, tables: Tables):
-    def transition(key, prev_state, state, action, tokens):
-        del key
+    """The EWM as a transition; `transition.encoded(..., (s_prev, s) latents)` is the same
+    given the states' latents (the employee's, cached by `rollout.employee_rollout`)."""
+
+    def encoded(key, prev_state, state, action, tokens, latents):
+        del key, prev_state
         commands, mask = task_command_latents(models, params, state.task.commands)
+        state_prev, state_latent = latents
         inputs = EWMInputs(
             commands=commands,
             command_mask=mask,
-            state_prev=encode_counts(models, params, tables, held(prev_state)),
-            state=encode_counts(models, params, tables, held(state)),
+            state_prev=state_prev,
+            state=state_latent,
             action=encode_tokens(models, params, tokens),
         )
         predicted = models.ewm.logit(params.ewm, inputs) > 0
@@ -201,4 +220,10 @@ def ewm_transition(models: Models, params: AgentParams, world: World, tables: Ta
         next_state = jax.tree.map(lambda n, o: jnp.where(apply, n, o), next_state, state)
         return next_state, valid
 
+    def transition(key, prev_state, state, action, tokens):
+        latents = (encode_counts(models, params, tables, held(prev_state)),
+                   encode_counts(models, params, tables, held(state)))  # fmt: skip
+        return encoded(key, prev_state, state, action, tokens, latents)
+
+    transition.encoded = encoded
     return transition

@@ -104,7 +104,14 @@ def employee_rollout(
     measured ~7x slower than computing and masking, so batched callers leave it off).
     The trace is the same either way."""
 
-    def attempt(key, prev, current):
+    # An employee that can encode (`employee.encode(counts) -> latent` and
+    # `employee.act_encoded(key, view, (target, prev, state) latents)`, as
+    # `policies.employee_fn` does) is given its inputs' latents: the subgoal is encoded
+    # once per episode and each reached state once, instead of three encodings per attempt.
+    encoded = hasattr(employee, "act_encoded")
+    target_latent = employee.encode(seen_subgoal) if encoded else None
+
+    def attempt(key, prev, current, latents):
         k_act, k_env = jax.random.split(key)
         view = AgentView(
             counts=held(current),
@@ -113,19 +120,25 @@ def employee_rollout(
             goal=current.task.goal,
             commands=current.task.commands,
         )
-        tokens, action = employee(k_act, view)
-        next_state, valid = transition(k_env, prev, current, action, tokens)
+        if encoded:
+            tokens, action = employee.act_encoded(k_act, view, (target_latent, *latents))
+        else:
+            tokens, action = employee(k_act, view)
+        if encoded and hasattr(transition, "encoded"):  # the EWM reads the same latents
+            next_state, valid = transition.encoded(k_env, prev, current, action, tokens, latents)
+        else:
+            next_state, valid = transition(k_env, prev, current, action, tokens)
         return view, tokens, next_state, valid
 
     # A greedy employee (`deterministic`) would retry with the very same action, so its
     # retry is the first attempt again: the same trace, half the network calls.
     deterministic = bool(getattr(employee, "deterministic", False))
 
-    def live(prev, current, key):
+    def live(prev, current, latents, key):
         k_first, k_second = jax.random.split(key)
-        view, tokens, next_state, valid = attempt(k_first, prev, current)
+        view, tokens, next_state, valid = attempt(k_first, prev, current, latents)
         if retry and not deterministic:
-            view2, tokens2, next2, valid2 = attempt(k_second, prev, current)
+            view2, tokens2, next2, valid2 = attempt(k_second, prev, current, latents)
             again = ~valid
             pick = lambda a, b: jnp.where(again, b, a)  # noqa: E731
             view = jax.tree.map(pick, view, view2)
@@ -136,23 +149,23 @@ def employee_rollout(
             again = ~valid if retry else jnp.bool_(False)
         return view, tokens, next_state, valid, again
 
-    def idle(prev, current, key):
+    def idle(prev, current, latents, key):
         # After the subgoal is reached nothing is computed (a real skip for one game; a
         # select under vmap): the outputs of an inactive step are zeros / False.
-        shapes = jax.eval_shape(live, prev, current, key)
+        shapes = jax.eval_shape(live, prev, current, latents, key)
         view = AgentView(counts=held(current), prev_counts=held(prev), target=seen_subgoal,
                          goal=current.task.goal, commands=current.task.commands)  # fmt: skip
         tokens = jnp.zeros(shapes[1].shape, shapes[1].dtype)
         return view, tokens, current, jnp.bool_(False), jnp.bool_(False)
 
     def body(carry, key):
-        prev, current, done, steps, invalid = carry
+        prev, current, latents, done, steps, invalid = carry
         if skip_done:
             view, tokens, next_state, valid, again = jax.lax.cond(
-                done, idle, live, prev, current, key
+                done, idle, live, prev, current, latents, key
             )  # fmt: skip
         else:
-            view, tokens, next_state, valid, again = live(prev, current, key)
+            view, tokens, next_state, valid, again = live(prev, current, latents, key)
         active = ~done
         valid = valid & active
         again = again & active
@@ -164,10 +177,15 @@ def employee_rollout(
         # (as in the dataset's two-state context).
         new_prev = jax.tree.map(keep, current, prev)
         new_current = jax.tree.map(keep, next_state, current)
+        if encoded:  # the step's new state is encoded once; the old one becomes s_{t-1}
+            prev_latent, current_latent = latents
+            latents = (keep(current_latent, prev_latent),
+                       keep(employee.encode(held(new_current)), current_latent))  # fmt: skip
         reached = f_sg(held(new_current), true_subgoal)
         carry = (
             new_prev,
             new_current,
+            latents,
             done | reached,
             steps + jnp.where(active, attempts, 0),
             invalid + jnp.where(active, failures, 0),
@@ -175,8 +193,9 @@ def employee_rollout(
         return carry, (view, tokens, valid, again, active)
 
     already = f_sg(held(state), true_subgoal)
-    init = (prev_state, state, already, jnp.int32(0), jnp.int32(0))
-    (prev, final, done, steps, invalid), (views, tokens, valid, retried, active) = jax.lax.scan(
+    latents = (employee.encode(held(prev_state)), employee.encode(held(state))) if encoded else ()
+    init = (prev_state, state, latents, already, jnp.int32(0), jnp.int32(0))
+    (prev, final, _, done, steps, invalid), (views, tokens, valid, retried, active) = jax.lax.scan(
         body, init, jax.random.split(key, max_steps)
     )
     return EmployeeTrace(
