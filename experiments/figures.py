@@ -1,0 +1,236 @@
+"""The paper's Figs. 4-6 as PNGs, from the runs' logged metrics (CPU runs: every figure
+says so in its title).
+
+    python experiments/figures.py --preset cpu --seeds 0
+
+  fig4_manager_rl_<preset>.png     manager success during its CEM: the MWM success of each
+                                   iteration (what the rollouts saw) and the held-out
+                                   success in the true env before and after, per variant;
+                                   the paper's final figure as a point
+  fig5_subgoal_vs_ultimate_<preset>.png
+                                   subgoal success (held-out Φ0 starts) against ultimate
+                                   success (held-out games, the run's final manager) for
+                                   each kept employee checkpoint: imitation (iteration 0)
+                                   and the CEM checkpoints still on disk
+  fig6_subgoal_quality_<preset>.png
+                                   (a) LLM subgoals with and without quantities, (b) the
+                                   remapped-names variants against p, with the paper's points
+Fig. 5's points are computed once per run and cached in the run folder
+(`fig5_points.json`); the others read files the runs wrote.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import common  # noqa: E402
+
+FIG5_FILE = "fig5_points.json"
+PAPER_FINAL = {"llm": 0.56, "hand": 0.58, "flat": 0.28}
+PAPER_REMAP = {0.25: (0.29, 0.09), 1.0: (0.05, 0.02)}  # p: (subgoal, ultimate)
+
+
+def _records(path: str) -> list[dict]:
+    if not os.path.exists(path):
+        return []
+    with open(path) as fp:
+        return [json.loads(line) for line in fp if line.strip()]
+
+
+def _result(folder: str, stage: str) -> dict | None:
+    path = os.path.join(folder, stage, "result.json")
+    if not os.path.exists(path):
+        return None
+    with open(path) as fp:
+        return json.load(fp)["metrics"]
+
+
+def employee_checkpoint_points(folder: str) -> list[dict]:
+    """[{iteration, subgoal_success, success}] for the imitation employee and each kept
+    employee-CEM checkpoint, measured as the stages measure (same starts, games, keys)."""
+    cache = os.path.join(folder, FIG5_FILE)
+    if os.path.exists(cache):
+        with open(cache) as fp:
+            return json.load(fp)
+    import jax
+
+    from scope_jax.agents import cem
+    from scope_jax.pipeline import rl
+    from scope_jax.pipeline import stages as S
+    from scope_jax.pipeline.final_eval import load_run
+    from scope_jax.training.checkpoint import checkpoint_steps, restore_checkpoint
+    from scope_jax.training.loops import CHECKPOINT_DIR
+
+    run = load_run(folder)
+    world, tokenizer = S._world(), S._tokenizer()
+    b, seed = run.budget, run.identity["seed"]
+    imitation = S.train_employee(run.config, run.dataset, folder, seed, b, progress=False).params
+    starts = rl._employee_starts(S._phi0_starts(
+        run.dataset, world, b.eval_starts, seed, S.HELDOUT, b.decomposition, exclude_held=True,
+    ))  # fmt: skip
+    games = rl.split_tasks(run.dataset, S.HELDOUT, world, b.eval_games, seed)
+    models = S._rollout_models(run.config, rl._width(run.config, starts.commands,
+                                                     games.commands))  # fmt: skip
+    init, _ = cem.make_iteration(models, world, tokenizer.tables, b.employee_cem, "employee")
+    start_state = init(imitation)
+    employees = {0: imitation}
+    directory = os.path.join(folder, "employee_cem", CHECKPOINT_DIR)
+    for step in checkpoint_steps(directory):
+        state, _ = restore_checkpoint(directory, start_state, config=run.config.employee,
+                                      vocabulary=tokenizer.vocab, step=step)  # fmt: skip
+        employees[int(step)] = state.ema
+    key_employee = jax.random.fold_in(jax.random.key(seed), 100 + S._STAGE_DOMAIN["employee_cem"])
+    key_games = jax.random.fold_in(jax.random.key(seed), 100 + S._STAGE_DOMAIN["manager_cem"])
+    points = []
+    for iteration, params in sorted(employees.items()):
+        agent = run.agent.replace(employee=params)
+        sub = rl.employee_subgoal_success(models, agent, tokenizer.tables, world, starts,
+                                          key_employee, b.rollout_steps)  # fmt: skip
+        ult = rl.hierarchical_success(models, agent, world, tokenizer.tables, games, key_games, b)
+        points.append({"iteration": iteration, "subgoal_success": sub["subgoal_success"],
+                       "success": ult["success"],
+                       "hierarchical_subgoal_success": ult["subgoal_success"]})  # fmt: skip
+    with open(cache, "w") as fp:
+        json.dump(points, fp, indent=2)
+    return points
+
+
+def _title(ax, text: str, preset: str):
+    ax.set_title(f"{text}\n({preset} preset, CPU run)", fontsize=10)
+
+
+def fig4(root: str, preset: str, seeds, variants, plt) -> str | None:
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    drawn = False
+    for variant in variants:
+        for seed in seeds:
+            folder = common.run_folder(root, preset, seed, variant)
+            records = _records(os.path.join(folder, "manager_cem", "metrics.jsonl"))
+            result = _result(folder, "manager_cem")
+            if not records or result is None:
+                continue
+            drawn = True
+            its = [r["iteration"] for r in records]
+            line, = ax.plot(its, [r["success"] for r in records], lw=1,
+                            label=f"{variant} s{seed}: MWM success per iteration")  # fmt: skip
+            before = result["heldout_true_env_before"]["success"]
+            after = result["heldout_true_env_after"]["success"]
+            ax.plot([0, its[-1]], [before, after], "o--", color=line.get_color(),
+                    label=f"{variant} s{seed}: held-out, true env")  # fmt: skip
+            if variant in PAPER_FINAL and seed == seeds[0]:
+                ax.plot([its[-1]], [PAPER_FINAL[variant]], "*", ms=12, color=line.get_color(),
+                        label=f"paper, {variant}: {PAPER_FINAL[variant]}")  # fmt: skip
+    if not drawn:
+        plt.close(fig)
+        return None
+    ax.set_xlabel("manager CEM iteration")
+    ax.set_ylabel("ultimate success")
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=7)
+    _title(ax, "Fig. 4: manager success during RL", preset)
+    return _save(fig, f"fig4_manager_rl_{preset}.png", plt)
+
+
+def fig5(root: str, preset: str, seeds, variants, plt) -> tuple[str | None, dict]:
+    fig, ax = plt.subplots(figsize=(5.6, 4.4))
+    data = {}
+    for variant in variants:
+        for seed in seeds:
+            folder = common.run_folder(root, preset, seed, variant)
+            if not os.path.exists(os.path.join(folder, "results.json")):
+                continue
+            points = employee_checkpoint_points(folder)
+            data[f"{variant}-seed{seed}"] = points
+            xs = [p["subgoal_success"] for p in points]
+            ys = [p["success"] for p in points]
+            ax.plot(xs, ys, "o-", label=f"{variant} s{seed}")
+            for p in points:
+                ax.annotate(str(p["iteration"]), (p["subgoal_success"], p["success"]),
+                            fontsize=7, xytext=(3, 3), textcoords="offset points")  # fmt: skip
+    if not data:
+        plt.close(fig)
+        return None, data
+    ax.set_xlabel("employee subgoal success (held-out Φ0 starts, true env)")
+    ax.set_ylabel("ultimate success (held-out games)")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=8, title="labels: CEM iteration", title_fontsize=7)
+    _title(ax, "Fig. 5: subgoal vs ultimate success over employee checkpoints", preset)
+    return _save(fig, f"fig5_subgoal_vs_ultimate_{preset}.png", plt), data
+
+
+def fig6(preset: str, plt) -> str | None:
+    path = os.path.join(common.RESULTS, f"subgoal_quality_{preset}.json")
+    if not os.path.exists(path):
+        return None
+    with open(path) as fp:
+        table = json.load(fp)["table"]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(9.6, 4.0))
+    names = [v for v in ("llm", "noqty") if v in table]
+    for k, figure in enumerate(("subgoal_success", "success")):
+        a.bar([i + 0.38 * k for i in range(len(names))],
+              [table[v][figure]["mean"] for v in names], width=0.38,
+              label=figure.replace("_", " "))  # fmt: skip
+    a.set_xticks([i + 0.19 for i in range(len(names))], names)
+    a.set_ylim(0, 1)
+    a.legend(fontsize=8)
+    _title(a, "Fig. 6a: subgoal explainability", preset)
+    remaps = sorted((0.0 if v == "llm" else float(v.split("-")[1]), v) for v in table
+                    if v == "llm" or v.startswith("remap-"))  # fmt: skip
+    for figure, marker in (("subgoal_success", "o-"), ("success", "s-")):
+        b.plot([p for p, _ in remaps], [table[v][figure]["mean"] for _, v in remaps], marker,
+               label=f"ours: {figure.replace('_', ' ')}")  # fmt: skip
+    for k, figure in enumerate(("subgoal success", "success")):
+        b.plot(list(PAPER_REMAP), [v[k] for v in PAPER_REMAP.values()], "x", ms=9,
+               label=f"paper: {figure}")  # fmt: skip
+    b.set_xlabel("proportion p of remapped item names")
+    b.set_ylim(0, 1)
+    b.legend(fontsize=8)
+    _title(b, "Fig. 6b: remapped subgoals", preset)
+    return _save(fig, f"fig6_subgoal_quality_{preset}.png", plt)
+
+
+def _save(fig, name: str, plt) -> str:
+    os.makedirs(common.RESULTS, exist_ok=True)
+    path = os.path.join(common.RESULTS, name)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--preset", default="cpu", choices=("smoke", "quick", "cpu", "paper"))
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0])
+    parser.add_argument("--variants", nargs="+", default=["llm", "hand", "flat"])
+    parser.add_argument("--root", default=common.DEFAULT_ROOT)
+    args = parser.parse_args(argv)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    common.enable_compilation_cache(args.root)
+    written = [fig4(args.root, args.preset, args.seeds, args.variants, plt)]
+    path5, data5 = fig5(args.root, args.preset, args.seeds, args.variants, plt)
+    written += [path5, fig6(args.preset, plt)]
+    if data5:
+        with open(os.path.join(common.RESULTS, f"fig5_points_{args.preset}.json"), "w") as fp:
+            json.dump(data5, fp, indent=2)
+    for path in written:
+        if path:
+            print(f"written: {path}")
+    if not any(written):
+        print("no finished run to draw", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
