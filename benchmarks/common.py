@@ -46,3 +46,13 @@ def write_json(path: str, result: dict) -> None:
     with open(tmp, "w") as fp:
         json.dump(result, fp, indent=1)
     os.replace(tmp, path)
+
+
+def finish(result: dict, began: float, path: str) -> dict:
+    """Stamp the wall time, write the result file and say where it went."""
+    import time
+
+    result["wall_time_s"] = time.perf_counter() - began
+    write_json(path, result)
+    print(f"written: {path}")
+    return result

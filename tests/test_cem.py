@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 
 from scope_jax.agents import cem, policies
-from scope_jax.env import tasks
-from scope_jax.models.config import preset
+from tests.helpers.cem_setup import small_setup
 
 SMALL = cem.CEMConfig(n_rollouts=3, max_steps=2, updates_per_rollout=2, batch_size=4,
                       buffer_size=16, replay_after=8, retry=False)  # fmt: skip
@@ -18,20 +17,7 @@ SMALL = cem.CEMConfig(n_rollouts=3, max_steps=2, updates_per_rollout=2, batch_si
 
 @pytest.fixture(scope="module")
 def setup(tokenizer, world):
-    config = preset("quick", tokenizer.vocab_size)
-    narrow = lambda c: dataclasses.replace(c, max_commands=16)  # noqa: E731
-    config = dataclasses.replace(config, ewm=narrow(config.ewm), employee=narrow(config.employee),
-                                 manager=narrow(config.manager))  # fmt: skip
-    models = policies.Models.from_config(config)
-    agent = policies.init_params(models, jax.random.key(0), tokenizer.tables)
-    n = 5
-    keys = jax.random.split(jax.random.key(1), n)
-    batch = jax.vmap(lambda k, g: tasks.sample_task(k, world, g))(keys, jnp.arange(n) * 70)
-    counts = jnp.zeros((n, world.n_items), jnp.int32)
-    subgoal = counts.at[:, 0].set(1)
-    starts = cem.Starts(prev_counts=counts, counts=counts, seen=subgoal, true=subgoal,
-                        goal=batch.goal, commands=batch.commands[:, :16])  # fmt: skip
-    task_starts = cem.TaskStarts(goal=batch.goal, commands=batch.commands[:, :16])
+    models, agent, starts, task_starts = small_setup(tokenizer, world, "quick", 5)
     return models, agent, starts, task_starts, tokenizer.tables, world
 
 

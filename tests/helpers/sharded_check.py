@@ -7,12 +7,11 @@ import json
 import sys
 
 import jax
-import jax.numpy as jnp
 import numpy as np
+from cem_setup import small_setup  # tests/helpers, this script's folder
 
 from scope_jax import parallel
-from scope_jax.agents import cem, policies
-from scope_jax.env import tasks
+from scope_jax.agents import cem
 from scope_jax.models.config import preset
 from scope_jax.text.tokenizer import default_tokenizer
 from scope_jax.training import fit, make_training
@@ -32,19 +31,7 @@ def max_gap(a, b) -> float:
 def main() -> None:
     n_dev = len(jax.devices())
     tokenizer, world = default_tokenizer(), default_world()
-    config = preset("tiny", tokenizer.vocab_size)
-    narrow = lambda c: dataclasses.replace(c, max_commands=16)  # noqa: E731
-    config = dataclasses.replace(config, ewm=narrow(config.ewm), employee=narrow(config.employee),
-                                 manager=narrow(config.manager))  # fmt: skip
-    models = policies.Models.from_config(config)
-    agent = policies.init_params(models, jax.random.key(0), tokenizer.tables)
-    n = 8
-    keys = jax.random.split(jax.random.key(1), n)
-    batch = jax.vmap(lambda k, g: tasks.sample_task(k, world, g))(keys, jnp.arange(n) * 70)
-    counts = jnp.zeros((n, world.n_items), jnp.int32)
-    subgoal = counts.at[:, 0].set(1)
-    starts = cem.Starts(prev_counts=counts, counts=counts, seen=subgoal, true=subgoal,
-                        goal=batch.goal, commands=batch.commands[:, :16])  # fmt: skip
+    models, agent, starts, _ = small_setup(tokenizer, world, "tiny", 8)
     small = cem.CEMConfig(
         n_rollouts=8,
         max_steps=2,
@@ -75,6 +62,7 @@ def main() -> None:
     )(rep_starts)
 
     # Training: two epochs of `fit` on one device, then on the mesh.
+    config = preset("tiny", tokenizer.vocab_size)
     training = make_training(config.autoencoder)
     rng = np.random.default_rng(0)
     data = {"tokens": rng.integers(4, tokenizer.vocab_size, (32, config.autoencoder.max_len),
