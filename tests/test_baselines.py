@@ -7,12 +7,12 @@ import types
 import jax
 import jax.numpy as jnp
 import numpy as np
+from test_rollout import _planner_employee  # tests/ is on sys.path (rootdir conftest)
 
 from scope_jax.agents import policies
 from scope_jax.env import tasks
 from scope_jax.evaluation import baselines
 from scope_jax.evaluation.hierarchical import make_fixed_sequence_evaluate
-from tests.test_rollout import _planner_employee
 
 MODELS = types.SimpleNamespace(length=30)  # the only field the scripted pieces read
 

@@ -7,9 +7,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers.cem_setup import small_setup  # tests/ is on sys.path (rootdir conftest)
 
 from scope_jax.agents import cem, policies
-from tests.helpers.cem_setup import small_setup
 
 SMALL = cem.CEMConfig(n_rollouts=3, max_steps=2, updates_per_rollout=2, batch_size=4,
                       buffer_size=16, replay_after=8, retry=False)  # fmt: skip
