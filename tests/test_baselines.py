@@ -12,7 +12,7 @@ from test_rollout import _planner_employee  # tests/ is on sys.path (rootdir con
 from scope_jax.agents import policies
 from scope_jax.env import tasks
 from scope_jax.evaluation import baselines
-from scope_jax.evaluation.hierarchical import make_fixed_sequence_evaluate
+from scope_jax.evaluation.hierarchical import make_evaluate
 
 MODELS = types.SimpleNamespace(length=30)  # the only field the scripted pieces read
 
@@ -27,7 +27,7 @@ def test_a_fixed_sequence_guides_the_employee_and_a_zero_row_proposes_nothing(wo
     n = batch.goal.shape[0]
     goal_first = jnp.zeros((n, 4, world.n_items), jnp.int32).at[jnp.arange(n), 0,
                                                                   batch.goal].set(1)  # fmt: skip
-    evaluate = jax.jit(make_fixed_sequence_evaluate(
+    evaluate = jax.jit(make_evaluate(
         world, policies.fixed_sequence_manager(MODELS, tokenizer.tables),
         _planner_employee(world, tokenizer.tables), budget=4, employee_steps=40,
     ))  # fmt: skip

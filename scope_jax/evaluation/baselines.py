@@ -18,7 +18,7 @@ import numpy as np
 from scope_jax.agents import policies
 from scope_jax.agents.exploration import random_action_tokens
 from scope_jax.env.types import Task
-from scope_jax.evaluation.hierarchical import make_fixed_sequence_evaluate, summarize
+from scope_jax.evaluation.hierarchical import make_evaluate, summarize
 from scope_jax.planning.planner import rollout_plan
 from scope_jax.text.parse import parse_action
 from scope_jax.world.compiled import World
@@ -63,7 +63,7 @@ def proposals_for(tasks: Task, sequences: dict, n_items: int, budget: int):
 def fixed_sequence_success(models, agent, world: World, tables, tasks: Task, proposals, key,
                            budget: int, employee_steps: int) -> dict:  # fmt: skip
     """The greedy employee under fixed proposals [B, budget, I]: the paper's metrics."""
-    evaluate = make_fixed_sequence_evaluate(
+    evaluate = make_evaluate(
         world, policies.fixed_sequence_manager(models, tables),
         policies.employee_fn(models, agent, tables, greedy=True), budget, employee_steps,
     )  # fmt: skip
@@ -86,7 +86,7 @@ def random_agent_success(models, world: World, tables, tasks: Task, key, budget:
     n = tasks.goal.shape[0]
     proposals = jnp.zeros((n, budget, world.n_items), jnp.int32)
     proposals = proposals.at[jnp.arange(n), :, tasks.goal].set(1)
-    evaluate = make_fixed_sequence_evaluate(
+    evaluate = make_evaluate(
         world, policies.fixed_sequence_manager(models, tables),
         random_employee(world, tables, models.length), budget, employee_steps,
     )  # fmt: skip

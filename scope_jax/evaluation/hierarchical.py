@@ -23,42 +23,26 @@ from scope_jax.world.compiled import World
 
 def make_evaluate(world: World, manager, employee, budget: int = 10, employee_steps: int = 8,
                   retry: bool = True):  # fmt: skip
-    """`evaluate(key, tasks) -> ManagerTrace` batched over the tasks' leading axis."""
+    """`evaluate(key, tasks, proposals=None) -> ManagerTrace` batched over the tasks'
+    leading axis.  With `proposals` ([B, budget, I]) no manager decides: the employee is
+    guided by a fixed subgoal sequence per game and `manager` is
+    `policies.fixed_sequence_manager` (`rollout.manager_rollout(proposals=...)`)."""
     transition = rollout.env_transition(world)
 
-    def one(key, task: Task, skip_done: bool = False):
+    def one(key, task: Task, proposals=None, skip_done: bool = False):
         return rollout.manager_rollout(
             key, manager, employee, transition, core.reset(world, task),
-            budget, employee_steps, retry, skip_done,
+            budget, employee_steps, retry, skip_done, proposals,
         )  # fmt: skip
 
-    def evaluate(key, tasks: Task):
+    def evaluate(key, tasks: Task, proposals=None):
         keys = jax.random.split(key, tasks.goal.shape[0])
         if tasks.goal.shape[0] == 1:
             # One game runs unbatched, so a finished subgoal or game skips the rest of its
             # work (`lax.cond` only branches outside vmap).
-            trace = one(keys[0], jax.tree.map(lambda x: x[0], tasks), skip_done=True)
+            first = lambda x: None if x is None else x[0]  # noqa: E731
+            trace = one(keys[0], jax.tree.map(first, tasks), first(proposals), skip_done=True)
             return jax.tree.map(lambda x: x[None], trace)
-        return jax.vmap(one)(keys, tasks)
-
-    return evaluate
-
-
-def make_fixed_sequence_evaluate(world: World, manager, employee, budget: int = 10,
-                                 employee_steps: int = 8, retry: bool = True):  # fmt: skip
-    """`evaluate(key, tasks, proposals [B, budget, I]) -> ManagerTrace`: the employee in
-    the true env, guided by a fixed subgoal sequence per game (no manager decides);
-    `manager` is `policies.fixed_sequence_manager`."""
-    transition = rollout.env_transition(world)
-
-    def one(key, task: Task, proposals):
-        return rollout.manager_rollout(
-            key, manager, employee, transition, core.reset(world, task),
-            budget, employee_steps, retry, proposals=proposals,
-        )  # fmt: skip
-
-    def evaluate(key, tasks: Task, proposals):
-        keys = jax.random.split(key, tasks.goal.shape[0])
         return jax.vmap(one)(keys, tasks, proposals)
 
     return evaluate

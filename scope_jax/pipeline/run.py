@@ -23,6 +23,7 @@ import json
 import os
 import platform
 import time
+from collections.abc import Sequence
 
 import jax
 
@@ -110,13 +111,24 @@ def _run_identity(preset: str, seed: int, subgoals: str) -> dict:
             "model_preset": p.model_preset}  # fmt: skip
 
 
-def _check_share(share_from: str, identity: dict) -> None:
-    path = os.path.join(share_from, RUN_FILE)
+def _read_run(folder: str) -> dict | None:
+    """The identity in `<folder>/run.json`, or None when there is none."""
+    path = os.path.join(folder, RUN_FILE)
     if not os.path.exists(path):
-        raise FileNotFoundError(f"share_from {share_from!r} holds no run ({RUN_FILE} missing)")
+        return None
     with open(path) as fp:
-        found = json.load(fp)
-    differing = sorted(k for k in identity if k != "subgoals" and found.get(k) != identity[k])
+        return json.load(fp)
+
+
+def _differing(found: dict, identity: dict, ignore: tuple[str, ...] = ()) -> list[str]:
+    return sorted(k for k in identity if k not in ignore and found.get(k) != identity[k])
+
+
+def _check_share(share_from: str, identity: dict) -> None:
+    found = _read_run(share_from)
+    if found is None:
+        raise FileNotFoundError(f"share_from {share_from!r} holds no run ({RUN_FILE} missing)")
+    differing = _differing(found, identity, ignore=("subgoals",))
     if differing:
         raise S.StageMismatchError(
             f"share_from {share_from!r} is a run with another {', '.join(differing)} "
@@ -134,9 +146,10 @@ def run_budget(preset: str, subgoals: str) -> S.Budget:
     return dataclasses.replace(check_preset(preset).budget, decomposition=subgoals)
 
 
-def prepare_dataset(out: str, preset: str, seed: int, subgoals, progress: bool = True):
+def prepare_dataset(out: str, preset: str, seed: int, subgoals: Sequence[str],
+                    progress: bool = True):  # fmt: skip
     """The run's dataset: loaded from `<out>/data` if there, else generated there with the
-    decomposition(s) `subgoals` (a name or a sequence of names)."""
+    decompositions `subgoals`."""
     from scope_jax.data.dataset import PRESETS, build_dataset, load_dataset, save_dataset
 
     path = os.path.join(out, "data")
@@ -150,8 +163,7 @@ def prepare_dataset(out: str, preset: str, seed: int, subgoals, progress: bool =
     total = n_train + sizes.n_valid + sizes.n_test
     with tqdm(total=total, unit="traj", desc="data", disable=not progress) as bar:
         dataset = build_dataset(
-            sizes.config, seed, n_train, sizes.n_valid, sizes.n_test,
-            [subgoals] if isinstance(subgoals, str) else list(subgoals),
+            sizes.config, seed, n_train, sizes.n_valid, sizes.n_test, list(subgoals),
             preset=p.data_preset, progress=lambda kept, _: bar.update(kept - bar.n),
         )  # fmt: skip
     save_dataset(dataset, path)
@@ -204,19 +216,15 @@ def run_pipeline(preset: str = "quick", out: str = "runs/quick", seed: int = 0,
     if share_from is not None:
         _check_share(share_from, identity)
         link_shared(out, share_from)
-    run_path = os.path.join(out, RUN_FILE)
-    if os.path.exists(run_path):
-        with open(run_path) as fp:
-            found = json.load(fp)
-        if found != identity:
-            differing = sorted(k for k in identity if found.get(k) != identity[k])
-            raise S.StageMismatchError(
-                f"{out} holds a run with another {', '.join(differing)} ({found}); "
-                "use another --out or delete it"
-            )
-    else:
-        with open(run_path, "w") as fp:
+    found = _read_run(out)
+    if found is None:
+        with open(os.path.join(out, RUN_FILE), "w") as fp:
             json.dump(identity, fp, indent=2)
+    elif found != identity:
+        raise S.StageMismatchError(
+            f"{out} holds a run with another {', '.join(_differing(found, identity))} "
+            f"({found}); use another --out or delete it"
+        )
     interrupted = _interrupted(out)
     if interrupted and not resume:
         raise InterruptedStageError(
