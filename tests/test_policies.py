@@ -71,3 +71,29 @@ def test_manager_proposal_is_parsed_and_unmapped(setup, book):
     assert tokens.shape == (models.length,)
     assert int(seen.sum()) == int(true.sum())
     assert int(seen[0]) == int(true[1]) and int(seen[1]) == int(true[0])
+
+
+def test_exploring_manager_shows_its_random_subgoal_in_the_remapped_names(setup, book):
+    from scope_jax.agents.cem import exploring_manager
+    from scope_jax.data.subgoals import shown_to_true
+    from scope_jax.text.parse import parse_counts
+
+    models, params, tables, world = setup
+    mapping = jnp.asarray(shown_to_true("remap-1.0", world.n_items))
+    task = tasks.make_task(book, world, "stick", ["craft 4 stick using 2 planks"])
+    view = rollout.AgentView(
+        counts=jnp.zeros(world.n_items, jnp.int32), prev_counts=jnp.zeros(world.n_items, jnp.int32),
+        target=jnp.zeros(world.n_items, jnp.int32), goal=task.goal, commands=task.commands,
+    )  # fmt: skip
+    manager = policies.manager_fn(models, params, tables, shown_to_true=mapping)
+    explore = jax.jit(exploring_manager(manager, world, tables, 1.0, models.length, mapping))
+    named = {book.items.index("minecraft:stick"), book.items.index("minecraft:oak_planks")}
+    for k in range(6):
+        tokens, seen, true, ok = explore(jax.random.key(k), view)
+        (item,) = np.flatnonzero(np.asarray(true))
+        assert int(item) in named and bool(ok)
+        # what is shown is the remapped name of the true item, and the text says it
+        assert int(np.flatnonzero(np.asarray(seen))[0]) == int(np.flatnonzero(mapping == item)[0])
+        assert int(item) != int(np.flatnonzero(np.asarray(seen))[0])  # remap-1.0 moves it
+        parsed, parsed_ok = parse_counts(tables, tokens)
+        assert bool(parsed_ok) and (np.asarray(parsed) == np.asarray(seen)).all()

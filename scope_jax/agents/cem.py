@@ -224,8 +224,13 @@ def exploring_employee(act, world: World, tables: Tables, rate: float):
     return explore
 
 
-def exploring_manager(propose, world: World, tables: Tables, rate: float, length: int):
-    """`propose` with probability `rate` replaced by a random subgoal of the task."""
+def exploring_manager(propose, world: World, tables: Tables, rate: float, length: int,
+                      shown_to_true=None):  # fmt: skip
+    """`propose` with probability `rate` replaced by a random subgoal of the task.
+
+    The random subgoal is drawn in true items (from the task's commands); under a
+    remapped-names variant (`shown_to_true`, as in `policies.manager_fn`) it is shown to
+    the employee, and rendered, in the names the agents see, like the manager's own."""
     if rate <= 0:
         return propose
 
@@ -233,10 +238,12 @@ def exploring_manager(propose, world: World, tables: Tables, rate: float, length
         k_propose, k_coin, k_random = jax.random.split(key, 3)
         tokens, seen, true, ok = propose(k_propose, view)
         subgoal = random_subgoal(world, tables, k_random, view.commands, length)
+        # seen[j] = true[shown_to_true[j]]: the inverse of manager_fn's unmapping.
+        shown = subgoal if shown_to_true is None else jnp.take(subgoal, shown_to_true, axis=-1)
         use = jax.random.bernoulli(k_coin, rate)
         pick = lambda a, b: jnp.where(use, a, b)  # noqa: E731
-        return (pick(render_counts(tables, subgoal, tokens.shape[-1]), tokens),
-                pick(subgoal, seen), pick(subgoal, true), pick(jnp.bool_(True), ok))  # fmt: skip
+        return (pick(render_counts(tables, shown, tokens.shape[-1]), tokens),
+                pick(shown, seen), pick(subgoal, true), pick(jnp.bool_(True), ok))  # fmt: skip
 
     return explore
 
@@ -266,7 +273,8 @@ def manager_episode(models, world, tables, config: CEMConfig, agent, key, start:
                         jnp.zeros(world.n_items, jnp.int32))  # fmt: skip
     propose = exploring_manager(policies.manager_fn(models, agent, tables,
                                                     shown_to_true=shown_to_true),
-                                world, tables, config.exploration, models.length)  # fmt: skip
+                                world, tables, config.exploration, models.length,
+                                shown_to_true)  # fmt: skip
     employee = policies.employee_fn(models, agent, tables, greedy=config.greedy_employee)
     return rollout.manager_rollout(
         key, propose, employee, policies.ewm_transition(models, agent, world, tables), state,
