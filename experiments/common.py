@@ -75,9 +75,10 @@ def now() -> str:
     return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
 
 
-def write_results(stem: str, data: dict, table: str) -> None:
-    os.makedirs(RESULTS, exist_ok=True)
-    path = os.path.join(RESULTS, stem)
+def write_results(stem: str, data: dict, table: str, results: str = RESULTS) -> None:
+    """`<results>/<stem>.json` (the numbers) and `.md` (the table), and the table printed."""
+    os.makedirs(results, exist_ok=True)
+    path = os.path.join(results, stem)
     with open(path + ".json", "w") as fp:
         json.dump(data, fp, indent=2, sort_keys=True, default=float)
         fp.write("\n")

@@ -104,7 +104,7 @@ def _title(ax, text: str, preset: str):
     ax.set_title(f"{text}\n({preset} preset, CPU run)", fontsize=10)
 
 
-def fig4(root: str, preset: str, seeds, variants, plt) -> str | None:
+def fig4(root: str, preset: str, seeds, variants, plt, results: str = common.RESULTS) -> str | None:
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     drawn = False
     for variant in variants:
@@ -133,10 +133,11 @@ def fig4(root: str, preset: str, seeds, variants, plt) -> str | None:
     ax.set_ylim(0, 1)
     ax.legend(fontsize=7)
     _title(ax, "Fig. 4: manager success during RL", preset)
-    return _save(fig, f"fig4_manager_rl_{preset}.png", plt)
+    return _save(fig, f"fig4_manager_rl_{preset}.png", plt, results)
 
 
-def fig5(root: str, preset: str, seeds, variants, plt) -> tuple[str | None, dict]:
+def fig5(root: str, preset: str, seeds, variants, plt,
+         results: str = common.RESULTS) -> tuple[str | None, dict]:  # fmt: skip
     fig, ax = plt.subplots(figsize=(5.6, 4.4))
     data = {}
     for variant in variants:
@@ -161,11 +162,11 @@ def fig5(root: str, preset: str, seeds, variants, plt) -> tuple[str | None, dict
     ax.set_ylim(0, 1)
     ax.legend(fontsize=8, title="labels: CEM iteration", title_fontsize=7)
     _title(ax, "Fig. 5: subgoal vs ultimate success over employee checkpoints", preset)
-    return _save(fig, f"fig5_subgoal_vs_ultimate_{preset}.png", plt), data
+    return _save(fig, f"fig5_subgoal_vs_ultimate_{preset}.png", plt, results), data
 
 
-def fig6(preset: str, plt) -> str | None:
-    path = os.path.join(common.RESULTS, f"subgoal_quality_{preset}.json")
+def fig6(preset: str, plt, results: str = common.RESULTS) -> str | None:
+    path = os.path.join(results, f"subgoal_quality_{preset}.json")
     if not os.path.exists(path):
         return None
     with open(path) as fp:
@@ -192,12 +193,12 @@ def fig6(preset: str, plt) -> str | None:
     b.set_ylim(0, 1)
     b.legend(fontsize=8)
     _title(b, "Fig. 6b: remapped subgoals", preset)
-    return _save(fig, f"fig6_subgoal_quality_{preset}.png", plt)
+    return _save(fig, f"fig6_subgoal_quality_{preset}.png", plt, results)
 
 
-def _save(fig, name: str, plt) -> str:
-    os.makedirs(common.RESULTS, exist_ok=True)
-    path = os.path.join(common.RESULTS, name)
+def _save(fig, name: str, plt, results: str = common.RESULTS) -> str:
+    os.makedirs(results, exist_ok=True)
+    path = os.path.join(results, name)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -210,6 +211,7 @@ def main(argv=None) -> int:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
     parser.add_argument("--variants", nargs="+", default=["llm", "hand", "flat"])
     parser.add_argument("--root", default=common.DEFAULT_ROOT)
+    parser.add_argument("--results", default=common.RESULTS, help="where the figures go")
     args = parser.parse_args(argv)
     import matplotlib
 
@@ -217,11 +219,11 @@ def main(argv=None) -> int:
     import matplotlib.pyplot as plt
 
     common.enable_compilation_cache(args.root)
-    written = [fig4(args.root, args.preset, args.seeds, args.variants, plt)]
-    path5, data5 = fig5(args.root, args.preset, args.seeds, args.variants, plt)
-    written += [path5, fig6(args.preset, plt)]
+    written = [fig4(args.root, args.preset, args.seeds, args.variants, plt, args.results)]
+    path5, data5 = fig5(args.root, args.preset, args.seeds, args.variants, plt, args.results)
+    written += [path5, fig6(args.preset, plt, args.results)]
     if data5:
-        with open(os.path.join(common.RESULTS, f"fig5_points_{args.preset}.json"), "w") as fp:
+        with open(os.path.join(args.results, f"fig5_points_{args.preset}.json"), "w") as fp:
             json.dump(data5, fp, indent=2)
     for path in written:
         if path:

@@ -50,28 +50,8 @@ def variant_figures(root: str, preset: str, seed: int, variant: str, train: bool
             "employee_subgoal_success_heldout": employee["subgoal_success"]}  # fmt: skip
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--preset", default="cpu", choices=("smoke", "quick", "cpu", "paper"))
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0])
-    parser.add_argument("--variants", nargs="+", default=[v for v, *_ in VARIANTS],
-                        choices=[v for v, *_ in VARIANTS])  # fmt: skip
-    parser.add_argument("--root", default=common.DEFAULT_ROOT)
-    parser.add_argument("--no-train", action="store_true", help="tabulate finished runs only")
-    parser.add_argument("--quiet", action="store_true")
-    args = parser.parse_args(argv)
-    began, started = time.perf_counter(), common.now()
-    common.enable_compilation_cache(args.root)
-    found: dict[str, dict[int, dict]] = {}
-    for variant in args.variants:
-        for seed in args.seeds:
-            figures = variant_figures(args.root, args.preset, seed, variant, not args.no_train,
-                                      not args.quiet)  # fmt: skip
-            if figures is not None:
-                found.setdefault(variant, {})[seed] = figures
-    if not found:
-        print("no variant has a finished run: nothing to tabulate", file=sys.stderr)
-        return 1
+def tabulate(found: dict[str, dict[int, dict]]) -> dict:
+    """{variant: {figure: {mean, std, n}, employee_subgoal_success_heldout}} over seeds."""
     table = {}
     for variant, per_seed in found.items():
         entry = {}
@@ -82,8 +62,28 @@ def main(argv=None) -> int:
         values = [f["employee_subgoal_success_heldout"] for f in per_seed.values()]
         entry["employee_subgoal_success_heldout"] = float(np.mean(values))
         table[variant] = entry
-    meta = common.provenance(argv, started, began)
-    lines = [f"# Subgoal quality (Fig. 6), `{args.preset}` preset, test split",
+    return table
+
+
+def monotone(table: dict) -> dict:
+    """{figure: {points: [[p, mean]], steps: [...], holds, complete}}: whether each figure
+    degrades (does not rise) from each remap p to the next, over the measured p.
+    `complete` says whether every p of the paper's sweep was measured; `holds` is None
+    with fewer than two points."""
+    sweep = [(p, v) for v, _, p, _ in VARIANTS if p is not None]
+    out = {}
+    for figure in FIGURES:
+        points = [[p, table[v][figure]["mean"]] for p, v in sweep if v in table]
+        steps = [{"from": a[0], "to": b[0], "change": b[1] - a[1], "degrades": b[1] <= a[1]}
+                 for a, b in zip(points, points[1:], strict=False)]  # fmt: skip
+        out[figure] = {"points": points, "steps": steps,
+                       "holds": all(s["degrades"] for s in steps) if steps else None,
+                       "complete": len(points) == len(sweep)}  # fmt: skip
+    return out
+
+
+def markdown(table: dict, preset: str, meta: dict) -> str:
+    lines = [f"# Subgoal quality (Fig. 6), `{preset}` preset, test split",
              "", "| variant | subgoal success | ultimate success | employee subgoal success, "
              "held-out Φ0 | paper (subgoal, ultimate) |", "|---|---|---|---|---|"]  # fmt: skip
     for variant, label, _, paper in VARIANTS:
@@ -99,12 +99,48 @@ def main(argv=None) -> int:
 
         lines.append(f"| {label} | {cell('subgoal_success')} | {cell('success')} | "
                      f"{e['employee_subgoal_success_heldout']:.3f} | {paper} |")  # fmt: skip
+    lines += ["", "Does success degrade monotonically with p (on our means)?", ""]
+    for figure, check in monotone(table).items():
+        points = ", ".join(f"p={p:g}: {m:.3f}" for p, m in check["points"])
+        verdict = {None: "not measured (fewer than two p)", True: "yes",
+                   False: "no"}[check["holds"]]  # fmt: skip
+        missing = "" if check["complete"] else " (not every p measured)"
+        lines.append(f"- {figure.replace('_', ' ')}: {verdict}{missing}; {points}")
     lines += ["", f"Command: `{meta['command']}`; {meta['machine']}; wall time of this call "
                   f"{meta['wall_s'] / 60:.1f} min."]  # fmt: skip
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--preset", default="cpu", choices=("smoke", "quick", "cpu", "paper"))
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0])
+    parser.add_argument("--variants", nargs="+", default=[v for v, *_ in VARIANTS],
+                        choices=[v for v, *_ in VARIANTS])  # fmt: skip
+    parser.add_argument("--root", default=common.DEFAULT_ROOT)
+    parser.add_argument("--results", default=common.RESULTS, help="where the table goes")
+    parser.add_argument("--no-train", action="store_true", help="tabulate finished runs only")
+    parser.add_argument("--quiet", action="store_true")
+    args = parser.parse_args(argv)
+    began, started = time.perf_counter(), common.now()
+    common.enable_compilation_cache(args.root)
+    found: dict[str, dict[int, dict]] = {}
+    for variant in args.variants:
+        for seed in args.seeds:
+            figures = variant_figures(args.root, args.preset, seed, variant, not args.no_train,
+                                      not args.quiet)  # fmt: skip
+            if figures is not None:
+                found.setdefault(variant, {})[seed] = figures
+    if not found:
+        print("no variant has a finished run: nothing to tabulate", file=sys.stderr)
+        return 1
+    table = tabulate(found)
+    meta = common.provenance(argv, started, began)
     data = {"preset": args.preset, "table": table, "per_seed": found,
-            "remap_p": {v: p for v, _, p, _ in VARIANTS},
+            "remap_p": {v: p for v, _, p, _ in VARIANTS}, "monotone": monotone(table),
             "paper": {v: paper for v, _, _, paper in VARIANTS}, **meta}  # fmt: skip
-    common.write_results(f"subgoal_quality_{args.preset}", data, "\n".join(lines))
+    common.write_results(f"subgoal_quality_{args.preset}", data,
+                         markdown(table, args.preset, meta), args.results)  # fmt: skip
     return 0
 
 

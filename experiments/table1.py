@@ -40,6 +40,9 @@ TRAINED = ("llm", "hand", "flat")
 ADAPT_ROWS = (("ADaPT GPT-3.5", 0.52), ("ADaPT GPT-4o", 0.58), ("ADaPT Mistral Small 3", 0.58),
               ("ADaPT GPT-4o mini", 0.43))  # fmt: skip
 SETS = ("test", "adapt")
+# The paper's ordering, hand-engineered >= LLM > non-hierarchical > without manager RL,
+# as pairwise claims (higher row, lower row, strict).
+PAPER_ORDER = (("hand", "llm", False), ("llm", "flat", True), ("flat", "no-manager-rl", True))
 
 
 def baseline_rows(root: str, preset: str, seed: int) -> dict:
@@ -124,6 +127,49 @@ def aggregate(per_seed: dict[int, dict]) -> dict:
     return table
 
 
+def ordering(table: dict) -> dict:
+    """{set: [claim]}: each pairwise claim of the paper's ordering, checked on our means.
+
+    A claim holds when the means satisfy it (`>=` or `>`); `beyond_spread` says whether the
+    difference is larger than the larger std of the two rows (None with one seed, where
+    there is no spread to compare with)."""
+    out = {}
+    for set_name in SETS:
+        claims = []
+        for higher, lower, strict in PAPER_ORDER:
+            a, b = table.get(higher, {}).get(set_name), table.get(lower, {}).get(set_name)
+            if not a or not b:
+                continue
+            difference = a["mean"] - b["mean"]
+            spread = max(a["std"], b["std"]) if min(a["n"], b["n"]) > 1 else None
+            claims.append({
+                "higher": higher, "lower": lower, "relation": ">" if strict else ">=",
+                "difference": difference,
+                "holds": bool(difference > 0 if strict else difference >= 0),
+                "beyond_spread": None if spread is None else bool(abs(difference) > spread),
+            })  # fmt: skip
+        out[set_name] = claims
+    return out
+
+
+def _ordering_lines(order: dict) -> list[str]:
+    labels = {"llm": "LLM", "hand": "hand", "flat": "non-hierarchical",
+              "no-manager-rl": "without manager RL"}  # fmt: skip
+    lines = ["", "The paper's ordering (hand ≥ LLM > non-hierarchical > without manager RL) on "
+                 "our means:", ""]  # fmt: skip
+    for set_name, claims in order.items():
+        parts = []
+        for c in claims:
+            spread = {None: "", True: ", beyond the seeds' spread",
+                      False: ", within the seeds' spread"}[c["beyond_spread"]]  # fmt: skip
+            relation = {">=": "≥", ">": ">"}[c["relation"]]
+            parts.append(f"{labels[c['higher']]} {relation} {labels[c['lower']]}: "
+                         f"{'holds' if c['holds'] else 'does not hold'} "
+                         f"({c['difference']:+.3f}{spread})")  # fmt: skip
+        lines.append(f"- {set_name}: " + "; ".join(parts))
+    return lines
+
+
 def _cell(entry) -> str:
     if not entry:
         return "-"
@@ -144,6 +190,7 @@ def markdown(table: dict, preset: str, seeds: list[int], meta: dict) -> str:
                      f"{'-' if paper is None else paper} |")  # fmt: skip
     for label, paper in ADAPT_ROWS:
         lines.append(f"| {label} (paper's Table 2) | - | - | {paper} |")
+    lines += _ordering_lines(ordering(table))
     lines += ["", f"Command: `{meta['command']}`; {meta['machine']}; "
                   f"wall time of this call {meta['wall_s'] / 60:.1f} min."]  # fmt: skip
     return "\n".join(lines)
@@ -157,6 +204,7 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--no-train", action="store_true", help="tabulate the finished seeds only; train nothing"
     )
+    parser.add_argument("--results", default=common.RESULTS, help="where the table goes")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
     began, started = time.perf_counter(), common.now()
@@ -176,8 +224,10 @@ def main(argv=None) -> int:
     seeds = sorted(per_seed)
     paper = {k: p for k, _, p in ROWS}
     data = {"preset": args.preset, "seeds": seeds, "table": table, "per_seed": per_seed,
-            "paper": paper, "paper_adapt": dict(ADAPT_ROWS), **meta}  # fmt: skip
-    common.write_results(f"table1_{args.preset}", data, markdown(table, args.preset, seeds, meta))
+            "paper": paper, "paper_adapt": dict(ADAPT_ROWS), "ordering": ordering(table),
+            **meta}  # fmt: skip
+    common.write_results(f"table1_{args.preset}", data, markdown(table, args.preset, seeds, meta),
+                         args.results)  # fmt: skip
     return 0
 
 

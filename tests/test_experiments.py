@@ -1,0 +1,151 @@
+"""The experiment scripts' own logic: tabulating finished runs, the ordering and monotonicity
+checks the issue asks to be measured, and the figures, on hand-made run folders (no
+training: the pipeline and the baseline rows have their own tests)."""
+
+import json
+import os
+import sys
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(__file__)), "experiments"))
+
+import common  # noqa: E402
+import figures  # noqa: E402
+import subgoal_quality  # noqa: E402
+import table1  # noqa: E402
+
+from scope_jax.pipeline.run import RESULTS_FILE  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def no_cache_switch(monkeypatch):
+    # The scripts point JAX's compilation cache at their root; the suite keeps its own.
+    monkeypatch.setattr(common, "enable_compilation_cache", lambda root: None)
+
+
+def _sets(test, adapt, subgoal=0.5):
+    return {"test": {"success": test, "subgoal_success": subgoal},
+            "adapt": {"success": adapt, "subgoal_success": subgoal}}  # fmt: skip
+
+
+def _write_run(root, seed, variant, sets, employee_subgoal=0.7):
+    folder = common.run_folder(str(root), "smoke", seed, variant)
+    os.makedirs(folder)
+    stages = {
+        "evaluation": {"sets": sets},
+        "employee_cem": {"heldout_true_env_after": {"subgoal_success": employee_subgoal}},
+    }
+    with open(os.path.join(folder, RESULTS_FILE), "w") as fp:
+        json.dump({"stages": stages}, fp)
+
+
+# Made-up success rates, chosen so that each of the paper's claims is decided differently.
+SEEDS = {  # seed: {row: (test, adapt)}
+    0: {"llm": (0.40, 0.50), "hand": (0.38, 0.42), "flat": (0.36, 0.39),
+        "no-manager-rl": (0.42, 0.40), "oracle": (1.0, 1.0), "random": (0.35, 0.2)},
+    1: {"llm": (0.44, 0.52), "hand": (0.36, 0.46), "flat": (0.30, 0.41),
+        "no-manager-rl": (0.40, 0.38), "oracle": (1.0, 1.0), "random": (0.33, 0.2)},
+}  # fmt: skip
+
+
+def _write_seed(root, seed):
+    rows = SEEDS[seed]
+    for variant in table1.TRAINED:
+        _write_run(root, seed, variant, _sets(*rows[variant]))
+    baseline = {k: _sets(*rows[k]) for k in ("no-manager-rl", "oracle", "random")}
+    path = os.path.join(str(root), "smoke", f"seed{seed}", "baseline_rows.json")
+    with open(path, "w") as fp:
+        json.dump(baseline | {"seconds": 1.0}, fp)
+
+
+def test_table1_tabulates_finished_seeds_and_checks_the_papers_ordering(tmp_path):
+    root, results = tmp_path / "runs", tmp_path / "results"
+    for seed in SEEDS:
+        _write_seed(root, seed)
+    os.makedirs(common.run_folder(str(root), "smoke", 2, "llm"))  # seed 2: unfinished
+    argv = ["--preset", "smoke", "--seeds", "0", "1", "2", "--no-train", "--root", str(root),
+            "--results", str(results), "--quiet"]  # fmt: skip
+    assert table1.main(argv) == 0
+    data = json.loads((results / "table1_smoke.json").read_text())
+    assert data["seeds"] == [0, 1]
+    llm = data["table"]["llm"]["test"]
+    assert llm["n"] == 2 and llm["values"] == [0.40, 0.44]
+    assert llm["mean"] == pytest.approx(0.42) and llm["std"] == pytest.approx(0.02)
+    assert data["table"]["oracle"]["adapt"]["mean"] == 1.0
+    claims = {(c["higher"], c["lower"]): c for c in data["ordering"]["test"]}
+    # hand >= llm: 0.37 vs 0.42, fails; llm > flat: +0.09, beyond the spread (0.03)
+    assert not claims[("hand", "llm")]["holds"]
+    assert claims[("llm", "flat")]["holds"] and claims[("llm", "flat")]["beyond_spread"]
+    # flat > no-manager-rl: 0.33 vs 0.41 fails
+    assert not claims[("flat", "no-manager-rl")]["holds"]
+    assert claims[("flat", "no-manager-rl")]["difference"] == pytest.approx(-0.08)
+    table = (results / "table1_smoke.md").read_text()
+    assert "| SCOPE (LLM subgoals) | 0.420 ± 0.020 (n=2) | 0.510 ± 0.010 (n=2) | 0.56 |" in table
+    assert "hand ≥ LLM: does not hold (-0.050" in table
+
+
+def test_table1_with_one_seed_has_no_spread_and_with_none_writes_nothing(tmp_path, capsys):
+    root, results = tmp_path / "runs", tmp_path / "results"
+    argv = ["--preset", "smoke", "--seeds", "0", "--no-train", "--root", str(root),
+            "--results", str(results), "--quiet"]  # fmt: skip
+    assert table1.main(argv) == 1
+    assert "nothing to tabulate" in capsys.readouterr().err
+    assert not results.exists()
+    _write_seed(root, 0)
+    assert table1.main(argv) == 0
+    data = json.loads((results / "table1_smoke.json").read_text())
+    assert {c["beyond_spread"] for c in data["ordering"]["adapt"]} == {None}
+    assert "(n=1)" in (results / "table1_smoke.md").read_text()
+
+
+def _quality_table(means):
+    return {v: {"success": {"mean": m[0], "std": 0.0, "n": 1},
+                "subgoal_success": {"mean": m[1], "std": 0.0, "n": 1}}
+            for v, m in means.items()}  # fmt: skip
+
+
+def test_monotone_checks_every_step_of_the_remap_sweep():
+    down = _quality_table({"llm": (0.5, 0.8), "remap-0.25": (0.3, 0.6), "remap-0.5": (0.3, 0.4),
+                           "remap-1.0": (0.1, 0.2)})  # fmt: skip
+    check = subgoal_quality.monotone(down)
+    assert check["success"]["holds"] and check["success"]["complete"]
+    assert [s["change"] for s in check["subgoal_success"]["steps"]] == pytest.approx([-0.2] * 3)
+    up = _quality_table({"llm": (0.5, 0.8), "remap-0.5": (0.52, 0.4), "remap-1.0": (0.1, 0.2)})
+    check = subgoal_quality.monotone(up)
+    assert check["success"]["holds"] is False and not check["success"]["complete"]
+    assert check["subgoal_success"]["holds"] is True
+    assert subgoal_quality.monotone(_quality_table({"llm": (0.5, 0.8)}))["success"]["holds"] is None
+
+
+def test_subgoal_quality_tabulates_runs_and_fig6_draws_them(tmp_path):
+    root, results = tmp_path / "runs", tmp_path / "results"
+    means = {"llm": (0.40, 0.60), "noqty": (0.30, 0.50), "remap-0.25": (0.20, 0.40),
+             "remap-1.0": (0.25, 0.10)}  # fmt: skip
+    for variant, (success, subgoal) in means.items():
+        _write_run(root, 0, variant, _sets(success, success, subgoal), employee_subgoal=0.9)
+    argv = ["--preset", "smoke", "--seeds", "0", "--no-train", "--root", str(root),
+            "--results", str(results), "--quiet"]  # fmt: skip
+    assert subgoal_quality.main(argv) == 0
+    data = json.loads((results / "subgoal_quality_smoke.json").read_text())
+    assert set(data["table"]) == set(means)
+    assert data["table"]["noqty"]["subgoal_success"]["mean"] == pytest.approx(0.5)
+    assert data["table"]["llm"]["employee_subgoal_success_heldout"] == pytest.approx(0.9)
+    # ultimate success rises from p = 0.25 to 1.0, so it is not monotone; p = 0.5 is missing
+    assert data["monotone"]["success"]["holds"] is False
+    assert data["monotone"]["subgoal_success"]["holds"] is True
+    assert not data["monotone"]["success"]["complete"]
+    table = (results / "subgoal_quality_smoke.md").read_text()
+    assert "| remapped p = 0.5 | not run |" in table
+    assert "- success: no (not every p measured)" in table
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = figures.fig6("smoke", plt, str(results))
+    assert path == str(results / "fig6_subgoal_quality_smoke.png")
+    image = plt.imread(path)
+    assert image.ndim == 3 and image.shape[0] > 100 and np.ptp(image) > 0
