@@ -105,26 +105,35 @@ def _title(ax, text: str, preset: str):
 
 
 def fig4(root: str, preset: str, seeds, variants, plt, results: str = common.RESULTS) -> str | None:
+    """One colour per variant: each seed's MWM success per iteration (thin), and the
+    held-out true-env success before and after the CEM, mean ± std over the seeds."""
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     drawn = False
-    for variant in variants:
+    for k, variant in enumerate(variants):
+        colour, before, after, last = f"C{k}", [], [], 0
         for seed in seeds:
             folder = common.run_folder(root, preset, seed, variant)
             records = _records(os.path.join(folder, "manager_cem", "metrics.jsonl"))
             result = _result(folder, "manager_cem")
             if not records or result is None:
                 continue
-            drawn = True
             its = [r["iteration"] for r in records]
-            line, = ax.plot(its, [r["success"] for r in records], lw=1,
-                            label=f"{variant} s{seed}: MWM success per iteration")  # fmt: skip
-            before = result["heldout_true_env_before"]["success"]
-            after = result["heldout_true_env_after"]["success"]
-            ax.plot([0, its[-1]], [before, after], "o--", color=line.get_color(),
-                    label=f"{variant} s{seed}: held-out, true env")  # fmt: skip
-            if variant in PAPER_FINAL and seed == seeds[0]:
-                ax.plot([its[-1]], [PAPER_FINAL[variant]], "*", ms=12, color=line.get_color(),
-                        label=f"paper, {variant}: {PAPER_FINAL[variant]}")  # fmt: skip
+            ax.plot(its, [r["success"] for r in records], lw=0.8, alpha=0.8, color=colour,
+                    label=None if before else f"{variant}: MWM success per iteration")  # fmt: skip
+            before.append(result["heldout_true_env_before"]["success"])
+            after.append(result["heldout_true_env_after"]["success"])
+            last = max(last, its[-1])
+        if not before:
+            continue
+        drawn = True
+        mean = [sum(v) / len(v) for v in (before, after)]
+        spread = [(sum((x - m) ** 2 for x in v) / len(v)) ** 0.5
+                  for v, m in zip((before, after), mean, strict=True)]  # fmt: skip
+        ax.errorbar([0, last], mean, yerr=spread, fmt="o--", color=colour, capsize=3,
+                    label=f"{variant}: held-out, true env (n={len(before)} seeds)")  # fmt: skip
+        if variant in PAPER_FINAL:
+            ax.plot([last], [PAPER_FINAL[variant]], "*", ms=12, color=colour,
+                    label=f"paper, {variant}: {PAPER_FINAL[variant]}")  # fmt: skip
     if not drawn:
         plt.close(fig)
         return None
@@ -209,6 +218,9 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--preset", default="cpu", choices=("smoke", "quick", "cpu", "paper"))
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
+    parser.add_argument("--fig5-seeds", type=int, nargs="+", default=None,
+                        help="seeds whose checkpoints Fig. 5 evaluates (default: --seeds; "
+                        "about 4 min per run and seed on this CPU the first time)")  # fmt: skip
     parser.add_argument("--variants", nargs="+", default=["llm", "hand", "flat"])
     parser.add_argument("--root", default=common.DEFAULT_ROOT)
     parser.add_argument("--results", default=common.RESULTS, help="where the figures go")
@@ -220,7 +232,8 @@ def main(argv=None) -> int:
 
     common.enable_compilation_cache(args.root)
     written = [fig4(args.root, args.preset, args.seeds, args.variants, plt, args.results)]
-    path5, data5 = fig5(args.root, args.preset, args.seeds, args.variants, plt, args.results)
+    fig5_seeds = args.seeds if args.fig5_seeds is None else args.fig5_seeds
+    path5, data5 = fig5(args.root, args.preset, fig5_seeds, args.variants, plt, args.results)
     written += [path5, fig6(args.preset, plt, args.results)]
     if data5:
         with open(os.path.join(args.results, f"fig5_points_{args.preset}.json"), "w") as fp:

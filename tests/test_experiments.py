@@ -149,3 +149,26 @@ def test_subgoal_quality_tabulates_runs_and_fig6_draws_them(tmp_path):
     assert path == str(results / "fig6_subgoal_quality_smoke.png")
     image = plt.imread(path)
     assert image.ndim == 3 and image.shape[0] > 100 and np.ptp(image) > 0
+
+
+def test_fig4_draws_each_variant_over_its_seeds_and_nothing_without_runs(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    root, results = tmp_path / "runs", tmp_path / "results"
+    assert figures.fig4(str(root), "smoke", [0, 1], ["llm"], plt, str(results)) is None
+    for seed in (0, 1):
+        stage = os.path.join(common.run_folder(str(root), "smoke", seed, "llm"), "manager_cem")
+        os.makedirs(stage)
+        with open(os.path.join(stage, "metrics.jsonl"), "w") as fp:
+            for it in range(1, 4):
+                fp.write(json.dumps({"iteration": it, "success": 0.1 * it + 0.05 * seed}) + "\n")
+        metrics = {"heldout_true_env_before": {"success": 0.3},
+                   "heldout_true_env_after": {"success": 0.35 + 0.1 * seed}}  # fmt: skip
+        with open(os.path.join(stage, "result.json"), "w") as fp:
+            json.dump({"metrics": metrics}, fp)
+    path = figures.fig4(str(root), "smoke", [0, 1], ["llm", "hand"], plt, str(results))
+    assert path == str(results / "fig4_manager_rl_smoke.png")
+    assert np.ptp(plt.imread(path)) > 0
