@@ -6,6 +6,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from scope_jax.errors import ConfigError
+
 DEFAULT_TASKS = "../shared/data/adapt_textcraft_test200.jsonl"
 
 
@@ -153,7 +155,7 @@ def _run(args) -> int:
         result = run_pipeline(args.preset, out, args.seed, args.subgoals, resume=args.resume,
                               progress=not args.quiet, devices=args.devices)  # fmt: skip
     except (InterruptedStageError, StageMismatchError, CheckpointMismatchError,
-            ValueError) as error:  # fmt: skip
+            ConfigError) as error:  # fmt: skip
         print(f"error: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
@@ -190,7 +192,7 @@ def _eval(args) -> int:
         return 2
     try:
         summary, rows, errors, _, _ = evaluate_file(run, args.tasks)
-    except ValueError as error:
+    except ConfigError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     for error in errors:
@@ -226,7 +228,7 @@ def _trace(args) -> int:
     if args.tasks:
         try:
             summary, rows, errors, trace, task = final_eval.evaluate_file(run, args.tasks)
-        except (ValueError, FileNotFoundError) as error:
+        except (ConfigError, FileNotFoundError) as error:
             print(f"error: {error}", file=sys.stderr)
             return 2
         n = len(rows)

@@ -31,6 +31,8 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from scope_jax.errors import ConfigError
+
 BATCH_AXIS = "batch"
 _CURRENT: contextvars.ContextVar[Mesh | None] = contextvars.ContextVar("mesh", default=None)
 
@@ -40,7 +42,7 @@ def make_mesh(n_devices: int | None = None) -> Mesh:
     devices = jax.devices()
     n = len(devices) if n_devices is None else int(n_devices)
     if not 1 <= n <= len(devices):
-        raise ValueError(
+        raise ConfigError(
             f"--devices {n}: this process sees {len(devices)} device(s) "
             f"({jax.default_backend()}); on a CPU, XLA_FLAGS="
             f"--xla_force_host_platform_device_count={n} makes {n} host devices"
@@ -73,7 +75,7 @@ def replicated_sharding(mesh: Mesh) -> NamedSharding:
 def check_divisible(n: int, mesh: Mesh, what: str) -> None:
     size = mesh.devices.size
     if n % size:
-        raise ValueError(f"{what} of {n} does not split over {size} devices; "
+        raise ConfigError(f"{what} of {n} does not split over {size} devices; "
                          f"choose a multiple of {size}")  # fmt: skip
 
 
@@ -121,7 +123,7 @@ def initialize_distributed(coordinator_address: str, num_processes: int, process
                            **kwargs) -> None:  # fmt: skip
     """Several hosts, one program: call once per process, before any JAX computation."""
     if not 0 <= process_id < num_processes:
-        raise ValueError(f"process_id {process_id} is not in [0, {num_processes})")
+        raise ConfigError(f"process_id {process_id} is not in [0, {num_processes})")
     jax.distributed.initialize(coordinator_address=coordinator_address,
                                num_processes=num_processes, process_id=process_id,
                                **kwargs)  # fmt: skip

@@ -100,6 +100,27 @@ def test_run_names_too_many_devices_before_doing_any_work(tmp_path, capsys):
     assert not out.exists()
 
 
+def test_run_reports_a_users_error_but_lets_a_bug_keep_its_traceback(tmp_path, capsys,
+                                                                   monkeypatch):  # fmt: skip
+    from scope_jax.errors import ConfigError
+    from scope_jax.pipeline import run
+
+    def fails(error):
+        def run_pipeline(*args, **kwargs):
+            raise error
+
+        return run_pipeline
+
+    argv = ["run", "--preset", "smoke", "--out", str(tmp_path / "run"), "--quiet"]
+    monkeypatch.setattr(run, "run_pipeline", fails(ConfigError("bad --thing 3")))
+    assert main(argv) == 2
+    assert "error: bad --thing 3" in capsys.readouterr().err
+    # a ValueError that is no ConfigError is a bug: it propagates, traceback and all
+    monkeypatch.setattr(run, "run_pipeline", fails(ValueError("shapes (3,) and (4,)")))
+    with pytest.raises(ValueError, match="shapes"):
+        main(argv)
+
+
 def test_run_help_lists_devices_and_the_multi_host_entry(capsys):
     with pytest.raises(SystemExit):
         main(["run", "--help"])

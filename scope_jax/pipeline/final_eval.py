@@ -25,6 +25,7 @@ from scope_jax.agents import cem, policies
 from scope_jax.data.subgoals import shown_to_true
 from scope_jax.env.tasks import load_task_file
 from scope_jax.env.types import Task
+from scope_jax.errors import ConfigError
 from scope_jax.evaluation.hierarchical import make_evaluate, summarize
 from scope_jax.pipeline import metrics as M
 from scope_jax.pipeline import rl
@@ -49,7 +50,7 @@ def load_games(path: str, book, world) -> tuple[Task, list[dict], list[str]]:
     """Tasks of a JSONL file (`goal`, `commands`), their metadata and the loader's errors."""
     loaded = load_task_file(path, book)
     if not loaded.records:
-        raise ValueError(f"{path}: no task could be loaded:\n  " + "\n  ".join(loaded.errors))
+        raise ConfigError(f"{path}: no task could be loaded:\n  " + "\n  ".join(loaded.errors))
     meta = [{"line": r.line, "goal": r.goal, **r.meta} for r in loaded.records]
     return loaded.stack(book, world), meta, loaded.errors
 

@@ -29,6 +29,7 @@ import jax
 
 from scope_jax import parallel
 from scope_jax.agents import cem
+from scope_jax.errors import ConfigError
 from scope_jax.pipeline import stages as S
 
 RUN_FILE = "run.json"
@@ -138,7 +139,7 @@ def _check_share(share_from: str, identity: dict) -> None:
 
 def check_preset(preset: str) -> RunPreset:
     if preset not in RUN_PRESETS:
-        raise ValueError(f"unknown run preset {preset!r}; choose one of {', '.join(RUN_PRESETS)}")
+        raise ConfigError(f"unknown run preset {preset!r}; choose one of {', '.join(RUN_PRESETS)}")
     return RUN_PRESETS[preset]
 
 
@@ -206,10 +207,10 @@ def run_pipeline(preset: str = "quick", out: str = "runs/quick", seed: int = 0,
 
     check_preset(preset)
     if subgoals not in DECOMPOSITIONS:
-        raise ValueError(f"unknown subgoals {subgoals!r}; valid: {', '.join(DECOMPOSITIONS)}")
+        raise ConfigError(f"unknown subgoals {subgoals!r}; valid: {', '.join(DECOMPOSITIONS)}")
     dataset_subgoals = [subgoals] if dataset_subgoals is None else list(dataset_subgoals)
     if subgoals not in dataset_subgoals:
-        raise ValueError(f"dataset_subgoals {dataset_subgoals} must include {subgoals!r}")
+        raise ConfigError(f"dataset_subgoals {dataset_subgoals} must include {subgoals!r}")
     mesh = None if devices is None else parallel.make_mesh(devices)  # fail before any work
     os.makedirs(out, exist_ok=True)
     identity = _run_identity(preset, seed, subgoals)
@@ -235,7 +236,7 @@ def run_pipeline(preset: str = "quick", out: str = "runs/quick", seed: int = 0,
     t0 = time.perf_counter()
     dataset = prepare_dataset(out, preset, seed, dataset_subgoals, progress)
     if subgoals not in dataset.manifest.get("decompositions", [subgoals]):
-        raise ValueError(
+        raise ConfigError(
             f"the dataset in {out}/data has no {subgoals!r} subgoals (it has "
             f"{', '.join(dataset.manifest['decompositions'])}); build it with "
             f"dataset_subgoals including {subgoals!r}"

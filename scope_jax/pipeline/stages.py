@@ -55,6 +55,7 @@ from scope_jax.data.dataset import Dataset, shown_items
 from scope_jax.data.subgoals import dense_subgoals
 from scope_jax.env import core
 from scope_jax.env.types import ActionKind, Task
+from scope_jax.errors import ConfigError
 from scope_jax.models.config import ModelsConfig, config_to_dict, preset
 from scope_jax.models.ewm import EWMInputs
 from scope_jax.models.policy import init_decoder_from_autoencoder
@@ -272,7 +273,7 @@ def command_width(n: int, max_commands: int, widths: Sequence[int] | None = None
         if n <= width <= max_commands:
             return width
     if n > max_commands:
-        raise ValueError(f"a task lists {n} commands, more than max_commands = {max_commands}")
+        raise ConfigError(f"a task lists {n} commands, more than max_commands = {max_commands}")
     return max_commands
 
 
@@ -843,7 +844,7 @@ def employee_milestones(
     out = {"phi0_starts": int(seen.shape[0]), "phi0_replay_matches_dataset": replayed_ok}
     unknown = [m for m in budget.rollout_modes if m not in ("greedy", "sampled")]
     if unknown:
-        raise ValueError(f"unknown rollout mode(s) {unknown}; valid: greedy, sampled")
+        raise ConfigError(f"unknown rollout mode(s) {unknown}; valid: greedy, sampled")
     for mode in budget.rollout_modes:
         greedy = mode == "greedy"
         trace = M.employee_env_rollouts(
@@ -925,7 +926,7 @@ def run_stages(
     ones it needs itself); returns their results."""
     unknown = [s for s in stages if s not in STAGES]
     if unknown:
-        raise ValueError(f"unknown stage(s) {', '.join(unknown)}; valid: {', '.join(STAGES)}")
+        raise ConfigError(f"unknown stage(s) {', '.join(unknown)}; valid: {', '.join(STAGES)}")
     config = pipeline_config(config)
     results = {}
     functions = stage_functions()
