@@ -57,7 +57,6 @@ def employee_checkpoint_points(folder: str) -> list[dict]:
     if os.path.exists(cache):
         with open(cache) as fp:
             return json.load(fp)
-    import jax
 
     from scope_jax.agents import cem
     from scope_jax.pipeline import rl
@@ -70,10 +69,8 @@ def employee_checkpoint_points(folder: str) -> list[dict]:
     world, tokenizer = S._world(), S._tokenizer()
     b, seed = run.budget, run.identity["seed"]
     imitation = S.train_employee(run.config, run.dataset, folder, seed, b, progress=False).params
-    starts = rl._employee_starts(S._phi0_starts(
-        run.dataset, world, b.eval_starts, seed, S.HELDOUT, b.decomposition, exclude_held=True,
-    ))  # fmt: skip
-    games = rl.split_tasks(run.dataset, S.HELDOUT, world, b.eval_games, seed)
+    starts = rl.heldout_employee_starts(run.dataset, world, seed, b)
+    games = rl.heldout_games(run.dataset, world, seed, b)
     models = S._rollout_models(run.config, rl._width(run.config, starts.commands,
                                                      games.commands))  # fmt: skip
     init, _ = cem.make_iteration(models, world, tokenizer.tables, b.employee_cem, "employee")
@@ -84,8 +81,8 @@ def employee_checkpoint_points(folder: str) -> list[dict]:
         state, _ = restore_checkpoint(directory, start_state, config=run.config.employee,
                                       vocabulary=tokenizer.vocab, step=step)  # fmt: skip
         employees[int(step)] = state.ema
-    key_employee = jax.random.fold_in(jax.random.key(seed), 100 + S._STAGE_DOMAIN["employee_cem"])
-    key_games = jax.random.fold_in(jax.random.key(seed), 100 + S._STAGE_DOMAIN["manager_cem"])
+    key_employee = rl.heldout_key(seed, "employee_cem")
+    key_games = rl.heldout_key(seed, "manager_cem")
     points = []
     for iteration, params in sorted(employees.items()):
         agent = run.agent.replace(employee=params)

@@ -179,6 +179,24 @@ def employee_subgoal_success(models, agent, tables, world, starts: cem.Starts, k
     }
 
 
+def heldout_key(seed: int, stage: str):
+    """The key a stage measures its held-out figures with (the same before and after)."""
+    return jax.random.fold_in(jax.random.key(seed), 100 + S._STAGE_DOMAIN[stage])
+
+
+def heldout_employee_starts(dataset, world, seed: int, budget: S.Budget) -> cem.Starts:
+    """The held-out Phi0 starts the employee's subgoal success is measured on."""
+    return _employee_starts(S._phi0_starts(
+        dataset, world, budget.eval_starts, seed, S.HELDOUT, budget.decomposition,
+        exclude_held=True,
+    ))  # fmt: skip
+
+
+def heldout_games(dataset, world, seed: int, budget: S.Budget) -> cem.TaskStarts:
+    """The held-out games the manager's ultimate success is measured on."""
+    return split_tasks(dataset, S.HELDOUT, world, budget.eval_games, seed)
+
+
 def train_employee_cem(config, dataset, out: str, seed: int, budget: S.Budget = DEFAULT_BUDGET,
                        progress: bool = True) -> S.StageResult:  # fmt: skip
     name = "employee_cem"
@@ -195,10 +213,7 @@ def train_employee_cem(config, dataset, out: str, seed: int, budget: S.Budget = 
         dataset, world, budget.cem_starts, stage_seed, "train", budget.decomposition,
         exclude_held=True,
     ))  # fmt: skip
-    held_starts = _employee_starts(S._phi0_starts(
-        dataset, world, budget.eval_starts, seed, S.HELDOUT, budget.decomposition,
-        exclude_held=True,
-    ))  # fmt: skip
+    held_starts = heldout_employee_starts(dataset, world, seed, budget)
     models = S._rollout_models(config, _width(config, train_starts.commands,
                                               held_starts.commands))  # fmt: skip
     cem_config = budget.employee_cem
@@ -212,7 +227,7 @@ def train_employee_cem(config, dataset, out: str, seed: int, budget: S.Budget = 
         return S.StageResult(name, done["metrics"], done["wall_s"], True, state.ema)
     os.makedirs(folder, exist_ok=True)
     agent = _agent(ae, ewm, cache, employee=imitation)
-    eval_key = jax.random.fold_in(jax.random.key(seed), 100 + S._STAGE_DOMAIN[name])
+    eval_key = heldout_key(seed, name)
 
     def measure(agent):
         return employee_subgoal_success(models, agent, tables, world, held_starts, eval_key,
@@ -403,7 +418,7 @@ def train_manager_cem(config, dataset, out: str, seed: int, budget: S.Budget = D
     imitation = train_manager(config, dataset, out, seed, budget, progress=False).params
     stage_seed = S._stage_seed(seed, name)
     train_tasks = split_tasks(dataset, "train", world, budget.cem_tasks, stage_seed)
-    held_tasks = split_tasks(dataset, S.HELDOUT, world, budget.eval_games, seed)
+    held_tasks = heldout_games(dataset, world, seed, budget)
     models = S._rollout_models(config, _width(config, train_tasks.commands, held_tasks.commands))
     cem_config = dataclasses.replace(budget.manager_cem, max_steps=budget.rollout_steps,
                                      subgoal_budget=budget.subgoal_budget)  # fmt: skip
@@ -418,7 +433,7 @@ def train_manager_cem(config, dataset, out: str, seed: int, budget: S.Budget = D
         return S.StageResult(name, done["metrics"], done["wall_s"], True, state.ema)
     os.makedirs(folder, exist_ok=True)
     agent = _agent(ae, ewm, cache, employee=employee, manager=imitation)
-    eval_key = jax.random.fold_in(jax.random.key(seed), 100 + S._STAGE_DOMAIN[name])
+    eval_key = heldout_key(seed, name)
 
     def measure(agent):
         return hierarchical_success(models, agent, world, tables, held_tasks, eval_key, budget)
