@@ -17,7 +17,7 @@ def _play(args) -> int:
 
     env = TextCraftEnv(strict_commands=args.strict)
     if args.tasks:
-        loaded = load_task_file(args.tasks, env.book)
+        loaded = load_task_file(args.tasks, env.book, env.world.max_commands)
         for error in loaded.errors:
             print(f"warning: {error}", file=sys.stderr)
         match = [r for r in loaded.records if r.line == args.line]
@@ -144,14 +144,14 @@ def _run(args) -> int:
     from scope_jax.training.checkpoint import CheckpointMismatchError
 
     out = args.out or f"runs/{args.preset}-{args.subgoals}-seed{args.seed}"
-    if args.coordinator is not None:
-        from scope_jax.parallel import initialize_distributed
-
-        if args.num_processes is None or args.process_id is None:
-            print("error: --coordinator needs --num-processes and --process-id", file=sys.stderr)
-            return 2
-        initialize_distributed(args.coordinator, args.num_processes, args.process_id)
+    if args.coordinator is not None and (args.num_processes is None or args.process_id is None):
+        print("error: --coordinator needs --num-processes and --process-id", file=sys.stderr)
+        return 2
     try:
+        if args.coordinator is not None:
+            from scope_jax.parallel import initialize_distributed
+
+            initialize_distributed(args.coordinator, args.num_processes, args.process_id)
         result = run_pipeline(args.preset, out, args.seed, args.subgoals, resume=args.resume,
                               progress=not args.quiet, devices=args.devices)  # fmt: skip
     except (InterruptedStageError, StageMismatchError, CheckpointMismatchError,
@@ -172,7 +172,7 @@ def _load_run(folder: str):
 
     try:
         return load_run(folder)
-    except UnfinishedRunError as error:
+    except (UnfinishedRunError, ConfigError) as error:
         print(f"error: {error}", file=sys.stderr)
         return None
 

@@ -1,5 +1,7 @@
 """The functional env: jit / vmap / scan, strict commands, tasks and task files."""
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -117,6 +119,25 @@ def test_task_file_errors_name_line_and_item_and_keep_good_lines(book):
     assert "games.jsonl:5: missing or non-string field 'goal'" in text
     assert "games.jsonl:6: expected a JSON object" in text
     assert "games.jsonl:7: field 'commands' must be a list of strings" in text
+
+
+def test_task_file_with_too_many_commands_or_not_utf8(book, world, tmp_path):
+    from scope_jax.errors import ConfigError
+
+    command = "craft 4 stick using 2 planks"
+    wide = json.dumps({"goal": "stick", "commands": [command] * (world.max_commands + 1)})
+    good = json.dumps({"goal": "stick", "commands": [command]})
+    loaded = tasks.parse_task_lines([wide, good], book, "games.jsonl", world.max_commands)
+    assert [r.line for r in loaded.records] == [2]
+    assert loaded.errors == [f"games.jsonl:1: {world.max_commands + 1} commands, more than "
+                             f"the task width {world.max_commands}"]  # fmt: skip
+    assert len(loaded.stack(book, world).goal) == 1
+    with pytest.raises(ConfigError, match="exceed the task width"):
+        tasks.make_task(book, world, "stick", [command] * (world.max_commands + 1))
+    binary = tmp_path / "games.jsonl"
+    binary.write_bytes(b'{"goal": "stick"}\n\xff\xfe\n')
+    with pytest.raises(ConfigError, match="games.jsonl: not UTF-8 text"):
+        tasks.load_task_file(str(binary), book)
 
 
 def test_make_task_names_every_unknown(book, world):

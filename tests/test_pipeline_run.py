@@ -82,16 +82,26 @@ def test_eval_on_a_task_file_with_a_bad_line(finished, adapt_path, tmp_path, cap
     with open(adapt_path) as fp:
         lines = fp.read().splitlines()[:3]
     bad = json.dumps({"goal": "golden unicorn", "commands": []})
+    wide = json.dumps({"goal": "stick", "commands": ["craft 4 stick using 2 planks"] * 99})
     tasks = tmp_path / "tasks.jsonl"
-    tasks.write_text("\n".join(lines + [bad, "not json"]) + "\n")
+    tasks.write_text("\n".join(lines + [bad, "not json", wide]) + "\n")
     out = str(tmp_path / "eval")
     assert main(["eval", "--checkpoint", finished, "--tasks", str(tasks), "--out", out]) == 0
     captured = capsys.readouterr()
     assert "golden unicorn" in captured.err and "tasks.jsonl:5: not JSON" in captured.err
+    assert "tasks.jsonl:6: 99 commands, more than the task width" in captured.err
     with open(os.path.join(out, "tasks_games.jsonl")) as fp:
         rows = [json.loads(line) for line in fp]
     assert len(rows) == 3 and all("adapt_gpt35_success" in r for r in rows)
     assert "3 games" in captured.out
+
+
+def test_eval_on_a_file_that_is_not_text_is_an_error_not_a_traceback(finished, tmp_path,
+                                                                     capsys):  # fmt: skip
+    tasks = tmp_path / "tasks.jsonl"
+    tasks.write_bytes(b"\x89PNG\r\n\x1a\n\x00\xff")
+    assert main(["eval", "--checkpoint", finished, "--tasks", str(tasks)]) == 2
+    assert "tasks.jsonl: not UTF-8 text" in capsys.readouterr().err
 
 
 def test_eval_refuses_an_unfinished_run(tmp_path, capsys):

@@ -58,6 +58,7 @@ from scope_jax.data import subgoals as sg
 from scope_jax.data.demos import DemoConfig, Demos, demo_stats, make_generate, split_by_task
 from scope_jax.env.replay import action_from_fields, replay_counts
 from scope_jax.env.types import ActionKind
+from scope_jax.errors import ConfigError
 from scope_jax.planning.planner import PLAN_NODES
 from scope_jax.world.compiled import World
 from scope_jax.world.recipes import RecipeBook
@@ -86,7 +87,7 @@ _SUBGOAL_FIELDS = ("n", "items", "counts", "boundaries")
 COMPLETION = {name: ("presence" if name == "noqty" else "count") for name in sg.DECOMPOSITIONS}
 
 
-class DatasetError(ValueError):
+class DatasetError(ConfigError):
     """A dataset folder that cannot be loaded by this code (mismatch or damage)."""
 
 

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from scope_jax.env.types import Task
+from scope_jax.errors import ConfigError
 from scope_jax.world.compiled import MAX_DISTRACTORS, World
 from scope_jax.world.recipes import RecipeBook, display_name
 
@@ -96,7 +97,7 @@ def make_task(book: RecipeBook, world: World, goal: str, commands: Sequence[str]
     goal_id = goal if goal.startswith("minecraft:") else book.item_for_name(goal)
     ids = [book.command_index[c] for c in commands]
     if len(ids) > world.max_commands:
-        raise ValueError(f"{len(ids)} commands exceed the task width {world.max_commands}")
+        raise ConfigError(f"{len(ids)} commands exceed the task width {world.max_commands}")
     padded = np.full(world.max_commands, -1, np.int32)
     padded[: len(ids)] = ids
     return Task(
@@ -106,7 +107,7 @@ def make_task(book: RecipeBook, world: World, goal: str, commands: Sequence[str]
     )
 
 
-class UnknownTaskItem(ValueError):
+class UnknownTaskItem(ConfigError):
     """A task names a goal or a command that is not in the world."""
 
 
@@ -145,18 +146,25 @@ class TaskFile:
         return jax.tree.map(lambda *xs: jnp.stack(xs), *tasks)
 
 
-def load_task_file(path: str, book: RecipeBook) -> TaskFile:
+def load_task_file(path: str, book: RecipeBook, max_commands: int | None = None) -> TaskFile:
     """Read a JSONL task file (`goal`, `commands`, any other fields kept as metadata).
 
-    Never raises on bad content: every malformed line, unknown goal and unknown command
-    is reported by line number and name in `errors`, and every good line still loads.
+    Never raises on bad content: every malformed line, unknown goal and unknown command,
+    and with `max_commands` (the world's task width) every line listing more commands
+    than that, is reported by line number and name in `errors`, and every good line
+    still loads.  A file that is not UTF-8 text raises `ConfigError` naming it.
     """
-    with open(path, encoding="utf-8") as fp:
-        lines = fp.read().splitlines()
-    return parse_task_lines(lines, book, path)
+    try:
+        with open(path, encoding="utf-8") as fp:
+            lines = fp.read().splitlines()
+    except UnicodeDecodeError as error:
+        raise ConfigError(f"{path}: not UTF-8 text ({error.reason} at byte {error.start}); "
+                          "a task file is JSON lines") from error  # fmt: skip
+    return parse_task_lines(lines, book, path, max_commands)
 
 
-def parse_task_lines(lines: Iterable[str], book: RecipeBook, path: str = "") -> TaskFile:
+def parse_task_lines(lines: Iterable[str], book: RecipeBook, path: str = "",
+                     max_commands: int | None = None) -> TaskFile:  # fmt: skip
     records, errors = [], []
     where = f"{path}:" if path else "line "
     for number, text in enumerate(lines, start=1):
@@ -178,6 +186,8 @@ def parse_task_lines(lines: Iterable[str], book: RecipeBook, path: str = "") -> 
             errors.append(f"{where}{number}: field 'commands' must be a list of strings")
             continue
         problems = task_problems(book, goal, commands)
+        if max_commands is not None and len(commands) > max_commands:
+            problems.append(f"{len(commands)} commands, more than the task width {max_commands}")
         if problems:
             errors.extend(f"{where}{number}: {p}" for p in problems)
             continue

@@ -22,7 +22,7 @@ MAX_STEPS = 64
 
 def evaluate_planner(tasks_path: str, max_steps: int = MAX_STEPS) -> dict:
     book, world = default_book(), default_world()
-    loaded = load_task_file(tasks_path, book)
+    loaded = load_task_file(tasks_path, book, world.max_commands)
     batch = loaded.stack(book, world)
     run = jax.jit(jax.vmap(lambda task: rollout_plan(world, task, max_steps)))
     start = time.perf_counter()

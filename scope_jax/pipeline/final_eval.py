@@ -48,7 +48,7 @@ def adapt_path(name: str | None) -> str | None:
 
 def load_games(path: str, book, world) -> tuple[Task, list[dict], list[str]]:
     """Tasks of a JSONL file (`goal`, `commands`), their metadata and the loader's errors."""
-    loaded = load_task_file(path, book)
+    loaded = load_task_file(path, book, world.max_commands)
     if not loaded.records:
         raise ConfigError(f"{path}: no task could be loaded:\n  " + "\n  ".join(loaded.errors))
     meta = [{"line": r.line, "goal": r.goal, **r.meta} for r in loaded.records]
