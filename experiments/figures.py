@@ -101,6 +101,13 @@ def _title(ax, text: str, preset: str):
     ax.set_title(f"{text}\n({preset} preset, CPU run)", fontsize=10)
 
 
+def mean_std(groups) -> tuple[list[float], list[float]]:
+    """The mean and population std (as Table 1's) of each group of values."""
+    import numpy as np
+
+    return [float(np.mean(g)) for g in groups], [float(np.std(g)) for g in groups]
+
+
 def fig4(root: str, preset: str, seeds, variants, plt, results: str = common.RESULTS) -> str | None:
     """One colour per variant: each seed's MWM success per iteration (thin), and the
     held-out true-env success before and after the CEM, mean ± std over the seeds."""
@@ -123,9 +130,7 @@ def fig4(root: str, preset: str, seeds, variants, plt, results: str = common.RES
         if not before:
             continue
         drawn = True
-        mean = [sum(v) / len(v) for v in (before, after)]
-        spread = [(sum((x - m) ** 2 for x in v) / len(v)) ** 0.5
-                  for v, m in zip((before, after), mean, strict=True)]  # fmt: skip
+        mean, spread = mean_std([before, after])
         ax.errorbar([0, last], mean, yerr=spread, fmt="o--", color=colour, capsize=3,
                     label=f"{variant}: held-out, true env (n={len(before)} seeds)")  # fmt: skip
         if variant in PAPER_FINAL:

@@ -130,9 +130,11 @@ def aggregate(per_seed: dict[int, dict]) -> dict:
 def ordering(table: dict) -> dict:
     """{set: [claim]}: each pairwise claim of the paper's ordering, checked on our means.
 
-    A claim holds when the means satisfy it (`>=` or `>`); `beyond_spread` says whether the
-    difference is larger than the larger std of the two rows (None with one seed, where
-    there is no spread to compare with)."""
+    A claim holds when the means satisfy it (`>=` or `>`).  `beyond_spread` says whether
+    the difference, either way, is larger than the larger (population) std of the two
+    rows over seeds: a rough guide, not a test (with 2 seeds that std is half the range),
+    and None with one seed, where there is no spread to compare with.  For a claim that
+    fails, True means the reversal is beyond the spread."""
     out = {}
     for set_name in SETS:
         claims = []
@@ -166,7 +168,7 @@ def _ordering_lines(order: dict) -> list[str]:
             parts.append(f"{labels[c['higher']]} {relation} {labels[c['lower']]}: "
                          f"{'holds' if c['holds'] else 'does not hold'} "
                          f"({c['difference']:+.3f}{spread})")  # fmt: skip
-        lines.append(f"- {set_name}: " + "; ".join(parts))
+        lines.append(f"- {set_name}: " + ("; ".join(parts) or "not measured"))
     return lines
 
 

@@ -151,7 +151,7 @@ def test_subgoal_quality_tabulates_runs_and_fig6_draws_them(tmp_path):
     assert image.ndim == 3 and image.shape[0] > 100 and np.ptp(image) > 0
 
 
-def test_fig4_draws_each_variant_over_its_seeds_and_nothing_without_runs(tmp_path):
+def test_fig4_draws_each_variant_over_its_seeds_and_nothing_without_runs(tmp_path, monkeypatch):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -169,6 +169,11 @@ def test_fig4_draws_each_variant_over_its_seeds_and_nothing_without_runs(tmp_pat
                    "heldout_true_env_after": {"success": 0.35 + 0.1 * seed}}  # fmt: skip
         with open(os.path.join(stage, "result.json"), "w") as fp:
             json.dump({"metrics": metrics}, fp)
+    drawn, real = {}, figures.mean_std
+    monkeypatch.setattr(figures, "mean_std", lambda g: drawn.setdefault("llm", real(g)))
     path = figures.fig4(str(root), "smoke", [0, 1], ["llm", "hand"], plt, str(results))
+    # before: 0.3 on both seeds; after: 0.35 and 0.45 (mean 0.40, std 0.05); hand has no run
+    mean, std = drawn["llm"]
+    assert mean == pytest.approx([0.3, 0.4]) and std == pytest.approx([0.0, 0.05])
     assert path == str(results / "fig4_manager_rl_smoke.png")
     assert np.ptp(plt.imread(path)) > 0
