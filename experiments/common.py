@@ -71,6 +71,12 @@ def provenance(argv, started: str, began: float) -> dict:
     }  # fmt: skip
 
 
+def provenance_line(meta: dict) -> str:
+    """The closing line of every results table: the command, the machine, the wall time."""
+    return (f"Command: `{meta['command']}`; {meta['machine']}; wall time of this call "
+            f"{meta['wall_s'] / 60:.1f} min.")  # fmt: skip
+
+
 def now() -> str:
     return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
 

@@ -106,8 +106,7 @@ def markdown(table: dict, preset: str, meta: dict) -> str:
                    False: "no"}[check["holds"]]  # fmt: skip
         missing = "" if check["complete"] else " (not every p measured)"
         lines.append(f"- {figure.replace('_', ' ')}: {verdict}{missing}; {points}")
-    lines += ["", f"Command: `{meta['command']}`; {meta['machine']}; wall time of this call "
-                  f"{meta['wall_s'] / 60:.1f} min."]  # fmt: skip
+    lines += ["", common.provenance_line(meta)]
     return "\n".join(lines)
 
 

@@ -193,8 +193,7 @@ def markdown(table: dict, preset: str, seeds: list[int], meta: dict) -> str:
     for label, paper in ADAPT_ROWS:
         lines.append(f"| {label} (paper's Table 2) | - | - | {paper} |")
     lines += _ordering_lines(ordering(table))
-    lines += ["", f"Command: `{meta['command']}`; {meta['machine']}; "
-                  f"wall time of this call {meta['wall_s'] / 60:.1f} min."]  # fmt: skip
+    lines += ["", common.provenance_line(meta)]
     return "\n".join(lines)
 
 
