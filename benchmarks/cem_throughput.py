@@ -76,12 +76,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     )
     parser.add_argument("--repeats", type=int, default=3, help="timed iterations (>= 1)")
     parser.add_argument("--output", default=DEFAULT_OUTPUT)
-    parser.add_argument("--quick", action="store_true", help="tiny preset, sizes 4 and 8")
+    parser.add_argument("--quick", action="store_true", help="smoke preset, sizes 4 and 8")
     parser.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--worker-out", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.quick:
-        args.preset, args.batch_sizes, args.repeats = "tiny", "4,8", 1
+        args.preset, args.batch_sizes, args.repeats = "smoke", "4,8", 1
         args.devices, args.sharded_batch = "1,2", 8
     try:
         args.batch_sizes = [int(b) for b in args.batch_sizes.split(",")]
@@ -98,18 +98,17 @@ def setup(preset: str):
     subgoal is one of their goal item from an empty inventory."""
     from scope_jax.agents import cem, policies
     from scope_jax.env import tasks
-    from scope_jax.pipeline import rl
-    from scope_jax.pipeline import stages as S
+    from scope_jax.pipeline.setup import pipeline_config, rollout_models, rollout_width
     from scope_jax.text.tokenizer import default_tokenizer
     from scope_jax.world.compiled import default_world
 
     tokenizer, world = default_tokenizer(), default_world()
-    config = S.pipeline_config(preset, tokenizer.vocab_size)
+    config = pipeline_config(preset, tokenizer.vocab_size)
     keys = jax.random.split(jax.random.key(1), N_STARTS)
     goals = jnp.arange(N_STARTS) % world.n_goals
     batch = jax.vmap(lambda k, g: tasks.sample_task(k, world, g))(keys, goals)
-    width = rl._width(config, batch.commands)
-    models = S._rollout_models(config, width)
+    width = rollout_width(config, batch.commands)
+    models = rollout_models(config, width)
     agent = policies.init_params(models, jax.random.key(0), tokenizer.tables)
     counts = jnp.zeros((N_STARTS, world.n_items), jnp.int32)
     subgoal = counts.at[jnp.arange(N_STARTS), batch.goal].set(1)

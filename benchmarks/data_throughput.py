@@ -41,12 +41,13 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from benchmarks.common import machine_info  # noqa: E402
-from scope_jax.data.dataset import PRESETS, _jitted_generator, compute_subgoals  # noqa: E402
+from scope_jax.data.dataset import _jitted_generator, compute_subgoals  # noqa: E402
 from scope_jax.data.demos import DemoConfig, make_generate
 from scope_jax.data.subgoals import DECOMPOSITIONS
 from scope_jax.env.core import reset
 from scope_jax.env.tasks import sample_task
 from scope_jax.planning.planner import action_to_text, plan_action, prepare_plan
+from scope_jax.presets import PRESETS
 from scope_jax.reference import reference_env, start_episode
 from scope_jax.world.compiled import SLOT_ITEM, default_book, default_world
 from scope_jax.world.recipes import display_name
@@ -73,7 +74,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     args = p.parse_args(argv)
     args.config = DemoConfig()
     if args.quick:
-        args.config = PRESETS["smoke"].config
+        args.config = PRESETS["smoke"].data.demos
         args.jax_trajectories, args.reference_trajectories = args.config.n_trajectories, 3
         args.reference_budget = 30.0
     for name in ("jax_trajectories", "reference_trajectories"):

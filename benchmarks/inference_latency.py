@@ -49,11 +49,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--tasks", default=ADAPT_FILE, help="JSONL task file (ADaPT's 200)")
     parser.add_argument("--output", default=DEFAULT_OUTPUT)
     parser.add_argument(
-        "--quick", action="store_true", help="tiny preset, sizes 1 and 4, one repeat (a smoke run)"
+        "--quick", action="store_true", help="smoke preset, sizes 1 and 4, one repeat (a smoke run)"
     )
     args = parser.parse_args(argv)
     if args.quick:
-        args.presets, args.batch_sizes, args.repeats, args.run = "tiny", "1,4", 1, None
+        args.presets, args.batch_sizes, args.repeats, args.run = "smoke", "1,4", 1, None
     try:
         args.batch_sizes = [int(b) for b in args.batch_sizes.split(",")]
     except ValueError:
@@ -67,32 +67,32 @@ def parse_args(argv=None) -> argparse.Namespace:
 def _agent_for(preset: str, run_folder: str | None, tokenizer):
     """(config, agent params, budget fields, where the parameters came from)."""
     from scope_jax.agents import policies
-    from scope_jax.pipeline import stages as S
+    from scope_jax.pipeline.budget import Budget
+    from scope_jax.pipeline.setup import pipeline_config
+    from scope_jax.presets import get_preset
 
     if run_folder and os.path.exists(os.path.join(run_folder, "run.json")):
-        from scope_jax.pipeline.final_eval import load_run
-        from scope_jax.pipeline.run import check_preset
+        from scope_jax.pipeline.trained import load_run
 
         with open(os.path.join(run_folder, "run.json")) as fp:
             identity = json.load(fp)
-        if check_preset(identity["preset"]).model_preset == preset:
+        if get_preset(identity["preset"]).models == preset:
             run = load_run(run_folder)
             return run.config, run.agent, run.budget, f"trained ({run_folder})"
-    config = S.pipeline_config(preset, tokenizer.vocab_size)
+    config = pipeline_config(preset, tokenizer.vocab_size)
     models = policies.Models.from_config(config)
     agent = policies.init_params(models, jax.random.key(0), tokenizer.tables)
-    return config, agent, S.Budget(), "random init (worst case: no game ends early)"
+    return config, agent, Budget(), "random init (worst case: no game ends early)"
 
 
 def time_preset(preset: str, args, tasks, tokenizer, world) -> dict:
     from scope_jax.agents import policies
+    from scope_jax.evaluation.games import agent_evaluate
     from scope_jax.models.params import count_params
-    from scope_jax.pipeline import rl
-    from scope_jax.pipeline import stages as S
-    from scope_jax.pipeline.final_eval import agent_evaluate
+    from scope_jax.pipeline.setup import rollout_models, rollout_width
 
     config, agent, budget, source = _agent_for(preset, args.run, tokenizer)
-    models = S._rollout_models(config, rl._width(config, tasks.commands))
+    models = rollout_models(config, rollout_width(config, tasks.commands))
     evaluate = agent_evaluate(models, world, tokenizer.tables, budget.subgoal_budget,
                               budget.rollout_steps)  # fmt: skip
     key = jax.random.key(0)
@@ -134,7 +134,7 @@ def time_preset(preset: str, args, tasks, tokenizer, world) -> dict:
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
-    from scope_jax.pipeline.final_eval import load_games
+    from scope_jax.evaluation.games import load_games
     from scope_jax.text.tokenizer import default_tokenizer
     from scope_jax.world.compiled import default_book, default_world
 

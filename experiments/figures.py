@@ -58,22 +58,25 @@ def employee_checkpoint_points(folder: str) -> list[dict]:
         with open(cache) as fp:
             return json.load(fp)
 
+    from scope_jax import keys
     from scope_jax.agents import cem
-    from scope_jax.pipeline import rl
-    from scope_jax.pipeline import stages as S
-    from scope_jax.pipeline.final_eval import load_run
+    from scope_jax.pipeline import starts as St
+    from scope_jax.pipeline.setup import rollout_models, rollout_width
+    from scope_jax.pipeline.trained import load_run, stage_outputs
+    from scope_jax.text.tokenizer import default_tokenizer
     from scope_jax.training.checkpoint import checkpoint_steps, restore_checkpoint
     from scope_jax.training.loops import CHECKPOINT_DIR
+    from scope_jax.world.compiled import default_world
 
     run = load_run(folder)
-    world, tokenizer = S._world(), S._tokenizer()
+    world, tokenizer = default_world(), default_tokenizer()
     b, seed = run.budget, run.identity["seed"]
-    imitation = S.train_employee(run.config, run.dataset, folder, seed, b, progress=False).params
-    starts = rl.heldout_employee_starts(run.dataset, world, seed, b)
-    games = rl.heldout_games(run.dataset, world, seed, b)
-    models = S._rollout_models(run.config, rl._width(run.config, starts.commands,
-                                                     games.commands))  # fmt: skip
-    init, _ = cem.make_iteration(models, world, tokenizer.tables, b.employee_cem, "employee")
+    imitation = stage_outputs(run, "employee")
+    starts = St.heldout_employee_starts(run.dataset, world, seed, b)
+    games = St.heldout_games(run.dataset, world, seed, b)
+    models = rollout_models(run.config, rollout_width(run.config, starts.commands,
+                                                      games.commands))  # fmt: skip
+    init, _ = cem.make_iteration(models, world, tokenizer.tables, b.employee_cem.cem, "employee")
     start_state = init(imitation)
     employees = {0: imitation}
     directory = os.path.join(folder, "employee_cem", CHECKPOINT_DIR)
@@ -81,14 +84,14 @@ def employee_checkpoint_points(folder: str) -> list[dict]:
         state, _ = restore_checkpoint(directory, start_state, config=run.config.employee,
                                       vocabulary=tokenizer.vocab, step=step)  # fmt: skip
         employees[int(step)] = state.ema
-    key_employee = rl.heldout_key(seed, "employee_cem")
-    key_games = rl.heldout_key(seed, "manager_cem")
+    key_employee = keys.key_for(seed, "employee_cem", keys.MEASURE)
+    key_games = keys.key_for(seed, "manager_cem", keys.MEASURE)
     points = []
     for iteration, params in sorted(employees.items()):
         agent = run.agent.replace(employee=params)
-        sub = rl.employee_subgoal_success(models, agent, tokenizer.tables, world, starts,
+        sub = St.employee_subgoal_success(models, agent, tokenizer.tables, world, starts,
                                           key_employee, b.rollout_steps)  # fmt: skip
-        ult = rl.hierarchical_success(models, agent, world, tokenizer.tables, games, key_games, b)
+        ult = St.hierarchical_success(models, agent, world, tokenizer.tables, games, key_games, b)
         points.append({"iteration": iteration, "subgoal_success": sub["subgoal_success"],
                        "success": ult["success"],
                        "hierarchical_subgoal_success": ult["subgoal_success"]})  # fmt: skip

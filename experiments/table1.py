@@ -48,13 +48,15 @@ PAPER_ORDER = (("hand", "llm", False), ("llm", "flat", True), ("flat", "no-manag
 def baseline_rows(root: str, preset: str, seed: int) -> dict:
     """{row: {set: summary}} of the rows that are no trained manager, for one seed
     (cached in the seed's folder: they are a pure function of the hand run and the seed)."""
-    import jax
-
+    from scope_jax import keys
     from scope_jax.evaluation import baselines
-    from scope_jax.pipeline import rl
-    from scope_jax.pipeline import stages as S
-    from scope_jax.pipeline.final_eval import adapt_path, as_task, load_games, load_run
-    from scope_jax.world.compiled import default_book
+    from scope_jax.evaluation.games import adapt_path, as_task, load_games
+    from scope_jax.pipeline.budget import HELDOUT
+    from scope_jax.pipeline.setup import rollout_models, rollout_width
+    from scope_jax.pipeline.starts import split_tasks
+    from scope_jax.pipeline.trained import load_run
+    from scope_jax.text.tokenizer import default_tokenizer
+    from scope_jax.world.compiled import default_book, default_world
 
     path = os.path.join(os.path.dirname(common.run_folder(root, preset, seed, "llm")),
                         "baseline_rows.json")  # fmt: skip
@@ -63,17 +65,19 @@ def baseline_rows(root: str, preset: str, seed: int) -> dict:
             return json.load(fp)
     began = time.perf_counter()
     run = load_run(common.run_folder(root, preset, seed, "hand"))
-    world, tables, book = S._world(), S._tokenizer().tables, default_book()
+    world, tables, book = default_world(), default_tokenizer().tables, default_book()
     b = run.budget
-    sets = {"test": as_task(rl.split_tasks(run.dataset, "test", world, b.test_games, seed))}
-    adapt = adapt_path(b.adapt_file)
+    test_seed = keys.seed_for(seed, "evaluation", keys.HELDOUT)
+    sets = {"test": as_task(split_tasks(run.dataset, "test", world, b.evaluation.test_games,
+                                        test_seed))}  # fmt: skip
+    adapt = adapt_path(b.evaluation.adapt_file)
     if adapt is not None:
         sets["adapt"] = load_games(adapt, book, world)[0]
-    width = rl._width(run.config, *(t.commands for t in sets.values()))
-    models = S._rollout_models(run.config, width)
-    sequences = baselines.sequences_by_goal(run.dataset[S.HELDOUT], "hand", world,
+    width = rollout_width(run.config, *(t.commands for t in sets.values()))
+    models = rollout_models(run.config, width)
+    sequences = baselines.sequences_by_goal(run.dataset[HELDOUT], "hand", world,
                                             b.subgoal_budget)  # fmt: skip
-    key = jax.random.fold_in(jax.random.key(seed), 100 + S._STAGE_DOMAIN["evaluation"])
+    key = keys.key_for(seed, "evaluation", keys.MEASURE)
     rows: dict = {"no-manager-rl": {}, "random": {}, "oracle": {}}
     for name, task in sets.items():
         proposals, covered = baselines.proposals_for(task, sequences, world.n_items,

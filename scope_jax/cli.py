@@ -7,6 +7,7 @@ import argparse
 import sys
 
 from scope_jax.errors import ConfigError
+from scope_jax.presets import PRESETS
 
 DEFAULT_TASKS = "../shared/data/adapt_textcraft_test200.jsonl"
 
@@ -84,12 +85,12 @@ def _data(args) -> int:
     from tqdm import tqdm
 
     from scope_jax.data.dataset import (
-        PRESETS,
         build_dataset,
         check_decompositions,
         format_summary,
         save_dataset,
     )
+    from scope_jax.presets import get_preset
 
     try:
         names = check_decompositions([n.strip() for n in args.decompositions.split(",")])
@@ -99,14 +100,14 @@ def _data(args) -> int:
     if os.path.exists(args.out) and not args.overwrite:
         print(f"error: --out {args.out} exists (pass --overwrite to replace it)", file=sys.stderr)
         return 2
-    preset = PRESETS[args.preset]
+    preset = get_preset(args.preset).data
     n_train = preset.n_train if args.n is None else args.n
     n_valid = preset.n_valid if args.n_valid is None else args.n_valid
     n_test = preset.n_test if args.n_test is None else args.n_test
     started = time.perf_counter()
     with tqdm(total=n_train + n_valid + n_test, unit="traj", desc="generating") as bar:
         dataset = build_dataset(
-            preset.config, args.seed, n_train, n_valid, n_test, names, preset=args.preset,
+            preset.demos, args.seed, n_train, n_valid, n_test, names, preset=args.preset,
             progress=lambda kept, total: bar.update(kept - bar.n),
         )  # fmt: skip
     saving = time.perf_counter()
@@ -138,9 +139,16 @@ def _params(args) -> int:
     return 0
 
 
+def _presets(args) -> int:
+    from scope_jax.presets import describe
+
+    for name in [args.name] if args.name else list(PRESETS):
+        print(describe(PRESETS[name]))
+    return 0
+
+
 def _run(args) -> int:
-    from scope_jax.pipeline.run import InterruptedStageError, run_pipeline
-    from scope_jax.pipeline.stages import StageMismatchError
+    from scope_jax.pipeline.run import run_pipeline
     from scope_jax.training.checkpoint import CheckpointMismatchError
 
     out = args.out or f"runs/{args.preset}-{args.subgoals}-seed{args.seed}"
@@ -154,8 +162,7 @@ def _run(args) -> int:
             initialize_distributed(args.coordinator, args.num_processes, args.process_id)
         result = run_pipeline(args.preset, out, args.seed, args.subgoals, resume=args.resume,
                               progress=not args.quiet, devices=args.devices)  # fmt: skip
-    except (InterruptedStageError, StageMismatchError, CheckpointMismatchError,
-            ConfigError) as error:  # fmt: skip
+    except (CheckpointMismatchError, ConfigError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
@@ -168,11 +175,11 @@ def _run(args) -> int:
 
 
 def _load_run(folder: str):
-    from scope_jax.pipeline.final_eval import UnfinishedRunError, load_run
+    from scope_jax.pipeline.trained import load_run
 
     try:
         return load_run(folder)
-    except (UnfinishedRunError, ConfigError) as error:
+    except ConfigError as error:
         print(f"error: {error}", file=sys.stderr)
         return None
 
@@ -181,8 +188,8 @@ def _eval(args) -> int:
     import json
     import os
 
-    from scope_jax.pipeline.final_eval import evaluate_file
     from scope_jax.pipeline.run import strip_timings
+    from scope_jax.pipeline.trained import evaluate_file
 
     if not os.path.exists(args.tasks):
         print(f"error: task file not found: {args.tasks}", file=sys.stderr)
@@ -217,43 +224,47 @@ def _eval(args) -> int:
 def _trace(args) -> int:
     import jax
 
-    from scope_jax.pipeline import final_eval, rl
-    from scope_jax.pipeline import stages as S
-    from scope_jax.world.compiled import default_book
+    from scope_jax import keys
+    from scope_jax.evaluation.games import agent_evaluate, as_task, format_trace
+    from scope_jax.pipeline.setup import rollout_models, rollout_width
+    from scope_jax.pipeline.starts import split_tasks
+    from scope_jax.pipeline.trained import evaluate_file
+    from scope_jax.text.tokenizer import default_tokenizer
+    from scope_jax.world.compiled import default_book, default_world
 
     run = _load_run(args.checkpoint)
     if run is None:
         return 2
-    tokenizer, world, book = S._tokenizer(), S._world(), default_book()
+    tokenizer, world, book = default_tokenizer(), default_world(), default_book()
     if args.tasks:
         try:
-            summary, rows, errors, trace, task = final_eval.evaluate_file(run, args.tasks)
+            summary, rows, errors, trace, task = evaluate_file(run, args.tasks)
         except (ConfigError, FileNotFoundError) as error:
             print(f"error: {error}", file=sys.stderr)
             return 2
         n = len(rows)
     else:
-        seed = run.identity["seed"]
-        starts = rl.split_tasks(run.dataset, "test", world, run.budget.test_games, seed)
-        task = final_eval.as_task(starts)
+        seed = keys.seed_for(run.identity["seed"], "evaluation", keys.HELDOUT)
+        starts = split_tasks(run.dataset, "test", world, run.budget.evaluation.test_games, seed)
+        task = as_task(starts)
         n = int(task.goal.shape[0])
         if not 0 <= args.game < n:
             print(f"error: --game must be in 0..{n - 1} (the test split's games)", file=sys.stderr)
             return 2
         task = jax.tree.map(lambda x: x[args.game : args.game + 1], task)
-        models = S._rollout_models(run.config, rl._width(run.config, task.commands))
-        key = jax.random.fold_in(jax.random.key(0), 100 + S._STAGE_DOMAIN["evaluation"])
-        evaluate = final_eval.agent_evaluate(
+        models = rollout_models(run.config, rollout_width(run.config, task.commands))
+        key = keys.key_for(0, "evaluation", keys.MEASURE)
+        evaluate = agent_evaluate(
             models, world, tokenizer.tables, run.budget.subgoal_budget,
             run.budget.rollout_steps, run.budget.decomposition,
         )  # fmt: skip
         trace = evaluate(run.agent, key, task)
-        print(final_eval.format_trace(trace, task, 0, tokenizer, book))
+        print(format_trace(trace, task, 0, tokenizer, book))
         return 0
     if not 0 <= args.game < n:
         print(f"error: --game must be in 0..{n - 1} (the games of {args.tasks})", file=sys.stderr)
         return 2
-    print(final_eval.format_trace(trace, task, args.game, tokenizer, book))
+    print(format_trace(trace, task, args.game, tokenizer, book))
     return 0
 
 
@@ -309,10 +320,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     data.add_argument(
         "--preset",
-        choices=["smoke", "quick", "cpu", "paper"],
+        choices=list(PRESETS),
         default="quick",
-        help="sizes: smoke 64, quick 20K, cpu 100K, paper 500K train trajectories, each "
-        "+1K valid +1K test (smoke: +16 +16) (default quick)",
+        help="the data sizes of a preset (`scope-jax presets`): smoke 64, quick 8K, cpu 20K, "
+        "paper 500K train trajectories, each +1K valid +1K test (smoke: +16 +16) "
+        "(default quick)",
     )
     data.add_argument("--out", required=True, help="dataset folder to write")
     data.add_argument("--seed", type=_positive_int, default=0, help="PRNG seed (default 0)")
@@ -334,7 +346,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="the whole pipeline: data, autoencoder, EWM, employee and manager imitation "
         "and CEM, evaluation; prints the results table",
     )
-    run.add_argument("--preset", choices=("smoke", "quick", "cpu", "paper"), default="quick",
+    run.add_argument("--preset", choices=list(PRESETS), default="quick",
                      help="quick: <= 10 min on 2 CPU cores; cpu: the CPU reproduction "
                      "(<= 90 min); paper: Appendix B, for an accelerator; smoke: toy sizes "
                      "(default quick)")  # fmt: skip
@@ -381,7 +393,7 @@ def build_parser() -> argparse.ArgumentParser:
     trace.set_defaults(func=_trace)
 
     params = sub.add_parser("params", help="parameter counts per model for a preset")
-    params.add_argument("--preset", choices=("quick", "cpu", "paper"), default="paper")
+    params.add_argument("--preset", choices=list(PRESETS), default="paper")
     params.add_argument(
         "--vocab-size",
         type=_positive_int,
@@ -390,6 +402,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     params.add_argument("--json", action="store_true", help="print JSON instead of a table")
     params.set_defaults(func=_params)
+
+    presets = sub.add_parser("presets", help="print the presets in full (data, models, budget)")
+    presets.add_argument("name", nargs="?", choices=list(PRESETS), help="one preset (default all)")
+    presets.set_defaults(func=_presets)
     return parser
 
 

@@ -164,7 +164,7 @@ def test_bad_config_names_the_field():
 
 def test_an_interrupted_cem_run_resumes_bit_for_bit(setup, tmp_path, tokenizer):
     """3 iterations straight == 1 iteration, a crash, then a resumed run to 3."""
-    from scope_jax.pipeline import rl
+    from scope_jax.pipeline.cem_loop import run_cem
 
     models, agent, starts, _, tables, world = setup
     config = dataclasses.replace(SMALL, keep_failed=1.0)
@@ -176,9 +176,9 @@ def test_an_interrupted_cem_run_resumes_bit_for_bit(setup, tmp_path, tokenizer):
             if crash_after is not None and i == crash_after:
                 raise KeyboardInterrupt
 
-        return rl.run_cem(str(folder), iteration, init(agent.employee), agent, starts,
-                          iterations, 0, models.employee.config, tokenizer.vocab, 1, identity,
-                          "test", progress=False, on_iteration=hook)  # fmt: skip
+        return run_cem(str(folder), iteration, init(agent.employee), agent, starts,
+                       iterations, jax.random.key(0), models.employee.config, tokenizer.vocab,
+                       1, identity, "test", progress=False, on_iteration=hook)  # fmt: skip
 
     straight, history = run(tmp_path / "a", 3)
     with pytest.raises(KeyboardInterrupt):
@@ -188,6 +188,6 @@ def test_an_interrupted_cem_run_resumes_bit_for_bit(setup, tmp_path, tokenizer):
     assert [r["iteration"] for r in resumed_history] == [1, 2, 3]
     assert [r["loss"] for r in resumed_history] == [r["loss"] for r in history]
     with pytest.raises(Exception, match="another run"):
-        rl.run_cem(str(tmp_path / "b"), iteration, init(agent.employee), agent, starts, 4, 0,
-                   models.employee.config, tokenizer.vocab, 1, {"test": 2}, "t",
+        run_cem(str(tmp_path / "b"), iteration, init(agent.employee), agent, starts, 4,
+                jax.random.key(0), models.employee.config, tokenizer.vocab, 1, {"test": 2}, "t",
                    progress=False)  # fmt: skip

@@ -17,14 +17,15 @@ from scope_jax.data import dataset as ds
 from scope_jax.data import subgoals as sg
 from scope_jax.data.demos import Demos, replay
 from scope_jax.env.types import ActionKind, Outcome
+from scope_jax.presets import PRESETS
 
 ALL = list(sg.DECOMPOSITIONS)
 
 
 @pytest.fixture(scope="module")
 def built():
-    preset = ds.PRESETS["smoke"]
-    return ds.build_dataset(preset.config, seed=3, n_train=48, n_valid=8, n_test=8,
+    preset = PRESETS["smoke"].data
+    return ds.build_dataset(preset.demos, seed=3, n_train=48, n_valid=8, n_test=8,
                             decompositions=ALL, preset="smoke")  # fmt: skip
 
 

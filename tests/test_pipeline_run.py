@@ -11,6 +11,7 @@ import pytest
 from scope_jax.cli import main
 from scope_jax.pipeline import run as R
 from scope_jax.pipeline import stages as S
+from scope_jax.pipeline.graph import RESULT
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +28,7 @@ def _read(path):
 
 def test_every_stage_finishes_and_the_run_writes_its_results(finished, capsys):
     for stage in S.STAGES:
-        with open(os.path.join(finished, stage, S.RESULT)) as fp:
+        with open(os.path.join(finished, stage, RESULT)) as fp:
             assert json.load(fp)["identity"]["stage"] == stage
     results = json.loads(_read(os.path.join(finished, R.RESULTS_FILE)))
     assert set(results["stages"]) == set(S.STAGES)
@@ -65,8 +66,8 @@ def test_an_interrupted_stage_needs_resume(finished, tmp_path, capsys):
     out = str(tmp_path / "copy")
     shutil.copytree(finished, out)
     # manager_cem as if killed after its last checkpoint: checkpoints, no result.
-    os.remove(os.path.join(out, "manager_cem", S.RESULT))
-    os.remove(os.path.join(out, "evaluation", S.RESULT))
+    os.remove(os.path.join(out, "manager_cem", RESULT))
+    os.remove(os.path.join(out, "evaluation", RESULT))
     assert main(["run", "--preset", "smoke", "--out", out, "--quiet"]) == 2
     assert "--resume" in capsys.readouterr().err
     assert main(["run", "--preset", "smoke", "--out", out, "--quiet", "--resume"]) == 0

@@ -9,12 +9,15 @@ import jax
 import numpy as np
 import pytest
 
-from scope_jax.data.dataset import PRESETS, build_dataset
+from scope_jax.data.dataset import build_dataset
 from scope_jax.models.config import preset
+from scope_jax.pipeline import autoencoder, batches, budget
 from scope_jax.pipeline import metrics as M
 from scope_jax.pipeline import stages as S
+from scope_jax.pipeline.graph import RESULT, StageMismatchError
+from scope_jax.presets import PRESETS
 
-BUDGET = dataclasses.replace(S.BUDGETS["smoke"], rollout_modes=("sampled",))
+BUDGET = budget.replace(PRESETS["smoke"].budget, employee={"rollout_modes": ("sampled",)})
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -22,7 +25,7 @@ def one_command_width():
     """One command-axis width (the tiny tasks list <= 27 commands): one compile per step
     function instead of one per width bucket."""
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(S, "COMMAND_WIDTHS", (32,))
+        patch.setattr(batches, "COMMAND_WIDTHS", (32,))
         yield
 
 
@@ -41,7 +44,7 @@ def tiny_config(tokenizer):
 
 @pytest.fixture(scope="module")
 def tiny_dataset():
-    config = dataclasses.replace(PRESETS["smoke"].config, n_trajectories=64)
+    config = dataclasses.replace(PRESETS["smoke"].data.demos, n_trajectories=64)
     return build_dataset(config, 3, n_train=16, n_valid=8, n_test=0, decompositions=["llm"],
                          preset="smoke")  # fmt: skip
 
@@ -64,12 +67,12 @@ def test_every_stage_writes_its_checkpoint_and_metrics(pipeline):
         with open(os.path.join(folder, "metrics.jsonl")) as fp:
             records = [json.loads(line) for line in fp]
         assert records and records[-1]["epoch"] >= 1
-        with open(os.path.join(folder, S.RESULT)) as fp:
+        with open(os.path.join(folder, RESULT)) as fp:
             assert json.load(fp)["identity"]["stage"] == name
     ae = results["autoencoder"].metrics
     assert 0.0 <= ae["heldout"]["token_accuracy"] <= 1.0
     assert ae["corpus"]["heldout"] > 0 and ae["corpus"]["lengths"]["cut_share"] == 0.0
-    cache = results["latents"].params
+    cache = results["latents"].outputs
     # Every id points into the table, and the table's rows are distinct texts.
     for key in ("train__state_id", "train__action_id", "valid__subgoal_id"):
         assert cache[key].min() >= 0 and cache[key].max() < cache["texts"].shape[0]
@@ -93,8 +96,8 @@ def test_every_stage_writes_its_checkpoint_and_metrics(pipeline):
 def test_the_cached_state_latent_is_the_encoders(pipeline, tiny_dataset, tiny_config):
     """A Φ row's cached state latent equals encoding its rendered state afresh."""
     _, results = pipeline
-    cache = results["latents"].params
-    ae = results["autoencoder"].params
+    cache = results["latents"].outputs
+    ae = results["autoencoder"].outputs
     from scope_jax.models.autoencoder import Autoencoder
 
     rows = cache["texts"][cache["train__state_id"][:8]].astype(np.int32)
@@ -108,23 +111,24 @@ def test_a_second_call_skips_finished_stages(pipeline, tiny_config, tiny_dataset
     assert all(r.skipped for r in again.values())
     dump = lambda m: json.dumps(m, sort_keys=True)  # noqa: E731  (NaN == NaN as text)
     assert dump(again["ewm"].metrics) == dump(first["ewm"].metrics)
-    same = jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), first["employee"].params,
-                        again["employee"].params)  # fmt: skip
+    same = jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), first["employee"].outputs,
+                        again["employee"].outputs)  # fmt: skip
     assert all(jax.tree.leaves(same))
 
 
 def test_a_finished_stage_with_another_budget_is_refused(pipeline, tiny_config, tiny_dataset):
     out, _ = pipeline
-    other = dataclasses.replace(BUDGET, ae_epochs=BUDGET.ae_epochs + 1)
-    with pytest.raises(S.StageMismatchError, match="budget"):
-        S.train_autoencoder(tiny_config, tiny_dataset, out, seed=1, budget=other, progress=False)
+    other = budget.replace(BUDGET, autoencoder={"epochs": BUDGET.autoencoder.epochs + 1})
+    with pytest.raises(StageMismatchError, match="budget"):
+        S.run_stages(tiny_config, tiny_dataset, out, seed=1, budget=other,
+                     stages=("autoencoder",), progress=False)  # fmt: skip
 
 
 def test_an_interrupted_stage_resumes_to_the_same_parameters(
     pipeline, tiny_config, tiny_dataset, tmp_path, monkeypatch
 ):
     _, uninterrupted = pipeline
-    real_fit = S.fit
+    real_fit = autoencoder.fit
 
     def interrupted_fit(*args, **kwargs):
         def stop(step, metrics):
@@ -133,16 +137,17 @@ def test_an_interrupted_stage_resumes_to_the_same_parameters(
 
         return real_fit(*args, **kwargs, on_step=stop)
 
-    monkeypatch.setattr(S, "fit", interrupted_fit)
+    monkeypatch.setattr(autoencoder, "fit", interrupted_fit)
     with pytest.raises(KeyboardInterrupt):
-        S.train_autoencoder(tiny_config, tiny_dataset, str(tmp_path), 1, BUDGET, progress=False)
-    assert not os.path.exists(tmp_path / "autoencoder" / S.RESULT)
-    monkeypatch.setattr(S, "fit", real_fit)
-    resumed = S.train_autoencoder(tiny_config, tiny_dataset, str(tmp_path), 1, BUDGET,
-                                  progress=False)  # fmt: skip
+        S.run_stages(tiny_config, tiny_dataset, str(tmp_path), 1, BUDGET, ("autoencoder",),
+                     progress=False)  # fmt: skip
+    assert not os.path.exists(tmp_path / "autoencoder" / RESULT)
+    monkeypatch.setattr(autoencoder, "fit", real_fit)
+    resumed = S.run_stages(tiny_config, tiny_dataset, str(tmp_path), 1, BUDGET, ("autoencoder",),
+                           progress=False)["autoencoder"]  # fmt: skip
     assert not resumed.skipped
     same = jax.tree.map(lambda a, b: bool(np.array_equal(a, b)),
-                        uninterrupted["autoencoder"].params, resumed.params)  # fmt: skip
+                        uninterrupted["autoencoder"].outputs, resumed.outputs)  # fmt: skip
     assert all(jax.tree.leaves(same))
     assert resumed.metrics["heldout"] == uninterrupted["autoencoder"].metrics["heldout"]
 
@@ -179,9 +184,9 @@ def test_sequence_metrics_count_the_eos_and_ignore_what_follows():
 
 def test_command_width_buckets_and_rejects_too_many_commands():
     widths = (16, 32, 48)
-    assert S.command_width(3, 80, widths) == 16
-    assert S.command_width(17, 80, widths) == 32
-    assert S.command_width(49, 80, widths) == 80
-    assert S.command_width(20, 20, widths) == 20
+    assert batches.command_width(3, 80, widths) == 16
+    assert batches.command_width(17, 80, widths) == 32
+    assert batches.command_width(49, 80, widths) == 80
+    assert batches.command_width(20, 20, widths) == 20
     with pytest.raises(ValueError, match="max_commands"):
-        S.command_width(81, 80, widths)
+        batches.command_width(81, 80, widths)

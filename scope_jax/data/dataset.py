@@ -59,7 +59,6 @@ from scope_jax.data.demos import DemoConfig, Demos, demo_stats, make_generate, s
 from scope_jax.env.replay import action_from_fields, replay_counts
 from scope_jax.env.types import ActionKind
 from scope_jax.errors import ConfigError
-from scope_jax.planning.planner import PLAN_NODES
 from scope_jax.world.compiled import World
 from scope_jax.world.recipes import RecipeBook
 
@@ -92,7 +91,7 @@ class DatasetError(ConfigError):
 
 
 # ---------------------------------------------------------------------------------------
-# Fingerprints and presets
+# Fingerprints
 # ---------------------------------------------------------------------------------------
 
 
@@ -101,23 +100,6 @@ def world_fingerprint(book: RecipeBook) -> str:
     command ids and item indices a dataset stores mean the same only under equal prints."""
     text = "commands\n" + "\n".join(book.commands) + "\nitems\n" + "\n".join(book.items)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
-@dataclasses.dataclass(frozen=True)
-class Preset:
-    n_train: int
-    n_valid: int
-    n_test: int
-    config: DemoConfig
-
-
-PRESETS: dict[str, Preset] = {
-    # For tests and smoke runs: one planner capacity group compiles in a third of the time.
-    "smoke": Preset(64, 16, 16, DemoConfig(n_trajectories=256, lanes=64, capacities=(PLAN_NODES,))),
-    "quick": Preset(20_000, 1_000, 1_000, DemoConfig(n_trajectories=8192)),
-    "cpu": Preset(100_000, 1_000, 1_000, DemoConfig()),
-    "paper": Preset(500_000, 1_000, 1_000, DemoConfig()),  # the paper's 500K + 1K + 1K
-}
 
 
 def check_decompositions(names: Sequence[str]) -> tuple[str, ...]:

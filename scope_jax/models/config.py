@@ -142,7 +142,7 @@ _WIDTHS = {
                      latent_match=1.0, imitation_batch=32, latent_every_step=True,
                      context_every_step=True),
     # Toy widths for the test suite's end-to-end run (the `smoke` run preset).
-    "tiny": _Widths(embed=16, hidden=32, latent=16, d_model=16, heads=2, ff=32,
+    "smoke": _Widths(embed=16, hidden=32, latent=16, d_model=16, heads=2, ff=32,
                     policy_hidden=32, ae_batch=32, ae_lr=3e-3, imitation_lr=1e-3,
                     latent_match=1.0, imitation_batch=32, latent_every_step=True,
                     context_every_step=True),

@@ -12,8 +12,8 @@ alternative, but the paper feeds "latents of commands" to an LSTM, so we keep it
 The paper does not say in which order the LSTM reads them. We read the (sub)goal and the
 states first: the action is mostly a choice among the commands, and an LSTM that already
 knows what it is looking for while it reads them learns that choice far faster than one
-that must remember all of them until the goal comes last (measured: see
-experiments/results/models_cpu.md).
+that must remember all of them until the goal comes last (measured at the quick preset
+while the order was chosen; no result file keeps that comparison).
 
 `context_every_step` (not in the paper; the CPU presets) gives every step of the LSTM the
 (sub)goal and the two states beside its own latent, so that it can judge each command as

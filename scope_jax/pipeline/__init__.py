@@ -1,30 +1,7 @@
-"""The training pipeline: stage functions (autoencoder, latent cache, EWM, employee
-imitation) with resumable checkpoints and measured metrics (`stages`, `metrics`)."""
+"""The training pipeline: a graph of stages (`stages.py`), each in its own module, walked by
+the driver (`run.py`); `trained.load_run` turns a finished run folder back into an agent.
 
-from scope_jax.pipeline.stages import (
-    BUDGETS,
-    STAGES,
-    Budget,
-    StageMismatchError,
-    StageResult,
-    cache_latents,
-    pipeline_config,
-    run_stages,
-    train_autoencoder,
-    train_employee,
-    train_ewm,
-)
-
-__all__ = [
-    "BUDGETS",
-    "STAGES",
-    "Budget",
-    "StageMismatchError",
-    "StageResult",
-    "cache_latents",
-    "pipeline_config",
-    "run_stages",
-    "train_autoencoder",
-    "train_employee",
-    "train_ewm",
-]
+Modules: `budget` (what each stage may spend), `graph` (how a stage is declared, known
+finished, and run), `batches` / `setup` / `starts` (what the stages share), one module per
+stage, `cem_loop` (the two CEM stages' loop), `metrics` (their figures), `run`, `trained`.
+"""

@@ -1,4 +1,4 @@
-"""Evaluation functions of the training pipeline (issue #4's targets, SPEC.md §5-6).
+"""Evaluation functions of the training pipeline, the figures its stages report.
 
 Pure numpy where the inputs are already predictions (so they can be checked on hand-made
 cases), jitted JAX where a model or the env has to run:
@@ -23,6 +23,7 @@ import numpy as np
 from scope_jax.agents import policies, rollout
 from scope_jax.env import core
 from scope_jax.env.types import Action, Task
+from scope_jax.memo import cached_by_identity
 from scope_jax.models.config import EOS, PAD
 from scope_jax.text.parse import parse_action
 from scope_jax.world.compiled import World
@@ -112,30 +113,6 @@ def employee_env_rollouts(models, params, tables, world: World, prev, state, see
     of the same shapes (before / after a training stage) compile once."""
     run = _env_rollouts(models, tables, world, greedy, max_steps, retry)
     return run(params, jax.random.split(key, seen.shape[0]), prev, state, seen, true)
-
-
-def _memo_key(value):
-    try:
-        hash(value)
-    except TypeError:
-        return ("id", id(value))
-    return ("value", value)
-
-
-def cached_by_identity(build):
-    """Memoise `build(*args)`: hashable arguments by value, the others (the world and the
-    token tables: pytrees of arrays, built once per process) by identity. The arguments are
-    kept alive with the result, so an id is never reused for another object."""
-    memo = {}
-
-    @functools.wraps(build)
-    def cached(*args):
-        key = tuple(_memo_key(a) for a in args)
-        if key not in memo:
-            memo[key] = (args, build(*args))
-        return memo[key][1]
-
-    return cached
 
 
 @cached_by_identity

@@ -1,17 +1,16 @@
-"""The main job: data -> autoencoder -> latents -> EWM -> employee BC -> employee CEM ->
-manager BC -> manager CEM -> evaluation, in one output folder (`scope-jax run`).
+"""The main job: every stage of the graph (`stages.py`) in one output folder (`scope-jax run`).
 
-    <out>/run.json       what the run is (preset, seed, subgoals, sizes): `eval` and `trace`
-                         rebuild the agent from it
+    <out>/run.json       what the run is (preset, seed, subgoals): `eval` and `trace`
+                         rebuild the agent from it (`trained.load_run`)
     <out>/data/          the dataset (`data.dataset`), generated unless already there
-    <out>/<stage>/       one folder per stage (`stages.py`, `rl.py`, `final_eval.py`)
+    <out>/<stage>/       one folder per stage: checkpoints, metrics.jsonl, result.json
     <out>/results.json   every stage's measured figures, timings removed: a pure function
                          of (preset, seed, subgoals), the same bit for bit on rerun
     <out>/timings.json   wall times per stage (they vary from run to run)
     <out>/results.md     the results table, ours beside the paper's numbers
 
-A run preset names a data size, a model preset and a `Budget`; presets scale sizes and
-iterations, never the method. Re-running skips finished stages; a stage that was
+The preset (`scope_jax.presets`) names the data sizes, the model widths and the `Budget`.
+Re-running skips finished stages (their outputs are loaded once); a stage that was
 interrupted resumes from its checkpoints only with `resume=True` (otherwise the run stops
 and says so, rather than silently mixing two runs' work).
 """
@@ -28,60 +27,16 @@ from collections.abc import Sequence
 import jax
 
 from scope_jax import parallel
-from scope_jax.agents import cem
 from scope_jax.errors import ConfigError
-from scope_jax.pipeline import stages as S
+from scope_jax.pipeline.budget import DECOMPOSITION, Budget
+from scope_jax.pipeline.graph import RESULT, StageMismatchError, json_default
+from scope_jax.pipeline.stages import STAGES, run_stages
+from scope_jax.presets import get_preset
 
 RUN_FILE = "run.json"
 RESULTS_FILE = "results.json"
 TIMINGS_FILE = "timings.json"
 TABLE_FILE = "results.md"
-
-
-@dataclasses.dataclass(frozen=True)
-class RunPreset:
-    data_preset: str  # `data.dataset.PRESETS`
-    n_train: int | None  # None: the data preset's
-    model_preset: str  # `models.config` preset
-    budget: S.Budget
-    about: str
-
-
-RUN_PRESETS = {
-    # The test suite's end-to-end run: every stage, seconds each.
-    "smoke": RunPreset("smoke", None, "tiny", dataclasses.replace(
-        S.BUDGETS["smoke"],
-        employee_cem=cem.employee_cem(n_rollouts=8, batch_size=16, updates_per_rollout=2,
-                                      buffer_size=256, replay_after=64),
-        employee_cem_iterations=2, cem_starts=64,
-        manager_examples=64, manager_cem=cem.manager_cem(n_rollouts=2, batch_size=8,
-                                                         updates_per_rollout=1,
-                                                         buffer_size=128, replay_after=32),
-        manager_cem_iterations=2, cem_tasks=16, cem_checkpoint_every=1, eval_games=4,
-        test_games=8, subgoal_budget=3, adapt_file=None,
-    ), "every stage at toy sizes (tests)"),
-    "quick": RunPreset("quick", 8_000, "quick", S.Budget(
-        ae_epochs=8, ewm_examples=16_000, employee_examples=32_000, eval_examples=1_000,
-        eval_starts=256, rollout_modes=(),
-        employee_cem=cem.employee_cem(n_rollouts=64, batch_size=32),
-        employee_cem_iterations=10, cem_starts=4096,
-        manager_examples=8_000, manager_cem=cem.manager_cem(),
-        manager_cem_iterations=5, cem_tasks=2048, eval_games=64, test_games=500,
-    ), "the README's first command: the whole pipeline in <= 10 min on 2 CPU cores"),
-    "cpu": RunPreset("quick", None, "cpu", S.Budget(
-        ae_epochs=10, ewm_examples=36_000, employee_examples=60_000, eval_examples=2_000,
-        eval_starts=512, rollout_modes=("greedy", "sampled"),
-        employee_cem=cem.employee_cem(n_rollouts=64, batch_size=64),
-        employee_cem_iterations=40, cem_starts=8192,
-        manager_examples=24_000, manager_cem=cem.manager_cem(),
-        manager_cem_iterations=20, cem_tasks=4096, eval_games=256, test_games=1000,
-    ), "the CPU reproduction (<= 90 min on 2 cores)"),
-    "paper": RunPreset("paper", None, "paper", dataclasses.replace(
-        S.Budget(), ae_epochs=2000, ewm_examples=10**9, ewm_epochs=200,
-        employee_examples=10**9, employee_epochs=20, manager_examples=10**9, manager_epochs=20,
-        employee_cem_iterations=2000, manager_cem_iterations=2000,
-    ), "Appendix B at full scale, for an accelerator"),
-}  # fmt: skip
 
 # The paper's numbers (success on crafting the goal) set beside ours.
 PAPER = {
@@ -91,34 +46,36 @@ PAPER = {
 }
 
 
-class InterruptedStageError(RuntimeError):
+class InterruptedStageError(ConfigError):
     """A stage folder holds checkpoints but no result, and `resume` was not asked for."""
 
 
-def _interrupted(out: str) -> list[str]:
+def interrupted_stages(out: str) -> list[str]:
+    """The stages of `out` that hold checkpoints but no result."""
     found = []
-    for stage in S.STAGES:
+    for stage in STAGES:
         folder = os.path.join(out, stage)
-        if os.path.isdir(folder) and not os.path.exists(os.path.join(folder, S.RESULT)):
+        if os.path.isdir(folder) and not os.path.exists(os.path.join(folder, RESULT)):
             if os.path.isdir(os.path.join(folder, "checkpoints")):
                 found.append(stage)
     return found
 
 
-def _run_identity(preset: str, seed: int, subgoals: str) -> dict:
-    p = RUN_PRESETS[preset]
-    return {"preset": preset, "seed": int(seed), "subgoals": subgoals,
-            "data_preset": p.data_preset, "n_train": p.n_train,
-            "model_preset": p.model_preset}  # fmt: skip
+def run_identity(preset: str, seed: int, subgoals: str) -> dict:
+    return {"preset": preset, "seed": int(seed), "subgoals": subgoals}
 
 
-def _read_run(folder: str) -> dict | None:
+def read_run(folder: str) -> dict | None:
     """The identity in `<folder>/run.json`, or None when there is none."""
     path = os.path.join(folder, RUN_FILE)
     if not os.path.exists(path):
         return None
-    with open(path) as fp:
-        return json.load(fp)
+    try:
+        with open(path) as fp:
+            return json.load(fp)
+    except (OSError, ValueError) as error:
+        raise ConfigError(f"{path} cannot be read ({error}); it says what the run is, so "
+                          "restore it or use another --out") from None  # fmt: skip
 
 
 def _differing(found: dict, identity: dict, ignore: tuple[str, ...] = ()) -> list[str]:
@@ -126,52 +83,45 @@ def _differing(found: dict, identity: dict, ignore: tuple[str, ...] = ()) -> lis
 
 
 def _check_share(share_from: str, identity: dict) -> None:
-    found = _read_run(share_from)
+    found = read_run(share_from)
     if found is None:
-        raise FileNotFoundError(f"share_from {share_from!r} holds no run ({RUN_FILE} missing)")
+        raise ConfigError(f"share_from {share_from!r} holds no run ({RUN_FILE} missing)")
     differing = _differing(found, identity, ignore=("subgoals",))
     if differing:
-        raise S.StageMismatchError(
+        raise StageMismatchError(
             f"share_from {share_from!r} is a run with another {', '.join(differing)} "
             f"({found}); only runs of the same preset and seed can share stages"
         )
 
 
-def check_preset(preset: str) -> RunPreset:
-    if preset not in RUN_PRESETS:
-        raise ConfigError(f"unknown run preset {preset!r}; choose one of {', '.join(RUN_PRESETS)}")
-    return RUN_PRESETS[preset]
-
-
-def run_budget(preset: str, subgoals: str) -> S.Budget:
-    return dataclasses.replace(check_preset(preset).budget, decomposition=subgoals)
+def run_budget(preset: str, subgoals: str) -> Budget:
+    """The preset's budget with the run's decomposition."""
+    return dataclasses.replace(get_preset(preset).budget, decomposition=subgoals)
 
 
 def prepare_dataset(out: str, preset: str, seed: int, subgoals: Sequence[str],
                     progress: bool = True):  # fmt: skip
     """The run's dataset: loaded from `<out>/data` if there, else generated there with the
     decompositions `subgoals`."""
-    from scope_jax.data.dataset import PRESETS, build_dataset, load_dataset, save_dataset
+    from scope_jax.data.dataset import build_dataset, load_dataset, save_dataset
 
     path = os.path.join(out, "data")
     if os.path.exists(os.path.join(path, "manifest.json")):
         return load_dataset(path)
     from tqdm.auto import tqdm
 
-    p = check_preset(preset)
-    sizes = PRESETS[p.data_preset]
-    n_train = p.n_train or sizes.n_train
-    total = n_train + sizes.n_valid + sizes.n_test
+    sizes = get_preset(preset).data
+    total = sizes.n_train + sizes.n_valid + sizes.n_test
     with tqdm(total=total, unit="traj", desc="data", disable=not progress) as bar:
         dataset = build_dataset(
-            sizes.config, seed, n_train, sizes.n_valid, sizes.n_test, list(subgoals),
-            preset=p.data_preset, progress=lambda kept, _: bar.update(kept - bar.n),
+            sizes.demos, seed, sizes.n_train, sizes.n_valid, sizes.n_test, list(subgoals),
+            preset=preset, progress=lambda kept, _: bar.update(kept - bar.n),
         )  # fmt: skip
     save_dataset(dataset, path)
     return load_dataset(path)
 
 
-# The stages whose results do not depend on the decomposition (the dataset's trajectories
+# The parts whose results do not depend on the decomposition (the dataset's trajectories
 # and texts, the autoencoder, the EWM: their identities hold no `decomposition`), so that
 # runs of several variants can share one copy (`share_from`).
 SHAREABLE = ("data", "autoencoder", "ewm")
@@ -192,7 +142,7 @@ def link_shared(out: str, share_from: str) -> list[str]:
 
 
 def run_pipeline(preset: str = "quick", out: str = "runs/quick", seed: int = 0,
-                 subgoals: str = S.DECOMPOSITION, resume: bool = False,
+                 subgoals: str = DECOMPOSITION, resume: bool = False,
                  progress: bool = True, dataset_subgoals=None,
                  share_from: str | None = None, devices: int | None = None) -> dict:  # fmt: skip
     """Run (or skip, when finished) every stage; write results.json / results.md.
@@ -205,7 +155,7 @@ def run_pipeline(preset: str = "quick", out: str = "runs/quick", seed: int = 0,
     tolerance, not bit for bit."""
     from scope_jax.data.subgoals import DECOMPOSITIONS
 
-    check_preset(preset)
+    spec = get_preset(preset)
     if subgoals not in DECOMPOSITIONS:
         raise ConfigError(f"unknown subgoals {subgoals!r}; valid: {', '.join(DECOMPOSITIONS)}")
     dataset_subgoals = [subgoals] if dataset_subgoals is None else list(dataset_subgoals)
@@ -213,20 +163,20 @@ def run_pipeline(preset: str = "quick", out: str = "runs/quick", seed: int = 0,
         raise ConfigError(f"dataset_subgoals {dataset_subgoals} must include {subgoals!r}")
     mesh = None if devices is None else parallel.make_mesh(devices)  # fail before any work
     os.makedirs(out, exist_ok=True)
-    identity = _run_identity(preset, seed, subgoals)
+    identity = run_identity(preset, seed, subgoals)
     if share_from is not None:
         _check_share(share_from, identity)
         link_shared(out, share_from)
-    found = _read_run(out)
+    found = read_run(out)
     if found is None:
         with open(os.path.join(out, RUN_FILE), "w") as fp:
             json.dump(identity, fp, indent=2)
     elif found != identity:
-        raise S.StageMismatchError(
+        raise StageMismatchError(
             f"{out} holds a run with another {', '.join(_differing(found, identity))} "
             f"({found}); use another --out or delete it"
         )
-    interrupted = _interrupted(out)
+    interrupted = interrupted_stages(out)
     if interrupted and not resume:
         raise InterruptedStageError(
             f"stage(s) {', '.join(interrupted)} in {out} were interrupted; rerun with "
@@ -242,16 +192,15 @@ def run_pipeline(preset: str = "quick", out: str = "runs/quick", seed: int = 0,
             f"dataset_subgoals including {subgoals!r}"
         )
     data_s = time.perf_counter() - t0
-    config = S.pipeline_config(check_preset(preset).model_preset)
     budget = run_budget(preset, subgoals)
-    functions = S.stage_functions()
-    results = {}
+
+    def announce(name):
+        if progress:
+            print(f"[{name}]", flush=True)
+
     with parallel.use_mesh(mesh):
-        for name in S.STAGES:
-            if progress:
-                print(f"[{name}]", flush=True)
-            results[name] = functions[name](config, dataset, out, seed, budget,
-                                            progress=progress)  # fmt: skip
+        results = run_stages(spec.models, dataset, out, seed, budget, STAGES, progress,
+                             on_stage=announce)  # fmt: skip
     timings = {"data": data_s, **{k: r.wall_s for k, r in results.items()},
                "skipped": [k for k, r in results.items() if r.skipped],
                "total_this_call": time.perf_counter() - began,
@@ -288,7 +237,7 @@ def strip_timings(tree):
 def _write_json(path: str, data) -> None:
     tmp = path + ".partial"
     with open(tmp, "w") as fp:
-        json.dump(data, fp, indent=2, sort_keys=True, default=S._json_default)
+        json.dump(data, fp, indent=2, sort_keys=True, default=json_default)
         fp.write("\n")
     os.replace(tmp, path)
 

@@ -31,7 +31,7 @@ def max_gap(a, b) -> float:
 def main() -> None:
     n_dev = len(jax.devices())
     tokenizer, world = default_tokenizer(), default_world()
-    models, agent, starts, _ = small_setup(tokenizer, world, "tiny", 8)
+    models, agent, starts, _ = small_setup(tokenizer, world, "smoke", 8)
     small = cem.CEMConfig(
         n_rollouts=8,
         max_steps=2,
@@ -62,7 +62,7 @@ def main() -> None:
     )(rep_starts)
 
     # Training: two epochs of `fit` on one device, then on the mesh.
-    config = preset("tiny", tokenizer.vocab_size)
+    config = preset("smoke", tokenizer.vocab_size)
     training = make_training(config.autoencoder)
     rng = np.random.default_rng(0)
     data = {"tokens": rng.integers(4, tokenizer.vocab_size, (32, config.autoencoder.max_len),

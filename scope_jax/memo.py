@@ -1,0 +1,29 @@
+"""Memoised builders of jitted programs, so the same program is compiled once per process."""
+
+from __future__ import annotations
+
+import functools
+
+
+def _memo_key(value):
+    try:
+        hash(value)
+    except TypeError:
+        return ("id", id(value))
+    return ("value", value)
+
+
+def cached_by_identity(build):
+    """Memoise `build(*args)`: hashable arguments by value, the others (the world and the
+    token tables: pytrees of arrays, built once per process) by identity. The arguments are
+    kept alive with the result, so an id is never reused for another object."""
+    memo = {}
+
+    @functools.wraps(build)
+    def cached(*args):
+        key = tuple(_memo_key(a) for a in args)
+        if key not in memo:
+            memo[key] = (args, build(*args))
+        return memo[key][1]
+
+    return cached

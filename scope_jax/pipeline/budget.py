@@ -1,0 +1,132 @@
+"""How much each stage trains and evaluates: one budget class per stage, composed in `Budget`.
+
+Presets (`scope_jax/presets.py`) scale these numbers, never the method.  A stage reads its
+own part (`budget.ewm`, `budget.employee_cem`, ...) and the few figures several stages
+share (the fields of `Budget` itself: which subgoals, how many held-out rows and starts,
+the employee's step limit, the manager's subgoal budget).  What a finished stage's
+identity covers is derived from this split and the stage graph (`graph.budget_identity`):
+its own part, the shared fields it declares, and the same of every stage it needs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from scope_jax.agents import cem
+
+DECOMPOSITION = "llm"  # SCOPE's subgoals (f_dc)
+HELDOUT = "valid"  # the split every held-out figure is measured on (test stays unseen)
+
+
+@dataclasses.dataclass(frozen=True)
+class AutoencoderBudget:
+    epochs: int = 10
+    batch_size: int | None = None  # None: the model config's
+
+
+@dataclasses.dataclass(frozen=True)
+class LatentsBudget:
+    """The latent cache has no knobs of its own: it encodes every text of the dataset."""
+
+
+@dataclasses.dataclass(frozen=True)
+class EWMBudget:
+    examples: int = 36_000  # subset of (recorded + random) train transitions
+    epochs: int = 1
+
+
+@dataclasses.dataclass(frozen=True)
+class EmployeeBudget:
+    examples: int = 40_000  # subset of train Φ
+    epochs: int = 1
+    rollout_modes: tuple[str, ...] = ("greedy", "sampled")  # decodings of the milestones
+
+
+@dataclasses.dataclass(frozen=True)
+class EmployeeCEMBudget:
+    cem: cem.CEMConfig = cem.employee_cem()
+    iterations: int = 100
+    starts: int = 8192  # train Φ0 starts the rollouts sample from
+
+
+@dataclasses.dataclass(frozen=True)
+class ManagerBudget:
+    examples: int = 40_000  # subset of the train split's subgoal proposals
+    epochs: int = 1
+
+
+MANAGER_STARTS = ("tasks", "phi0")
+
+
+@dataclasses.dataclass(frozen=True)
+class ManagerCEMBudget:
+    cem: cem.CEMConfig = cem.manager_cem()
+    iterations: int = 50
+    tasks: int = 4096  # train starts the rollouts sample from
+    eval_games: int = 256  # held-out games of the before / after figures
+    # Where the manager's rollouts start: "tasks", train tasks from the empty inventory;
+    # "phi0", the paper's (s, g~, g, I) of Φ0: each subtrajectory's start state s of a
+    # train trajectory, with its task.
+    starts: str = "tasks"
+
+    def __post_init__(self):
+        if self.starts not in MANAGER_STARTS:
+            raise ValueError(f"manager_cem.starts must be one of {MANAGER_STARTS}, "
+                             f"got {self.starts!r}")  # fmt: skip
+
+
+@dataclasses.dataclass(frozen=True)
+class EvaluationBudget:
+    test_games: int = 1000
+    adapt_file: str | None = "default"  # "default": ADaPT's 200 beside the checkout
+
+
+@dataclasses.dataclass(frozen=True)
+class Budget:
+    """Every stage's budget, and the figures several stages share."""
+
+    decomposition: str = DECOMPOSITION  # the subgoals every stage trains on
+    eval_examples: int = 2_000  # held-out Φ rows / transitions for the metrics
+    eval_starts: int = 512  # held-out Φ0 starts for the employee's true-env rollouts
+    rollout_steps: int = 8  # employee steps per subgoal (App. B)
+    subgoal_budget: int = 10  # manager proposals per game
+    # How often resumable checkpoints are written: in no identity, since it does not
+    # change what a stage computes.
+    checkpoint_every: int = 200  # training steps
+    cem_checkpoint_every: int = 10  # CEM iterations
+    autoencoder: AutoencoderBudget = AutoencoderBudget()
+    latents: LatentsBudget = LatentsBudget()
+    ewm: EWMBudget = EWMBudget()
+    employee: EmployeeBudget = EmployeeBudget()
+    employee_cem: EmployeeCEMBudget = EmployeeCEMBudget()
+    manager: ManagerBudget = ManagerBudget()
+    manager_cem: ManagerCEMBudget = ManagerCEMBudget()
+    evaluation: EvaluationBudget = EvaluationBudget()
+
+
+STAGE_PARTS = tuple(
+    f.name for f in dataclasses.fields(Budget) if dataclasses.is_dataclass(f.default)
+)
+SHARED_FIELDS = tuple(f.name for f in dataclasses.fields(Budget) if f.name not in STAGE_PARTS)
+UNTRACKED_FIELDS = ("checkpoint_every", "cem_checkpoint_every")
+
+
+def jsonable(value):
+    """A budget value as JSON (dataclasses as dicts, tuples as lists)."""
+    if dataclasses.is_dataclass(value):
+        return {k: jsonable(v) for k, v in dataclasses.asdict(value).items()}
+    if isinstance(value, tuple):
+        return [jsonable(v) for v in value]
+    return value
+
+
+def replace(budget: Budget, **parts) -> Budget:
+    """`budget` with stage parts given as dicts of overrides (or whole values) and shared
+    fields replaced: `replace(b, ewm={"examples": 128}, rollout_steps=3)`."""
+    changes = {}
+    for name, value in parts.items():
+        if name in STAGE_PARTS and isinstance(value, dict):
+            changes[name] = dataclasses.replace(getattr(budget, name), **value)
+        else:
+            changes[name] = value
+    return dataclasses.replace(budget, **changes)

@@ -1,0 +1,73 @@
+"""Stage `employee_cem`: CEM in the EWM from train Φ0 starts (`agents.cem`), starting from
+the imitation employee.
+
+Before / after: greedy subgoal success from held-out Φ0 starts in the true env (starts that
+already hold their subgoal are left out).  Outputs: the employee's parameters after CEM
+(the EMA the rollouts ran).
+"""
+
+from __future__ import annotations
+
+from scope_jax import keys, parallel
+from scope_jax.agents import cem
+from scope_jax.pipeline.cem_loop import CEMRun, restore_cem
+from scope_jax.pipeline.graph import Stage, StageOutput
+from scope_jax.pipeline.setup import agent_params, rollout_models, rollout_width
+from scope_jax.pipeline.starts import (
+    employee_starts,
+    employee_subgoal_success,
+    heldout_employee_starts,
+    phi0_starts,
+)
+from scope_jax.text.tokenizer import default_tokenizer
+from scope_jax.world.compiled import default_world
+
+NAME = "employee_cem"
+
+
+def _setup(ctx, inputs, budget):
+    world = default_world()
+    train_starts = employee_starts(phi0_starts(
+        ctx.dataset, world, budget.employee_cem.starts, ctx.seed_for(NAME), "train",
+        budget.decomposition, exclude_held=True,
+    ))  # fmt: skip
+    held_starts = heldout_employee_starts(ctx.dataset, world, ctx.seed, budget)
+    width = rollout_width(ctx.config, train_starts.commands, held_starts.commands)
+    models = rollout_models(ctx.config, width)
+    init, iteration = cem.make_iteration(models, world, default_tokenizer().tables,
+                                         budget.employee_cem.cem, "employee",
+                                         mesh=parallel.current_mesh())  # fmt: skip
+    return models, train_starts, held_starts, init(inputs["employee"]), iteration
+
+
+def run(ctx, inputs, budget) -> StageOutput:
+    models, train_starts, held_starts, start_state, iteration = _setup(ctx, inputs, budget)
+    tables, world = default_tokenizer().tables, default_world()
+    agent = agent_params(inputs["autoencoder"], inputs["ewm"], inputs["latents"],
+                         employee=inputs["employee"])  # fmt: skip
+    eval_key = ctx.key_for(NAME, keys.MEASURE)
+
+    def measure(agent):
+        return employee_subgoal_success(models, agent, tables, world, held_starts, eval_key,
+                                        budget.rollout_steps)  # fmt: skip
+
+    part = budget.employee_cem
+    loop = CEMRun(NAME, "employee", ctx.folder(NAME), part.iterations, ctx.seed_for(NAME),
+                  ctx.key_for(NAME, keys.CEM_ITERATIONS), ctx.config.employee, part.cem, budget,
+                  ctx.progress)  # fmt: skip
+    state, metrics = loop.train(iteration, start_state, agent, train_starts, measure,
+                                "subgoal_success", "ewm")  # fmt: skip
+    metrics["train_starts"] = int(train_starts.goal.shape[0])
+    return StageOutput(state.ema, metrics)
+
+
+def load(ctx, inputs, budget):
+    start_state = _setup(ctx, inputs, budget)[3]
+    state = restore_cem(ctx.folder(NAME), start_state, ctx.config.employee,
+                        default_tokenizer().vocab)  # fmt: skip
+    return state.ema
+
+
+STAGE = Stage(NAME, needs=("autoencoder", "latents", "ewm", "employee"), part="employee_cem",
+              reads=("eval_starts", "rollout_steps"), run=run, load=load, model="employee",
+              about=__doc__.splitlines()[0])  # fmt: skip

@@ -1,0 +1,112 @@
+"""Stage `ewm`: the employee world model's validity classifier.
+
+Trained on a subset of the train split's recorded transitions plus one random action per
+recorded state (labelled by the strict symbolic step); metrics against the strict step on
+held-out recorded transitions and held-out random actions.  Outputs: the EWM's parameters.
+The EWM reads (commands, two states, action) and never a subgoal, so its result does not
+depend on the decomposition and variants of one dataset share it (`run.link_shared`).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from scope_jax import keys
+from scope_jax.models.ewm import EWMInputs
+from scope_jax.pipeline import metrics as M
+from scope_jax.pipeline.batches import Gather, command_rows, rate, select, subset
+from scope_jax.pipeline.budget import HELDOUT
+from scope_jax.pipeline.graph import Stage, StageOutput
+from scope_jax.pipeline.setup import restore_params
+from scope_jax.text.tokenizer import default_tokenizer
+from scope_jax.training import fit, make_training
+
+NAME = "ewm"
+
+
+def ewm_data(cache: dict, split: str, which: str, max_commands: int) -> dict:
+    """EWM examples of a split: `which` is "recorded", "random" or "both" (recorded then
+    random, one random action per recorded state)."""
+    latents = cache["latents"]
+    parts = []
+    for kind in ("recorded", "random") if which == "both" else (which,):
+        action = cache[f"{split}__action_id"] if kind == "recorded" else \
+            cache[f"{split}__random_action_id"]  # fmt: skip
+        valid = cache[f"{split}__valid"] if kind == "recorded" else cache[f"{split}__random_valid"]
+        parts.append((cache[f"{split}__state_prev_id"], cache[f"{split}__state_id"], action,
+                      cache[f"{split}__commands"], valid))  # fmt: skip
+    sp, s, a, c, v = (np.concatenate(x) for x in zip(*parts, strict=True))
+    return {
+        **command_rows(cache["command_latents"], c.astype(np.int32), max_commands),
+        "state_prev": Gather(latents, sp),
+        "state": Gather(latents, s),
+        "action": Gather(latents, a),
+        "valid": v.astype(bool),
+    }
+
+
+def ewm_predict(ewm, params, data: dict, batch: int = 256) -> np.ndarray:
+    n = len(data["valid"])
+    out = []
+    for start in range(0, n, batch):
+        rows = {k: np.asarray(v[start : start + batch]) for k, v in data.items() if k != "valid"}
+        out.append(np.asarray(ewm.logit(params, EWMInputs.from_batch(rows))) >= 0)
+    return np.concatenate(out) if out else np.zeros(0, bool)
+
+
+def _training(ctx, budget, latents):
+    train = ewm_data(latents, "train", "both", ctx.config.ewm.max_commands)
+    index = subset(len(train["valid"]), budget.ewm.examples, ctx.seed_for(NAME))
+    steps = max(len(index) // ctx.config.ewm.batch_size, 1)
+    return make_training(ctx.config.ewm, steps), select(train, index)
+
+
+def run(ctx, inputs, budget) -> StageOutput:
+    latents = inputs["latents"]
+    config = ctx.config
+    tokenizer = default_tokenizer()
+    training, train = _training(ctx, budget, latents)
+    held_seed = ctx.seed_for(NAME, keys.HELDOUT)
+    held = {
+        kind: select(d, subset(len(d["valid"]), budget.eval_examples, held_seed))
+        for kind in ("recorded", "random")
+        for d in [ewm_data(latents, HELDOUT, kind, config.ewm.max_commands)]
+    }
+    t0 = time.perf_counter()
+    state, history = fit(
+        training, train, epochs=budget.ewm.epochs, seed=ctx.seed_for(NAME),
+        run_dir=ctx.folder(NAME), vocabulary=tokenizer.vocab,
+        checkpoint_every=budget.checkpoint_every,
+        eval_data=select(held["recorded"], np.arange(min(512, len(held["recorded"]["valid"])))),
+        progress=ctx.progress,
+    )  # fmt: skip
+    train_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    metrics = {
+        f"heldout_{kind}": M.validity_metrics(
+            ewm_predict(training.model, state.params, d), d["valid"]
+        )  # fmt: skip
+        for kind, d in held.items()
+    }
+    metrics |= {
+        "train_examples": int(len(train["valid"])),
+        "train_invalid_share": float(1 - train["valid"].mean()),
+        "epochs": budget.ewm.epochs,
+        "last_epoch": history[-1] if history else None,
+        "train_examples_per_s": rate(history, config.ewm.batch_size, train_s),
+        "seconds": {"train": train_s, "eval": time.perf_counter() - t0},
+    }
+    return StageOutput(state.params, metrics)
+
+
+def load(ctx, inputs, budget):
+    training, _ = _training(ctx, budget, inputs["latents"])
+    return restore_params(ctx.folder(NAME), training, default_tokenizer().vocab,
+                          ctx.seed_for(NAME))  # fmt: skip
+
+
+STAGE = Stage(NAME, needs=("latents",), part="ewm", reads=("eval_examples",), run=run, load=load,
+              model="ewm", independent_of=("decomposition",),
+              about=__doc__.splitlines()[0])  # fmt: skip

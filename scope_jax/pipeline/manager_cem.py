@@ -1,0 +1,85 @@
+"""Stage `manager_cem`: CEM in the MWM (each subgoal one employee episode in the EWM) over
+train tasks, starting from the imitation manager, with the employee after its CEM frozen.
+
+Before / after: ultimate success of the whole agent on held-out games in the true env.
+Outputs: the manager's parameters after CEM (the EMA the rollouts ran).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from scope_jax import keys, parallel
+from scope_jax.agents import cem
+from scope_jax.agents.rollout import held
+from scope_jax.data.subgoals import shown_to_true
+from scope_jax.pipeline.cem_loop import CEMRun, restore_cem
+from scope_jax.pipeline.graph import Stage, StageOutput
+from scope_jax.pipeline.setup import agent_params, rollout_models, rollout_width
+from scope_jax.pipeline.starts import heldout_games, hierarchical_success, phi0_starts, split_tasks
+from scope_jax.text.tokenizer import default_tokenizer
+from scope_jax.world.compiled import default_world
+
+NAME = "manager_cem"
+
+
+def cem_config(budget) -> cem.CEMConfig:
+    """The manager's CEM options, with the run's employee step limit and subgoal budget."""
+    return dataclasses.replace(budget.manager_cem.cem, max_steps=budget.rollout_steps,
+                               subgoal_budget=budget.subgoal_budget)  # fmt: skip
+
+
+def train_starts(ctx, world, budget) -> cem.TaskStarts:
+    """The train starts of the manager's rollouts (`ManagerCEMBudget.starts`)."""
+    part = budget.manager_cem
+    if part.starts == "tasks":
+        return split_tasks(ctx.dataset, "train", world, part.tasks, ctx.seed_for(NAME))
+    prev, state, *_ = phi0_starts(ctx.dataset, world, part.tasks, ctx.seed_for(NAME), "train",
+                                  budget.decomposition)  # fmt: skip
+    return cem.TaskStarts(goal=state.task.goal, commands=state.task.commands,
+                          counts=held(state), prev_counts=held(prev))  # fmt: skip
+
+
+def _setup(ctx, inputs, budget):
+    world = default_world()
+    train_tasks = train_starts(ctx, world, budget)
+    held_tasks = heldout_games(ctx.dataset, world, ctx.seed, budget)
+    models = rollout_models(ctx.config, rollout_width(ctx.config, train_tasks.commands,
+                                                      held_tasks.commands))  # fmt: skip
+    init, iteration = cem.make_iteration(
+        models, world, default_tokenizer().tables, cem_config(budget), "manager",
+        mesh=parallel.current_mesh(),
+        shown_to_true=shown_to_true(budget.decomposition, world.n_items),
+    )  # fmt: skip
+    return models, train_tasks, held_tasks, init(inputs["manager"]), iteration
+
+
+def run(ctx, inputs, budget) -> StageOutput:
+    models, train_tasks, held_tasks, start_state, iteration = _setup(ctx, inputs, budget)
+    tables, world = default_tokenizer().tables, default_world()
+    agent = agent_params(inputs["autoencoder"], inputs["ewm"], inputs["latents"],
+                         employee=inputs["employee_cem"], manager=inputs["manager"])  # fmt: skip
+    eval_key = ctx.key_for(NAME, keys.MEASURE)
+
+    def measure(agent):
+        return hierarchical_success(models, agent, world, tables, held_tasks, eval_key, budget)
+
+    loop = CEMRun(NAME, "manager", ctx.folder(NAME), budget.manager_cem.iterations,
+                  ctx.seed_for(NAME), ctx.key_for(NAME, keys.CEM_ITERATIONS), ctx.config.manager,
+                  cem_config(budget), budget, ctx.progress)  # fmt: skip
+    state, metrics = loop.train(iteration, start_state, agent, train_tasks, measure, "success",
+                                "mwm")  # fmt: skip
+    metrics["train_tasks"] = int(train_tasks.goal.shape[0])
+    return StageOutput(state.ema, metrics)
+
+
+def load(ctx, inputs, budget):
+    start_state = _setup(ctx, inputs, budget)[3]
+    state = restore_cem(ctx.folder(NAME), start_state, ctx.config.manager,
+                        default_tokenizer().vocab)  # fmt: skip
+    return state.ema
+
+
+STAGE = Stage(NAME, needs=("autoencoder", "latents", "ewm", "employee_cem", "manager"),
+              part="manager_cem", reads=("subgoal_budget", "rollout_steps"), run=run, load=load,
+              model="manager", about=__doc__.splitlines()[0])  # fmt: skip

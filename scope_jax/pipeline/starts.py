@@ -1,0 +1,122 @@
+"""Where the rollouts start: Φ0 starts replayed in the true env, task sets of a split, and
+the held-out sets every before / after figure is measured on (the same for each stage
+and for the experiments, so figures compare).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from scope_jax import keys
+from scope_jax.agents import cem
+from scope_jax.agents.rollout import held
+from scope_jax.data import corpus
+from scope_jax.data.dataset import Dataset, shown_items
+from scope_jax.data.subgoals import dense_subgoals
+from scope_jax.env import core
+from scope_jax.env.types import Task
+from scope_jax.evaluation.games import agent_evaluate, as_task
+from scope_jax.evaluation.hierarchical import summarize
+from scope_jax.pipeline import metrics as M
+from scope_jax.pipeline.batches import subset
+from scope_jax.pipeline.budget import DECOMPOSITION, HELDOUT, Budget
+
+
+def phi0_starts(dataset: Dataset, world, n: int, seed: int, split_name: str = HELDOUT,
+                 decomposition: str = DECOMPOSITION, exclude_held: bool = False):  # fmt: skip
+    """A seeded subset of a split's Φ0 starts: env states (prev, current) at each
+    subtrajectory's start, replayed in the true env, with the shown / true subgoal. With
+    `exclude_held`, starts that already hold their subgoal are left out."""
+    split = dataset[split_name]
+    rows = corpus.phi0(split, decomposition, state_form="counts")
+    candidates = np.arange(rows["goal"].shape[0])
+    if exclude_held:
+        # f_sg on the sparse subgoal: every listed item held in at least its count.
+        items = rows["subgoal_items"]
+        held_counts = np.take_along_axis(rows["state"], np.maximum(items, 0), 1)
+        reached = np.all((items < 0) | (held_counts >= rows["subgoal_counts"]), -1)
+        candidates = candidates[~reached]
+    pick = candidates[subset(candidates.size, n, seed)]
+    rows = {k: v[pick] for k, v in rows.items()}
+    demos = split.demos
+    traj = rows["trajectory"].astype(np.int64)
+    task = Task(
+        goal=jnp.asarray(rows["goal"], jnp.int32),
+        commands=jnp.asarray(rows["commands"], jnp.int32),
+        n_commands=jnp.asarray((rows["commands"] >= 0).sum(1), jnp.int32),
+    )
+    actions = jax.tree.map(lambda x: x[traj], demos.actions())
+    steps = int(rows["start"].max(initial=0)) + 1
+    prev, state = M.replay_to(world, task, actions, jnp.asarray(rows["start"]), steps=steps)
+    counts = jnp.asarray(rows["subgoal_counts"], jnp.int32)
+    true = dense_subgoals(jnp.asarray(rows["subgoal_items"], jnp.int32), counts, world.n_items)
+    shown = shown_items(decomposition, rows["subgoal_items"], world.n_items)
+    seen = dense_subgoals(jnp.asarray(shown, jnp.int32), counts, world.n_items)
+    replayed_ok = bool(np.all(np.asarray(state.counts) == rows["state"]))
+    return prev, state, seen, true, rows, replayed_ok
+
+
+def employee_starts(starts_tuple) -> cem.Starts:
+    """`phi0_starts`' output as the employee CEM's start table."""
+    prev, state, seen, true, rows, _ = starts_tuple
+    return cem.Starts(prev_counts=held(prev), counts=held(state), seen=seen, true=true,
+                      goal=state.task.goal, commands=state.task.commands)  # fmt: skip
+
+
+def employee_subgoal_success(models, agent, tables, world, starts: cem.Starts, key,
+                             max_steps: int) -> dict:  # fmt: skip
+    """Greedy employee episodes from `starts` in the true env: subgoal success & co."""
+
+    def state_of(counts, goal, commands):
+        task = Task(goal=goal, commands=commands, n_commands=jnp.sum(commands >= 0))
+        return core.state_from_counts(world, task, counts)
+
+    make = jax.vmap(state_of)
+    prev = make(starts.prev_counts, starts.goal, starts.commands)
+    state = make(starts.counts, starts.goal, starts.commands)
+    trace = M.employee_env_rollouts(models, agent, tables, world, prev, state, starts.seen,
+                                    starts.true, key, greedy=True, max_steps=max_steps)  # fmt: skip
+    steps = np.asarray(trace.steps)
+    return {
+        "starts": int(steps.shape[0]),
+        "subgoal_success": float(np.asarray(trace.reached).mean()),
+        "env_steps_mean": float(steps.mean()),
+        "invalid_rate": float(np.asarray(trace.invalid).sum() / max(steps.sum(), 1)),
+    }
+
+
+def heldout_employee_starts(dataset, world, seed: int, budget: Budget) -> cem.Starts:
+    """The held-out Phi0 starts the employee's subgoal success is measured on (those that
+    do not hold their subgoal yet)."""
+    return employee_starts(phi0_starts(
+        dataset, world, budget.eval_starts, keys.seed_for(seed, "employee_cem", keys.HELDOUT),
+        HELDOUT, budget.decomposition, exclude_held=True,
+    ))  # fmt: skip
+
+
+def heldout_games(dataset, world, seed: int, budget: Budget) -> cem.TaskStarts:
+    """The held-out games the manager's ultimate success is measured on."""
+    return split_tasks(
+        dataset,
+        HELDOUT,
+        world,
+        budget.manager_cem.eval_games,
+        keys.seed_for(seed, "manager_cem", keys.HELDOUT),
+    )
+
+
+def split_tasks(dataset, split: str, world, n: int | None = None, seed: int = 0):
+    """A seeded subset (all when n is None) of a split's task instances as `TaskStarts`."""
+    tasks = dataset[split].demos.tasks(world)
+    total = int(tasks.goal.shape[0])
+    index = np.arange(total) if n is None else subset(total, n, seed)
+    return cem.TaskStarts(goal=tasks.goal[index], commands=tasks.commands[index])
+
+
+def hierarchical_success(models, agent, world, tables, tasks: cem.TaskStarts, key, budget):
+    """Greedy manager and employee in the true env on `tasks`: the paper's metrics."""
+    evaluate = agent_evaluate(models, world, tables, budget.subgoal_budget, budget.rollout_steps,
+                              budget.decomposition)  # fmt: skip
+    return summarize(evaluate(agent, key, as_task(tasks)))

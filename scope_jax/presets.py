@@ -1,0 +1,172 @@
+"""Every preset of the project in one table: how much data, which model widths, what budget.
+
+A preset is one value, `Preset(data=..., models=..., budget=...)`, and every command reads
+it from here (`scope-jax run --preset X`, `scope-jax data --preset X`, the experiments and
+the benchmarks): `smoke` for the test suite, `quick` for the README's first command,
+`cpu` for the CPU reproduction, `paper` for Appendix B at full scale.  Presets scale
+sizes, widths and iterations; the method is the same in all of them.
+
+`scope-jax presets [NAME]` prints them in full.  To add one, add an entry to `PRESETS`
+(and, for new model widths, one to `models.config`'s width table under the same name).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+from scope_jax.agents import cem
+from scope_jax.data.demos import DemoConfig
+from scope_jax.errors import ConfigError
+from scope_jax.pipeline.budget import (
+    AutoencoderBudget,
+    Budget,
+    EmployeeBudget,
+    EmployeeCEMBudget,
+    EvaluationBudget,
+    EWMBudget,
+    ManagerBudget,
+    ManagerCEMBudget,
+    jsonable,
+)
+from scope_jax.planning.planner import PLAN_NODES
+
+
+@dataclasses.dataclass(frozen=True)
+class DataSizes:
+    """How many trajectories each split holds, and how the demonstrations are generated."""
+
+    n_train: int
+    n_valid: int
+    n_test: int
+    demos: DemoConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class Preset:
+    name: str
+    about: str
+    data: DataSizes
+    models: str  # the width table's entry in `scope_jax.models.config`
+    budget: Budget
+
+
+PRESETS: dict[str, Preset] = {
+    p.name: p
+    for p in (
+        Preset(
+            "smoke",
+            "every stage at toy sizes, seconds each (the test suite's end-to-end run)",
+            # One planner capacity group compiles in a third of the time.
+            DataSizes(
+                64, 16, 16, DemoConfig(n_trajectories=256, lanes=64, capacities=(PLAN_NODES,))
+            ),  # fmt: skip
+            "smoke",
+            Budget(
+                eval_examples=32,
+                eval_starts=8,
+                rollout_steps=3,
+                subgoal_budget=3,
+                checkpoint_every=4,
+                cem_checkpoint_every=1,
+                autoencoder=AutoencoderBudget(epochs=1),
+                ewm=EWMBudget(examples=128),
+                employee=EmployeeBudget(examples=128),
+                employee_cem=EmployeeCEMBudget(
+                    cem=cem.employee_cem(
+                        n_rollouts=8,
+                        batch_size=16,
+                        updates_per_rollout=2,
+                        buffer_size=256,
+                        replay_after=64,
+                    ),
+                    iterations=2,
+                    starts=64,
+                ),  # fmt: skip
+                manager=ManagerBudget(examples=64),
+                manager_cem=ManagerCEMBudget(
+                    cem=cem.manager_cem(
+                        n_rollouts=2,
+                        batch_size=8,
+                        updates_per_rollout=1,
+                        buffer_size=128,
+                        replay_after=32,
+                    ),
+                    iterations=2,
+                    tasks=16,
+                    eval_games=4,
+                ),  # fmt: skip
+                evaluation=EvaluationBudget(test_games=8, adapt_file=None),
+            ),
+        ),
+        Preset(
+            "quick",
+            "the README's first command: the whole pipeline in <= 10 min on 2 CPU cores",
+            DataSizes(8_000, 1_000, 1_000, DemoConfig(n_trajectories=8192)),
+            "quick",
+            Budget(
+                eval_examples=1_000,
+                eval_starts=256,
+                autoencoder=AutoencoderBudget(epochs=8),
+                ewm=EWMBudget(examples=16_000),
+                employee=EmployeeBudget(examples=32_000, rollout_modes=()),
+                employee_cem=EmployeeCEMBudget(
+                    cem=cem.employee_cem(n_rollouts=64, batch_size=32),
+                    iterations=10,
+                    starts=4096,
+                ),  # fmt: skip
+                manager=ManagerBudget(examples=8_000),
+                manager_cem=ManagerCEMBudget(iterations=5, tasks=2048, eval_games=64),
+                evaluation=EvaluationBudget(test_games=500),
+            ),
+        ),
+        Preset(
+            "cpu",
+            "the CPU reproduction (<= 90 min on 2 cores)",
+            DataSizes(20_000, 1_000, 1_000, DemoConfig(n_trajectories=8192)),
+            "cpu",
+            Budget(
+                autoencoder=AutoencoderBudget(epochs=10),
+                ewm=EWMBudget(examples=36_000),
+                employee=EmployeeBudget(examples=60_000),
+                employee_cem=EmployeeCEMBudget(
+                    cem=cem.employee_cem(n_rollouts=64, batch_size=64),
+                    iterations=40,
+                ),  # fmt: skip
+                manager=ManagerBudget(examples=24_000),
+                manager_cem=ManagerCEMBudget(iterations=20),
+            ),
+        ),
+        Preset(
+            "paper",
+            "Appendix B at full scale (the paper's 500K + 1K + 1K), for an accelerator",
+            DataSizes(500_000, 1_000, 1_000, DemoConfig()),
+            "paper",
+            Budget(
+                autoencoder=AutoencoderBudget(epochs=2000),
+                ewm=EWMBudget(examples=10**9, epochs=200),
+                employee=EmployeeBudget(examples=10**9, epochs=20),
+                employee_cem=EmployeeCEMBudget(iterations=2000),
+                manager=ManagerBudget(examples=10**9, epochs=20),
+                manager_cem=ManagerCEMBudget(iterations=2000),
+            ),
+        ),
+    )
+}
+
+
+def get_preset(name: str) -> Preset:
+    """The preset called `name`; a `ConfigError` naming the choices otherwise."""
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+    return PRESETS[name]
+
+
+def preset_dict(preset: Preset) -> dict:
+    """The preset in full, as JSON (what results files record)."""
+    return jsonable(preset)
+
+
+def describe(preset: Preset) -> str:
+    """The preset in full, readable: `scope-jax presets NAME`."""
+    return f"# {preset.name}: {preset.about}\n" + json.dumps(preset_dict(preset), indent=2)
