@@ -14,10 +14,11 @@ One process measures, side by side:
 * context: the bytes an env step would move if it read and wrote the whole `EnvState`
   and if it touched only the cache lines it names, this machine's measured memcpy
   bandwidth, and how many full-state copies XLA leaves inside the compiled scan loop;
-* before/after: the implementations of `core.step`, `sample_task` and `lookup_name`
-  before the performance pass are kept here (`baseline_step`, `baseline_sample_task`,
-  `baseline_lookup_name`), timed beside the current ones, and checked to give the same
-  step results and states (tests/test_env_fast_paths.py checks the same on more data).
+* before/after: the plain forms of `core.step`, `sample_task` and `lookup_name`, as the
+  code read before the performance pass (`baseline_step`, `baseline_sample_task` in
+  `scope_jax.env.oracle`, `baseline_lookup_name` in `scope_jax.text.oracle`), timed
+  beside the current ones, and checked to give the same step results and states
+  (tests/test_env_fast_paths.py checks the same on more data).
 
 Timing: compile ahead of time (reported separately), `block_until_ready`, repeat each
 timed call at least `--repeats` times and `--min-time` seconds, report the best call
@@ -47,15 +48,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from scope_jax.env import core, tasks
-from scope_jax.env.types import (
-    COUNT_DTYPE,
-    Action,
-    ActionKind,
-    EnvState,
-    Outcome,
-    StepResult,
-    Task,
-)
+from scope_jax.env.oracle import baseline_sample_task, baseline_step, tasks_are_valid
+from scope_jax.env.types import EnvState
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -64,17 +58,10 @@ from scope_jax.reference import reference_env, start_episode  # noqa: E402
 from scope_jax.text import parse
 from scope_jax.text.action_mix import ActionMix
 from scope_jax.text.lexer import Lexer
+from scope_jax.text.oracle import baseline_lookup_name
 from scope_jax.text.parse import parse_action
-from scope_jax.text.tokenizer import MAX_NAME_WORDS, PAD, Tables, default_tokenizer
-from scope_jax.world.compiled import (
-    MAX_DISTRACTORS,
-    SLOT_EMPTY,
-    SLOT_ITEM,
-    SLOT_TAG,
-    World,
-    default_book,
-    default_world,
-)
+from scope_jax.text.tokenizer import default_tokenizer
+from scope_jax.world.compiled import default_book, default_world
 
 DEFAULT_OUTPUT = os.path.join(os.path.dirname(__file__), "results", "env_throughput.json")
 DEFAULT_BATCHES = (1, 64, 1024, 4096, 16384)
@@ -261,7 +248,7 @@ def reference_resets(n_goals: int) -> dict:
 
 
 # ---------------------------------------------------------------------------- JAX
-def _scan_runner(step_fn, world, tables=None):
+def scan_runner(step_fn, world, tables=None):
     """jit of lax.scan over T steps of vmap(step): structured actions [T, B] or, with
     `tables`, tokens/values [T, B, L] parsed in the body. Returns the final state and a
     per-env checksum of outcomes so that no part of the step is dead code."""
@@ -298,7 +285,7 @@ def _computations(hlo_text: str) -> dict[str, str]:
     return out
 
 
-def _full_state_copies_in_loop(hlo_text: str, batch: int, n_items: int) -> int:
+def full_state_copies_in_loop(hlo_text: str, batch: int, n_items: int) -> int:
     """`copy` instructions of a whole [B, I] state array inside the scan's while-loop
     body (and the computations it calls): each is a full pass over that array on every
     step. Copies outside the loop (of the non-donated arguments, once per call) are not
@@ -320,7 +307,7 @@ def _full_state_copies_in_loop(hlo_text: str, batch: int, n_items: int) -> int:
 
 
 def jax_steps(step_fn, world, state, xs, tables, repeats, min_time, hlo_batch=None) -> dict:
-    runner = _scan_runner(step_fn, world, tables)
+    runner = scan_runner(step_fn, world, tables)
     start = time.perf_counter()
     compiled = runner.lower(state, xs).compile()
     compile_s = time.perf_counter() - start
@@ -336,7 +323,7 @@ def jax_steps(step_fn, world, state, xs, tables, repeats, min_time, hlo_batch=No
         "best_call_s": best,
     }
     if hlo_batch:
-        row["full_state_copies_in_loop_body"] = _full_state_copies_in_loop(
+        row["full_state_copies_in_loop_body"] = full_state_copies_in_loop(
             compiled.as_text(), hlo_batch, world.n_items
         )
     return row, [np.asarray(x) for x in jax.tree.leaves(out)]  # final state, checksums
@@ -384,184 +371,6 @@ def state_bytes(state: EnvState, width: int) -> dict:
 
 
 # ---------------------------------------------------------------------------- baseline
-def _baseline_match_recipe(world: World, recipe, action: Action):
-    """Does the written input list match `recipe` exactly (the reference's greedy rule)?"""
-    width = action.inputs.shape[0]
-    written = jnp.arange(width) < action.n_inputs
-    input_is_item = core._is_item(world, action.inputs)
-    safe_inputs = jnp.where(input_is_item, action.inputs, 0)
-    input_tags = jnp.where(input_is_item, world.item_tag[safe_inputs], -1)
-    safe_recipe = jnp.maximum(recipe, 0)
-    kinds = world.recipe_input_kind[safe_recipe]
-    indices = world.recipe_input_index[safe_recipe]
-    counts = world.recipe_input_count[safe_recipe]
-
-    used = jnp.zeros(width, bool)
-    ok = recipe >= 0
-    for j in range(kinds.shape[0]):  # static, K = 5 slots
-        is_item = kinds[j] == SLOT_ITEM
-        is_tag = kinds[j] == SLOT_TAG
-        matches = (is_item & (action.inputs == indices[j])) | (is_tag & (input_tags == indices[j]))
-        available = matches & written & ~used & input_is_item
-        first = jnp.argmax(available)
-        found = available[first]
-        slot_ok = found & (action.input_counts[first] == counts[j])
-        active = kinds[j] != SLOT_EMPTY
-        ok = ok & (~active | slot_ok)
-        used = used | (active & found & (jnp.arange(width) == first))
-    return ok & jnp.all(used | ~written)
-
-
-def baseline_step(
-    world: World, state: EnvState, action: Action, strict_commands: bool = False
-) -> tuple[EnvState, StepResult]:
-    """`core.step` before the performance pass (verbatim): the greedy recipe match over
-    every candidate, and two scatters per state array with reads between them (each
-    forces XLA to copy the whole [B, I] array every step)."""
-    width = action.inputs.shape[0]
-    written = jnp.arange(width) < action.n_inputs
-    item = action.item
-    item_is_item = core._is_item(world, item)
-    safe_item = jnp.where(item_is_item, item, 0)
-    input_is_item = core._is_item(world, action.inputs)
-    safe_inputs = jnp.where(input_is_item, action.inputs, 0)
-
-    # --- get
-    get_ok = item_is_item & world.gettable[safe_item]
-
-    # --- craft: enough items, then an exact recipe match
-    held = (
-        input_is_item
-        & state.present[safe_inputs]
-        & (state.counts[safe_inputs] >= action.input_counts)
-    )
-    have_all = jnp.all(held | ~written)
-    candidates = jnp.where(item_is_item, world.output_recipes[safe_item], -1)
-    matched = jax.vmap(lambda r: _baseline_match_recipe(world, r, action))(candidates)
-    if strict_commands:
-        commands = state.task.commands
-        in_task = jnp.any(
-            (world.recipe_command[jnp.maximum(candidates, 0)][:, None] == commands[None, :])
-            & (commands[None, :] >= 0),
-            axis=1,
-        )
-        allowed = matched & in_task
-    else:
-        allowed = matched
-    any_match = jnp.any(allowed)
-    recipe = jnp.where(any_match, candidates[jnp.argmax(allowed)], -1)
-
-    kind = action.kind
-    is_get = kind == ActionKind.GET
-    is_craft = kind == ActionKind.CRAFT
-    craft_ok = is_craft & have_all & any_match
-    outcome = jnp.select(
-        [
-            is_get & get_ok,
-            is_get,
-            kind == ActionKind.INVENTORY,
-            kind == ActionKind.CRAFT_BAD_INPUT,
-            is_craft & ~have_all,
-            craft_ok,
-            is_craft & jnp.any(matched),  # matched, but not a task command (strict)
-            is_craft,
-        ],
-        [
-            Outcome.GOT,
-            Outcome.NOT_FOUND,
-            Outcome.INVENTORY,
-            Outcome.BAD_INPUT,
-            Outcome.MISSING_ITEMS,
-            Outcome.CRAFTED,
-            Outcome.NOT_IN_TASK,
-            Outcome.NO_RECIPE,
-        ],
-        Outcome.UNPARSEABLE,
-    ).astype(jnp.int32)
-
-    # --- apply: remove the written inputs (a key whose count reaches 0 leaves the dict)
-    counts, present = state.counts, state.present
-    remove = craft_ok & written
-    drop = jnp.where(remove, action.inputs, world.n_items)  # out of range: dropped
-    counts = counts.at[drop].add(-action.input_counts.astype(COUNT_DTYPE), mode="drop")
-    emptied = remove & (counts[safe_inputs] == 0)
-    present = present.at[jnp.where(emptied, action.inputs, world.n_items)].set(False, mode="drop")
-
-    # --- add the got or crafted item; a new key takes the next stamp
-    gained = jnp.select(
-        [outcome == Outcome.GOT, outcome == Outcome.CRAFTED],
-        [item, world.recipe_output[jnp.maximum(recipe, 0)]],
-        -1,
-    )
-    amount = jnp.select(
-        [outcome == Outcome.GOT, outcome == Outcome.CRAFTED],
-        [action.count, world.recipe_output_count[jnp.maximum(recipe, 0)]],
-        0,
-    )
-    adds = gained >= 0
-    safe_gained = jnp.maximum(gained, 0)
-    is_new = adds & ~present[safe_gained]
-    target = jnp.where(adds, gained, world.n_items)
-    counts = counts.at[target].add(amount.astype(COUNT_DTYPE), mode="drop")
-    present = present.at[target].set(True, mode="drop")
-    stamp = state.stamp.at[jnp.where(is_new, gained, world.n_items)].set(state.clock, mode="drop")
-    clock = state.clock + is_new.astype(jnp.int32)
-
-    terminated = (outcome == Outcome.CRAFTED) & (gained == state.task.goal)
-    new_state = state.replace(
-        counts=counts,
-        present=present,
-        stamp=stamp,
-        clock=clock,
-        steps=state.steps + 1,
-        done=state.done | terminated,
-    )
-    result = StepResult(
-        outcome=outcome,
-        reward=terminated.astype(jnp.float32),
-        terminated=terminated,
-        valid=outcome <= Outcome.INVENTORY,
-        item=gained,
-        amount=amount,
-        recipe=recipe,
-    )
-    return new_state, result
-
-
-def baseline_sample_task(
-    key: jax.Array, world: World, goal_index=None, n_distractors: int = MAX_DISTRACTORS
-) -> Task:
-    """`tasks.sample_task` before the performance pass: uniform priorities over all C
-    commands, two full argsorts."""
-    k_goal, k_pick, k_order = jax.random.split(key, 3)
-    if goal_index is None:
-        goal_index = jax.random.randint(k_goal, (), 0, world.n_goals)
-    goal_index = jnp.asarray(goal_index, jnp.int32)
-    tree = world.goal_tree[goal_index]
-    pool = world.goal_pool[goal_index]
-    # Distractors: the n pool entries of highest uniform priority.
-    priority = jnp.where(pool, jax.random.uniform(k_pick, pool.shape), -1.0)
-    rank = jnp.argsort(-priority)
-    chosen = jnp.zeros_like(pool).at[rank[:n_distractors]].set(True) & pool
-    selected = tree | chosen
-    # Random order of the selected commands, then the padding.
-    order_key = jnp.where(selected, jax.random.uniform(k_order, pool.shape), 2.0)
-    order = jnp.argsort(order_key)[: world.max_commands]
-    n = selected.sum().astype(jnp.int32)
-    commands = jnp.where(jnp.arange(world.max_commands) < n, order, -1).astype(jnp.int32)
-    return Task(goal=world.goals[goal_index], commands=commands, n_commands=n)
-
-
-def baseline_lookup_name(tables: Tables, tokens, start, length):
-    """`parse.lookup_name` before the performance pass: the window against every name."""
-    offsets = jnp.arange(MAX_NAME_WORDS)
-    positions = jnp.clip(start + offsets, 0, tokens.shape[0] - 1)
-    window = jnp.where(offsets < length, tokens[positions], PAD)
-    hit = (tables.name_length == length) & jnp.all(tables.name_words == window[None, :], axis=1)
-    found = jnp.any(hit) & (length >= 1) & (length <= MAX_NAME_WORDS)
-    return jnp.where(found, jnp.argmax(hit), -1).astype(jnp.int32)
-
-
 @contextlib.contextmanager
 def baseline_name_lookup():
     """Trace `parse_action` with the old name lookup (the rest of the parser as it is
@@ -572,36 +381,6 @@ def baseline_name_lookup():
         yield
     finally:
         parse.lookup_name = saved
-
-
-def tasks_are_valid(world, sampler, n: int = 397 * 2) -> bool:
-    """Every sampled task holds its goal's whole tree plus min(10, pool) distinct pool
-    distractors, -1 padded, and the same keys give the same tasks."""
-    keys = jax.random.split(jax.random.key(2), n)
-    goals = jnp.arange(n, dtype=jnp.int32) % world.n_goals
-    draw = jax.jit(jax.vmap(lambda k, g: sampler(k, world, g)))
-    batch, again = draw(keys, goals), draw(keys, goals)
-    if not all(
-        np.array_equal(x, y)
-        for x, y in zip(jax.tree.leaves(batch), jax.tree.leaves(again), strict=True)
-    ):
-        return False
-    tree, pool = np.asarray(world.goal_tree), np.asarray(world.goal_pool)
-    for row, g in enumerate(np.asarray(goals)):
-        k = int(batch.n_commands[row])
-        ids = np.asarray(batch.commands[row])
-        chosen = np.zeros(world.n_commands, bool)
-        chosen[ids[:k]] = True
-        extra = chosen & ~tree[g]
-        if not (
-            (ids[k:] == -1).all()
-            and len(set(ids[:k].tolist())) == k
-            and (chosen >= tree[g]).all()
-            and (extra <= pool[g]).all()
-            and extra.sum() == min(MAX_DISTRACTORS, pool[g].sum())
-        ):
-            return False
-    return True
 
 
 # ---------------------------------------------------------------------------- main
@@ -694,7 +473,8 @@ def main(argv=None) -> dict:
             "repeats": args.repeats,
             "min_time_s": args.min_time,
             "timing": "best timed call (median also given), compile excluded",
-            "baselines": "code before the performance pass, kept in this file; "
+            "baselines": "code before the performance pass, kept in scope_jax/env/oracle.py "
+            "and scope_jax/text/oracle.py; "
             "tokens_baseline = today's parser with the old name lookup",
         },
         "reference_steps_per_s": ref["steps_per_s"],

@@ -1,10 +1,11 @@
-"""The fast paths of the performance pass against the code they replaced.
+"""The fast paths of the performance pass against the plain statement of the rules.
 
-The implementations before the pass live in benchmarks/env_throughput.py
-(`baseline_step`, `baseline_lookup_name`, `baseline_sample_task`); here the current
-`core.step`, `parse.lookup_name` and `sample_task` must agree with them (step results and
-states field by field; names exactly), and the assumptions that make the fast paths
-exact are checked over the whole world instead of assumed.
+The oracles (`scope_jax.env.oracle`: `baseline_step`, `baseline_match_recipe`,
+`baseline_sample_task`, `tasks_are_valid`; `scope_jax.text.oracle`:
+`baseline_lookup_name`) say the env's rules directly, as the code read before the pass;
+here the current `core.step`, `parse.lookup_name` and `sample_task` must agree with them
+(step results and states field by field; names exactly), and the assumptions that make
+the fast paths exact are checked over the whole world instead of assumed.
 """
 
 import itertools
@@ -17,11 +18,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from scope_jax.env import core, tasks
+from scope_jax.env import core, oracle, tasks
 from scope_jax.env.types import Action, ActionKind
 from scope_jax.text import parse
 from scope_jax.text.action_mix import ActionMix
 from scope_jax.text.lexer import Lexer
+from scope_jax.text.oracle import baseline_lookup_name
 from scope_jax.world.compiled import SLOT_ITEM, SLOT_TAG
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -29,7 +31,9 @@ N_TASKS, N_STEPS, LENGTH = 96, 64, 32
 
 
 @pytest.fixture(scope="module")
-def baseline():
+def benchmark():
+    """benchmarks/env_throughput.py, for the one measurement it reports that is also a
+    correctness property: the full-state copies inside the compiled scan loop."""
     sys.path.insert(0, ROOT)
     try:
         from benchmarks import env_throughput
@@ -105,7 +109,7 @@ def _craft_variants(book, world, rng, recipe_index):
     return [w for w in out if 0 < len(w) <= 5]
 
 
-def test_recipe_matching_equals_the_greedy_rule_on_every_recipe(book, world, baseline):
+def test_recipe_matching_equals_the_greedy_rule_on_every_recipe(book, world):
     rng = random.Random(7)
     items, inputs, counts, n_inputs = [], [], [], []
     for r in range(len(book.recipes)):
@@ -129,7 +133,7 @@ def test_recipe_matching_equals_the_greedy_rule_on_every_recipe(book, world, bas
 
     def old(action):
         candidates = world.output_recipes[jnp.maximum(action.item, 0)]
-        return jax.vmap(lambda r: baseline._baseline_match_recipe(world, r, action))(candidates)
+        return jax.vmap(lambda r: oracle.baseline_match_recipe(world, r, action))(candidates)
 
     def new(action):
         written = jnp.arange(action.inputs.shape[0]) < action.n_inputs
@@ -170,7 +174,7 @@ def stream(book, world, tokenizer):
 
 
 @pytest.mark.parametrize("strict", [False, True])
-def test_step_equals_the_baseline_step_field_by_field(world, stream, baseline, strict):
+def test_step_equals_the_baseline_step_field_by_field(world, stream, strict):
     task, actions = stream
 
     def play(step_fn):
@@ -181,7 +185,7 @@ def test_step_equals_the_baseline_step_field_by_field(world, stream, baseline, s
         state = jax.vmap(core.reset, in_axes=(None, 0))(world, task)
         return jax.jit(lambda s, a: jax.lax.scan(body, s, a))(state, actions)
 
-    old_final, (old_states, old_results) = play(baseline.baseline_step)
+    old_final, (old_states, old_results) = play(oracle.baseline_step)
     new_final, (new_states, new_results) = play(core.step)
     outcomes = np.bincount(np.asarray(old_results.outcome).ravel(), minlength=9)
     assert (outcomes[:8] > 0).all()  # every outcome but NOT_IN_TASK (rare) occurs
@@ -198,23 +202,23 @@ def test_step_equals_the_baseline_step_field_by_field(world, stream, baseline, s
         np.testing.assert_array_equal(x, y)
 
 
-def test_the_scan_loop_updates_the_state_in_place(world, stream, baseline):
+def test_the_scan_loop_updates_the_state_in_place(world, stream, benchmark):
     """No [B, I] state array is copied inside the compiled scan loop (the baseline step
     copies them every step, which is what the count detects)."""
     task, actions = stream
     state = jax.vmap(core.reset, in_axes=(None, 0))(world, task)
 
     def copies(step_fn):
-        runner = baseline._scan_runner(step_fn, world)
+        runner = benchmark.scan_runner(step_fn, world)
         text = runner.lower(state, actions).compile().as_text()
-        return baseline._full_state_copies_in_loop(text, N_TASKS, world.n_items)
+        return benchmark.full_state_copies_in_loop(text, N_TASKS, world.n_items)
 
     assert copies(core.step) == 0
-    assert copies(baseline.baseline_step) > 0
+    assert copies(oracle.baseline_step) > 0
 
 
 # --------------------------------------------------------------------- names
-def test_lookup_name_equals_the_full_comparison(tables, baseline):
+def test_lookup_name_equals_the_full_comparison(tables):
     words = np.asarray(tables.name_words)
     lengths = np.asarray(tables.name_length)
     vocab = np.unique(words[words > 0])
@@ -237,7 +241,7 @@ def test_lookup_name_equals_the_full_comparison(tables, baseline):
     def run(fn):
         return np.asarray(jax.jit(jax.vmap(lambda t, s, n: fn(tables, t, s, n)))(*args))
 
-    old, new = run(baseline.baseline_lookup_name), run(parse.lookup_name)
+    old, new = run(baseline_lookup_name), run(parse.lookup_name)
     np.testing.assert_array_equal(old, new)
     assert set(range(len(lengths))) <= set(new.tolist())  # every name was found
 
@@ -270,14 +274,14 @@ def test_sampled_distractors_and_order_are_spread_uniformly(world):
     assert 0.45 < early < 0.55
 
 
-def test_baseline_sampler_is_still_valid(world, baseline):
-    """The validity check the benchmark uses can fail: a sampler that drops a tree
+def test_baseline_sampler_is_still_valid(world):
+    """The validity check (which the benchmark runs too) can fail: a sampler that drops a tree
     command is caught, and both real samplers pass."""
-    assert baseline.tasks_are_valid(world, tasks.sample_task, n=64)
-    assert baseline.tasks_are_valid(world, baseline.baseline_sample_task, n=64)
+    assert oracle.tasks_are_valid(world, tasks.sample_task, n=64)
+    assert oracle.tasks_are_valid(world, oracle.baseline_sample_task, n=64)
 
     def broken(key, world, goal_index):
         task = tasks.sample_task(key, world, goal_index)
         return task.replace(commands=task.commands.at[0].set(-1))
 
-    assert not baseline.tasks_are_valid(world, broken, n=64)
+    assert not oracle.tasks_are_valid(world, broken, n=64)

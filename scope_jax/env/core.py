@@ -1,4 +1,4 @@
-"""Pure `reset` / `step` of TextCraft over count vectors (SPEC.md §1.2).
+"""Pure `reset` / `step` of TextCraft over count vectors.
 
 Both are jittable and vmappable and contain no host callbacks. `step` follows the
 reference `TextCraft.step` rule for rule:
@@ -33,7 +33,7 @@ from scope_jax.env.types import (
 from scope_jax.world.compiled import COUNT_BITS, COUNT_NONE, FILL_BITS, FILL_NONE, World
 
 
-def _is_item(world: World, name):
+def is_item(world: World, name):
     """Actions name items (0..I-1) or tags (I..I+T-1, as the parser numbers names) or
     nothing (-1); only items can be held."""
     return (name >= 0) & (name < world.n_items)
@@ -104,9 +104,9 @@ def step(
     n = world.n_items
     written = jnp.arange(width) < action.n_inputs
     item = action.item
-    item_is_item = _is_item(world, item)
+    item_is_item = is_item(world, item)
     safe_item = jnp.where(item_is_item, item, n)  # row n of the craft tables: no recipes
-    input_is_item = _is_item(world, action.inputs)
+    input_is_item = is_item(world, action.inputs)
     safe_inputs = jnp.where(input_is_item, action.inputs, 0)
 
     # --- get
