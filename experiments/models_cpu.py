@@ -46,13 +46,8 @@ def _dig(tree, path):
 
 
 def _dataset(path: str, data_preset: str, seed: int):
-    from scope_jax.data.dataset import (
-        PRESETS,
-        build_dataset,
-        load_dataset,
-        read_manifest,
-        save_dataset,
-    )
+    from scope_jax.data.build import PRESETS, build_dataset
+    from scope_jax.data.storage import load_dataset, read_manifest, save_dataset
     from scope_jax.data.subgoals import DECOMPOSITIONS
 
     if not os.path.exists(os.path.join(path, "manifest.json")):

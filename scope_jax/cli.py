@@ -83,13 +83,9 @@ def _data(args) -> int:
 
     from tqdm import tqdm
 
-    from scope_jax.data.dataset import (
-        PRESETS,
-        build_dataset,
-        check_decompositions,
-        format_summary,
-        save_dataset,
-    )
+    from scope_jax.data.build import PRESETS, build_dataset, format_summary
+    from scope_jax.data.storage import save_dataset
+    from scope_jax.data.types import check_decompositions
 
     try:
         names = check_decompositions([n.strip() for n in args.decompositions.split(",")])

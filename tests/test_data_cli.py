@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from scope_jax.cli import main
-from scope_jax.data import dataset as ds
+from scope_jax.data.storage import MANIFEST, load_dataset
+from scope_jax.data.types import SPLITS
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SMALL = ["--preset", "smoke", "--n", "24", "--n-valid", "4", "--n-test", "4",
@@ -20,12 +21,12 @@ SMALL = ["--preset", "smoke", "--n", "24", "--n-valid", "4", "--n-test", "4",
 def _run(tmp_path, name, seed, capsys):
     out = str(tmp_path / name)
     assert main(["data", *SMALL, "--out", out, "--seed", str(seed)]) == 0
-    return ds.load_dataset(out), capsys.readouterr().out
+    return load_dataset(out), capsys.readouterr().out
 
 
 def _arrays(dataset):
     out = []
-    for split in ds.SPLITS:
+    for split in SPLITS:
         out += [np.asarray(x) for x in jax.tree.leaves(dataset[split].demos)]
         for s in dataset[split].subgoals.values():
             out += [s.n, s.items, s.counts, s.boundaries]
@@ -56,7 +57,7 @@ def test_deterministic_for_a_seed_and_different_across_seeds(tmp_path, capsys):
         "wall time",
     ):
         assert words in summary, words  # fmt: skip
-    assert json.loads((tmp_path / "a" / ds.MANIFEST).read_text())["stats"]["demos"]
+    assert json.loads((tmp_path / "a" / MANIFEST).read_text())["stats"]["demos"]
 
 
 def test_bad_arguments_get_clear_messages(tmp_path, capsys):

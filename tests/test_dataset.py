@@ -13,9 +13,17 @@ import numpy as np
 import pytest
 
 from scope_jax.data import corpus as cp
-from scope_jax.data import dataset as ds
 from scope_jax.data import subgoals as sg
+from scope_jax.data.build import (
+    PRESETS,
+    build_dataset,
+    compute_subgoals,
+    replay_states,
+    subgoal_stats,
+)
 from scope_jax.data.demos import Demos, replay
+from scope_jax.data.storage import FORMAT_VERSION, MANIFEST, load_dataset, save_dataset
+from scope_jax.data.types import SPLITS, DatasetError, Split, SubgoalSet, check_decompositions
 from scope_jax.env.types import ActionKind, Outcome
 
 ALL = list(sg.DECOMPOSITIONS)
@@ -23,25 +31,25 @@ ALL = list(sg.DECOMPOSITIONS)
 
 @pytest.fixture(scope="module")
 def built():
-    preset = ds.PRESETS["smoke"]
-    return ds.build_dataset(preset.config, seed=3, n_train=48, n_valid=8, n_test=8,
+    preset = PRESETS["smoke"]
+    return build_dataset(preset.config, seed=3, n_train=48, n_valid=8, n_test=8,
                             decompositions=ALL, preset="smoke")  # fmt: skip
 
 
 @pytest.fixture(scope="module")
 def saved(built, tmp_path_factory):
-    return ds.save_dataset(built, str(tmp_path_factory.mktemp("data") / "smoke"))
+    return save_dataset(built, str(tmp_path_factory.mktemp("data") / "smoke"))
 
 
 @pytest.fixture(scope="module")
 def loaded(saved):
-    return ds.load_dataset(saved)
+    return load_dataset(saved)
 
 
 def test_round_trip_keeps_every_array(built, loaded):
-    assert loaded.manifest["sizes"] == {k: built[k].n for k in ds.SPLITS}
+    assert loaded.manifest["sizes"] == {k: built[k].n for k in SPLITS}
     assert sum(loaded.manifest["sizes"].values()) == 64
-    for name in ds.SPLITS:
+    for name in SPLITS:
         for a, b in zip(jax.tree.leaves(built[name].demos), jax.tree.leaves(loaded[name].demos),
                         strict=True):  # fmt: skip
             np.testing.assert_array_equal(a, b)
@@ -53,14 +61,14 @@ def test_round_trip_keeps_every_array(built, loaded):
     keys = {
         name: {(int(g), tuple(sorted(c.tolist()))) for g, c in
                zip(loaded[name].demos.goal_index, loaded[name].demos.commands, strict=True)}
-        for name in ds.SPLITS
+        for name in SPLITS
     }  # fmt: skip
     assert not (keys["train"] & keys["valid"] or keys["train"] & keys["test"])
 
 
 def test_every_stored_trajectory_replays_to_its_goal(world, loaded):
     run = jax.jit(jax.vmap(lambda t, a: replay(world, t, a)[1]))
-    for name in ds.SPLITS:
+    for name in SPLITS:
         demos = loaded[name].demos
         results = jax.device_get(run(demos.tasks(world), demos.actions()))
         mask = np.asarray(demos.step_mask())
@@ -74,7 +82,7 @@ def test_every_stored_trajectory_replays_to_its_goal(world, loaded):
 def test_f_sg_holds_at_every_stored_boundary(world, loaded):
     split = loaded["train"]
     demos = split.demos
-    states = np.asarray(ds.replay_states(world, demos, np.arange(demos.n)))
+    states = np.asarray(replay_states(world, demos, np.arange(demos.n)))
     unreached = 0
     for dec in ALL:
         subgoals = split.subgoals[dec]
@@ -115,9 +123,9 @@ def test_subgoals_and_boundaries_are_those_of_decompose(world, loaded):
 def _edited_copy(saved, tmp_path, **changes):
     path = tmp_path / "copy"
     shutil.copytree(saved, path)
-    manifest = json.loads((path / ds.MANIFEST).read_text())
+    manifest = json.loads((path / MANIFEST).read_text())
     manifest.update(changes)
-    (path / ds.MANIFEST).write_text(json.dumps(manifest))
+    (path / MANIFEST).write_text(json.dumps(manifest))
     return str(path)
 
 
@@ -127,27 +135,27 @@ def _edited_copy(saved, tmp_path, **changes):
         ({"world_fingerprint": "0" * 16}, "world fingerprint 0000000000000000 differs"),
         ({"tokenizer_fingerprint": "f" * 16}, "tokenizer fingerprint ffffffffffffffff differs"),
         ({"format_version": 0}, r"format version 0 \(older\)"),
-        ({"format_version": ds.FORMAT_VERSION + 1}, r"\(newer\)"),
+        ({"format_version": FORMAT_VERSION + 1}, r"\(newer\)"),
     ],
 )
 def test_loader_refuses_a_mismatch_by_name(saved, tmp_path, changes, message):
-    with pytest.raises(ds.DatasetError, match=message):
-        ds.load_dataset(_edited_copy(saved, tmp_path, **changes))
+    with pytest.raises(DatasetError, match=message):
+        load_dataset(_edited_copy(saved, tmp_path, **changes))
 
 
 def test_loader_refuses_another_world_and_damage(book, saved, tmp_path):
     other = types.SimpleNamespace(commands=book.commands[:-1], items=book.items)
-    with pytest.raises(ds.DatasetError, match="world fingerprint .* differs .*commands or items"):
-        ds.load_dataset(saved, book=other)
+    with pytest.raises(DatasetError, match="world fingerprint .* differs .*commands or items"):
+        load_dataset(saved, book=other)
     path = _edited_copy(saved, tmp_path)
     with open(os.path.join(path, "valid.npz"), "r+b") as fp:
         fp.seek(100)
         fp.write(b"\x00garbage")
-    with pytest.raises(ds.DatasetError, match="valid.npz does not match its sha256"):
-        ds.load_dataset(path)
-    os.remove(os.path.join(path, ds.MANIFEST))
-    with pytest.raises(ds.DatasetError, match="no manifest.json"):
-        ds.load_dataset(path)
+    with pytest.raises(DatasetError, match="valid.npz does not match its sha256"):
+        load_dataset(path)
+    os.remove(os.path.join(path, MANIFEST))
+    with pytest.raises(DatasetError, match="no manifest.json"):
+        load_dataset(path)
 
 
 def test_writes_are_atomic(built, saved, tmp_path, monkeypatch):
@@ -159,20 +167,20 @@ def test_writes_are_atomic(built, saved, tmp_path, monkeypatch):
             raise KeyboardInterrupt  # interrupted after the first split
         real_savez(file, **arrays)
 
-    monkeypatch.setattr(ds.np, "savez", failing_savez)
+    monkeypatch.setattr(np, "savez", failing_savez)
     target = tmp_path / "new"
     with pytest.raises(KeyboardInterrupt):
-        ds.save_dataset(built, str(target))
+        save_dataset(built, str(target))
     assert os.listdir(tmp_path) == []  # nothing at the target, no partial folder left
     # An interrupted overwrite leaves the old dataset in place, loadable.
     shutil.copytree(saved, target)
     calls.clear()
     with pytest.raises(KeyboardInterrupt):
-        ds.save_dataset(built, str(target), overwrite=True)
+        save_dataset(built, str(target), overwrite=True)
     assert sorted(os.listdir(tmp_path)) == ["new"]
-    assert ds.load_dataset(str(target), splits=["test"])["test"].n == built["test"].n
+    assert load_dataset(str(target), splits=["test"])["test"].n == built["test"].n
     with pytest.raises(FileExistsError, match="overwrite"):
-        ds.save_dataset(built, str(target))
+        save_dataset(built, str(target))
 
 
 # --------------------------------------------------------------------------- hand-checked
@@ -214,9 +222,9 @@ def tiny(book, world):
         success=np.array([True]), inputs=inputs, input_counts=input_counts,
         injected=injected, valid=valid, **fields,
     )  # fmt: skip
-    sets, ok = ds.compute_subgoals(demos, world, ["llm", "hand", "remap-1.0"])
+    sets, ok = compute_subgoals(demos, world, ["llm", "hand", "remap-1.0"])
     assert ok.all()
-    return ds.Split(demos, sets)
+    return Split(demos, sets)
 
 
 def _texts(tokenizer, rows):
@@ -273,16 +281,16 @@ def test_tiny_phi0_by_hand(tokenizer, world, tiny):
 def test_unreached_subgoals_are_dropped_and_merged_into_the_next(tokenizer, world, tiny):
     """With the planks subgoal never reached, steps 1-2 belong to the slab's subtrajectory."""
     llm = tiny.subgoals["llm"]
-    changed = ds.Split(tiny.demos, {"llm": ds.SubgoalSet(
+    changed = Split(tiny.demos, {"llm": SubgoalSet(
         "llm", "count", llm.n, llm.items, llm.counts, np.array([1, -1, 4], np.int16))})  # fmt: skip
     p = cp.phi(changed, "llm", world=world, tokenizer=tokenizer)
     assert p["subgoal_index"].tolist() == [0, 2, 2, 2]
     assert _texts(tokenizer, p["subgoal"])[1:] == ["1 spruce slab"] * 3
     p0 = cp.phi0(changed, "llm", world=world, tokenizer=tokenizer)
     assert p0["subgoal_index"].tolist() == [0, 2] and p0["start"].tolist() == [0, 1]
-    assert ds.subgoal_stats(changed.subgoals["llm"], tiny.demos)["unreached"] == 1
+    assert subgoal_stats(changed.subgoals["llm"], tiny.demos)["unreached"] == 1
     # An empty subtrajectory (boundary equal to the previous one) is kept unless asked.
-    empty = ds.Split(tiny.demos, {"llm": ds.SubgoalSet(
+    empty = Split(tiny.demos, {"llm": SubgoalSet(
         "llm", "count", llm.n, llm.items, llm.counts, np.array([1, 1, 4], np.int16))})  # fmt: skip
     assert cp.phi0(empty, "llm", world=world, tokenizer=tokenizer)["start"].tolist() == [0, 1, 1]
     dropped = cp.phi0(empty, "llm", drop_empty=True, world=world, tokenizer=tokenizer)
@@ -324,8 +332,8 @@ def test_text_corpus(book, world, tokenizer, loaded):
 
 def test_bad_names_are_refused(loaded):
     with pytest.raises(ValueError, match="unknown decomposition.*'nope'"):
-        ds.check_decompositions(["llm", "nope"])
+        check_decompositions(["llm", "nope"])
     with pytest.raises(ValueError, match="not in this dataset"):
-        cp.phi(ds.Split(loaded["test"].demos, {}), "llm")
+        cp.phi(Split(loaded["test"].demos, {}), "llm")
     with pytest.raises(ValueError, match="state_form"):
         cp.phi(loaded["test"], "llm", state_form="dense")

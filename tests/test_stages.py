@@ -9,7 +9,7 @@ import jax
 import numpy as np
 import pytest
 
-from scope_jax.data.dataset import PRESETS, build_dataset
+from scope_jax.data.build import PRESETS, build_dataset
 from scope_jax.models.config import preset
 from scope_jax.pipeline import metrics as M
 from scope_jax.pipeline import stages as S

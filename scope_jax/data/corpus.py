@@ -1,8 +1,8 @@
-"""Training corpora from a stored dataset (SPEC.md §2): Φ, Φ0 and the autoencoder's texts.
+"""Training corpora from a stored dataset: Φ, Φ0 and the autoencoder's texts.
 
 All three are dicts of numpy arrays with fixed trailing shapes, rendered in JAX with
-`scope_jax.text.render` from the stored structured arrays (`scope_jax.data.dataset`);
-inventories are replayed in the true env (`dataset.replay_states`).
+`scope_jax.text.render` from the stored structured arrays (`scope_jax.data.types`);
+inventories are replayed in the true env (`build.replay_states`).
 
 **Φ = {(s, a, g̃, I)}**, one example per recorded step t of a trajectory:
   `state_prev` (s_{t-1}; the empty inventory at t = 0) and `state` (s_t): the two past
@@ -25,7 +25,7 @@ first planks are crafted into sticks before the rest are made): such a subgoal h
 i_k (boundary -1).  Rule: a never-reached subgoal is dropped; its steps belong to the
 next *reached* subgoal's subtrajectory (boundaries are searched on from the last reached
 one, so the reached ones are non-decreasing, and the last subgoal, the goal, is always
-reached at the trajectory's end: every step gets a subgoal).  `dataset.subgoal_stats`
+reached at the trajectory's end: every step gets a subgoal).  `build.subgoal_stats`
 reports how many were dropped.  A reached subgoal whose boundary equals the previous one
 (already held when the previous was reached) has no steps in Φ but is kept in Φ0 (the
 manager proposes it, the employee is done at once); `drop_empty=True` removes it.
@@ -45,8 +45,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from scope_jax.data.dataset import Split, replay_states, shown_items
+from scope_jax.data.build import replay_states
 from scope_jax.data.subgoals import dense_subgoals
+from scope_jax.data.types import Split, shown_items
 from scope_jax.env.types import Action, ActionKind
 from scope_jax.text.render import render_action, render_command, render_counts, render_goal
 from scope_jax.text.tokenizer import MAX_NUMBER, Tables

@@ -26,7 +26,7 @@ from scope_jax.world.compiled import World
 
 def sequences_by_goal(split, decomposition: str, world: World, budget: int) -> dict:
     """{goal item: [budget, I] dense subgoal sequence} from the first trajectory of each
-    goal in `split` (a `data.dataset.Split`), zero padded (a zero row proposes nothing),
+    goal in `split` (a `data.types.Split`), zero padded (a zero row proposes nothing),
     cut to `budget`."""
     from scope_jax.data.subgoals import dense_subgoals
 

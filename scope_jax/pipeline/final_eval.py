@@ -262,7 +262,7 @@ class TrainedRun:
 
 def load_run(folder: str) -> TrainedRun:
     """The trained agent of a finished run folder (stages 1-7 are loaded, none is rerun)."""
-    from scope_jax.data.dataset import load_dataset
+    from scope_jax.data.storage import load_dataset
     from scope_jax.pipeline import run as R
 
     path = os.path.join(folder, R.RUN_FILE)

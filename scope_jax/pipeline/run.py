@@ -151,7 +151,8 @@ def prepare_dataset(out: str, preset: str, seed: int, subgoals: Sequence[str],
                     progress: bool = True):  # fmt: skip
     """The run's dataset: loaded from `<out>/data` if there, else generated there with the
     decompositions `subgoals`."""
-    from scope_jax.data.dataset import PRESETS, build_dataset, load_dataset, save_dataset
+    from scope_jax.data.build import PRESETS, build_dataset
+    from scope_jax.data.storage import load_dataset, save_dataset
 
     path = os.path.join(out, "data")
     if os.path.exists(os.path.join(path, "manifest.json")):

@@ -51,8 +51,8 @@ from scope_jax.agents import cem, policies
 from scope_jax.agents.exploration import random_action_tokens
 from scope_jax.agents.rollout import held
 from scope_jax.data import corpus
-from scope_jax.data.dataset import Dataset, shown_items
 from scope_jax.data.subgoals import dense_subgoals
+from scope_jax.data.types import Dataset, shown_items
 from scope_jax.env import core
 from scope_jax.env.types import ActionKind, Task
 from scope_jax.errors import ConfigError
