@@ -14,8 +14,7 @@ from scope_jax.data.storage import MANIFEST, load_dataset
 from scope_jax.data.types import SPLITS
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SMALL = ["--preset", "smoke", "--n", "24", "--n-valid", "4", "--n-test", "4",
-         "--decompositions", "llm,hand"]  # fmt: skip
+SMALL = "--preset smoke --n 24 --n-valid 4 --n-test 4 --decompositions llm,hand".split()
 
 
 def _run(tmp_path, name, seed, capsys):
@@ -56,7 +55,7 @@ def test_deterministic_for_a_seed_and_different_across_seeds(tmp_path, capsys):
         "hand",
         "wall time",
     ):
-        assert words in summary, words  # fmt: skip
+        assert words in summary, words
     assert json.loads((tmp_path / "a" / MANIFEST).read_text())["stats"]["demos"]
 
 
@@ -98,7 +97,7 @@ def test_benchmark_quick_run_writes_the_results(tmp_path, capsys):
         "jax",
         "reference",
     ):
-        assert key in result, key  # fmt: skip
+        assert key in result, key
     assert result["jax"]["trajectories"] > 0 and result["jax"]["trajectories_per_s"] > 0
     assert result["reference"]["trajectories"] == 3
     assert result["reference"]["solved"] == 3  # the reference env + planner reaches the goals

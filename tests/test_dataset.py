@@ -32,8 +32,9 @@ ALL = list(sg.DECOMPOSITIONS)
 @pytest.fixture(scope="module")
 def built():
     preset = PRESETS["smoke"]
-    return build_dataset(preset.config, seed=3, n_train=48, n_valid=8, n_test=8,
-                            decompositions=ALL, preset="smoke")  # fmt: skip
+    return build_dataset(
+        preset.config, seed=3, n_train=48, n_valid=8, n_test=8, decompositions=ALL, preset="smoke"
+    )
 
 
 @pytest.fixture(scope="module")
@@ -50,8 +51,9 @@ def test_round_trip_keeps_every_array(built, loaded):
     assert loaded.manifest["sizes"] == {k: built[k].n for k in SPLITS}
     assert sum(loaded.manifest["sizes"].values()) == 64
     for name in SPLITS:
-        for a, b in zip(jax.tree.leaves(built[name].demos), jax.tree.leaves(loaded[name].demos),
-                        strict=True):  # fmt: skip
+        for a, b in zip(
+            jax.tree.leaves(built[name].demos), jax.tree.leaves(loaded[name].demos), strict=True
+        ):
             np.testing.assert_array_equal(a, b)
         for dec in ALL:
             x, y = built[name].subgoals[dec], loaded[name].subgoals[dec]
@@ -59,10 +61,12 @@ def test_round_trip_keeps_every_array(built, loaded):
                 np.testing.assert_array_equal(getattr(x, field), getattr(y, field))
     # Splits are by task instance: no instance in two splits.
     keys = {
-        name: {(int(g), tuple(sorted(c.tolist()))) for g, c in
-               zip(loaded[name].demos.goal_index, loaded[name].demos.commands, strict=True)}
+        name: {
+            (int(g), tuple(sorted(c.tolist())))
+            for g, c in zip(loaded[name].demos.goal_index, loaded[name].demos.commands, strict=True)
+        }
         for name in SPLITS
-    }  # fmt: skip
+    }
     assert not (keys["train"] & keys["valid"] or keys["train"] & keys["test"])
 
 
@@ -89,8 +93,9 @@ def test_f_sg_holds_at_every_stored_boundary(world, loaded):
         check = sg.completion_fn(subgoals.completion)
         for s in range(demos.n):
             rows = subgoals.rows(s)
-            dense = np.asarray(sg.dense_subgoals(subgoals.items[rows], subgoals.counts[rows],
-                                                 world.n_items))  # fmt: skip
+            dense = np.asarray(
+                sg.dense_subgoals(subgoals.items[rows], subgoals.counts[rows], world.n_items)
+            )
             bounds = subgoals.boundaries[rows]
             unreached += int((bounds < 0).sum())
             for k in np.flatnonzero(bounds >= 0):
@@ -104,11 +109,16 @@ def test_subgoals_and_boundaries_are_those_of_decompose(world, loaded):
     goals = np.asarray(world.goals)
     for s in range(12):
         trajectory = sg.Trajectory(
-            goal=goals[demos.goal_index[s]], kind=demos.kind[s], item=demos.item[s],
-            inputs=demos.inputs[s], input_counts=demos.input_counts[s],
-            n_inputs=demos.n_inputs[s], valid=demos.valid[s], length=int(demos.length[s]),
+            goal=goals[demos.goal_index[s]],
+            kind=demos.kind[s],
+            item=demos.item[s],
+            inputs=demos.inputs[s],
+            input_counts=demos.input_counts[s],
+            n_inputs=demos.n_inputs[s],
+            valid=demos.valid[s],
+            length=int(demos.length[s]),
             count=demos.count[s],
-        )  # fmt: skip
+        )
         counts, _ = sg.replay_inventory(world, trajectory)
         trajectory = sg.Trajectory(**{**vars(trajectory), "counts": counts})
         for dec in ALL:
@@ -203,13 +213,21 @@ def tiny(book, world):
         (ActionKind.CRAFT, item(SLAB), 6, [item(PLANKS)], [3], -1, False, True, Outcome.CRAFTED),
     ]  # fmt: skip
     t_cap, k = 8, 5
-    fields = {n: np.zeros((1, t_cap), np.int16) for n in ("kind", "item", "count", "n_inputs",
-                                                          "command", "outcome")}  # fmt: skip
+    fields = {
+        n: np.zeros((1, t_cap), np.int16)
+        for n in ("kind", "item", "count", "n_inputs", "command", "outcome")
+    }
     inputs, input_counts = np.zeros((1, t_cap, k), np.int16), np.zeros((1, t_cap, k), np.int8)
     injected, valid = np.zeros((1, t_cap), bool), np.zeros((1, t_cap), bool)
     for t, (kd, it, c, ins, cnts, cmd, inj, ok, out) in enumerate(steps):
-        for name, value in (("kind", kd), ("item", it), ("count", c), ("n_inputs", len(ins)),
-                            ("command", cmd), ("outcome", out)):  # fmt: skip
+        for name, value in (
+            ("kind", kd),
+            ("item", it),
+            ("count", c),
+            ("n_inputs", len(ins)),
+            ("command", cmd),
+            ("outcome", out),
+        ):
             fields[name][0, t] = value
         inputs[0, t, : len(ins)], input_counts[0, t, : len(ins)] = ins, cnts
         injected[0, t], valid[0, t] = inj, ok
@@ -217,11 +235,17 @@ def tiny(book, world):
     commands[0, :2] = [book.command_index[SLAB_CMD], book.command_index[PLANKS_CMD]]
     goal_index = list(np.asarray(world.goals)).index(item(SLAB))
     demos = Demos(
-        goal_index=np.array([goal_index], np.int16), commands=commands,
-        n_commands=np.array([2], np.int16), length=np.array([4], np.int16),
-        success=np.array([True]), inputs=inputs, input_counts=input_counts,
-        injected=injected, valid=valid, **fields,
-    )  # fmt: skip
+        goal_index=np.array([goal_index], np.int16),
+        commands=commands,
+        n_commands=np.array([2], np.int16),
+        length=np.array([4], np.int16),
+        success=np.array([True]),
+        inputs=inputs,
+        input_counts=input_counts,
+        injected=injected,
+        valid=valid,
+        **fields,
+    )
     sets, ok = compute_subgoals(demos, world, ["llm", "hand", "remap-1.0"])
     assert ok.all()
     return Split(demos, sets)
@@ -245,11 +269,19 @@ def test_tiny_phi_by_hand(tokenizer, world, tiny):
     p = cp.phi(tiny, "llm", world=world, tokenizer=tokenizer)
     assert p["t"].tolist() == [0, 1, 2, 3]
     assert _texts(tokenizer, p["state_prev"]) == ["", "", "1 spruce logs", "1 spruce logs"]
-    assert _texts(tokenizer, p["state"]) == ["", "1 spruce logs", "1 spruce logs",
-                                             "4 spruce planks"]  # fmt: skip
+    assert _texts(tokenizer, p["state"]) == [
+        "",
+        "1 spruce logs",
+        "1 spruce logs",
+        "4 spruce planks",
+    ]
     assert _texts(tokenizer, p["action"]) == ["get 1 spruce logs", SLAB_CMD, PLANKS_CMD, SLAB_CMD]
-    assert _texts(tokenizer, p["subgoal"]) == ["1 spruce logs", "3 spruce planks",
-                                               "3 spruce planks", "1 spruce slab"]  # fmt: skip
+    assert _texts(tokenizer, p["subgoal"]) == [
+        "1 spruce logs",
+        "3 spruce planks",
+        "3 spruce planks",
+        "1 spruce slab",
+    ]
     assert p["subgoal_index"].tolist() == [0, 1, 1, 2]
     assert p["valid"].tolist() == [True, False, True, True]
     assert p["injected"].tolist() == [False, True, False, False]
@@ -262,8 +294,12 @@ def test_tiny_phi_by_hand(tokenizer, world, tiny):
     assert counts["state"].shape == (4, world.n_items) and counts["state"][3].sum() == 4
     # Remapped: the agents see other names, completion keeps the true subgoal.
     remap = cp.phi(tiny, "remap-1.0", world=world, tokenizer=tokenizer)
-    assert all(a != b for a, b in zip(_texts(tokenizer, remap["subgoal"]),
-                                      _texts(tokenizer, p["subgoal"]), strict=True))  # fmt: skip
+    assert all(
+        a != b
+        for a, b in zip(
+            _texts(tokenizer, remap["subgoal"]), _texts(tokenizer, p["subgoal"]), strict=True
+        )
+    )
     np.testing.assert_array_equal(remap["subgoal_items"], p["subgoal_items"])
 
 
@@ -272,8 +308,7 @@ def test_tiny_phi0_by_hand(tokenizer, world, tiny):
     assert p0["start"].tolist() == [0, 1, 3] and p0["end"].tolist() == [1, 3, 4]
     assert _texts(tokenizer, p0["state_prev"]) == ["", "", "1 spruce logs"]
     assert _texts(tokenizer, p0["state"]) == ["", "1 spruce logs", "4 spruce planks"]
-    assert _texts(tokenizer, p0["subgoal"]) == ["1 spruce logs", "3 spruce planks",
-                                                "1 spruce slab"]  # fmt: skip
+    assert _texts(tokenizer, p0["subgoal"]) == ["1 spruce logs", "3 spruce planks", "1 spruce slab"]
     assert _texts(tokenizer, p0["goal_tokens"]) == ["spruce slab"] * 3
     assert p0["last"].tolist() == [False, False, True]
 

@@ -68,8 +68,9 @@ def _bucket(n: int, smallest: int = 8) -> int:
 
 
 @functools.partial(jax.jit, static_argnames=("steps",))
-def _replay_states(world: World, goal, kind, item, count, inputs, input_counts, n_inputs, length,
-                   steps: int):  # fmt: skip
+def _replay_states(
+    world: World, goal, kind, item, count, inputs, input_counts, n_inputs, length, steps: int
+):
     """Inventories s_0 .. s_steps ([B, steps + 1, I]) of trajectories replayed in the true
     env (`core.step`, no task-command check), frozen after each trajectory's length."""
 
@@ -92,9 +93,17 @@ def replay_states(world: World, demos: Demos, index: np.ndarray, steps: int | No
     goals = np.asarray(world.goals)[np.asarray(demos.goal_index)[index].astype(np.int64)]
     cut = lambda x: np.asarray(x)[index, :steps]  # noqa: E731
     return _replay_states(
-        world, goals, cut(demos.kind), cut(demos.item), cut(demos.count), cut(demos.inputs),
-        cut(demos.input_counts), cut(demos.n_inputs), length, steps=steps,
-    )  # fmt: skip
+        world,
+        goals,
+        cut(demos.kind),
+        cut(demos.item),
+        cut(demos.count),
+        cut(demos.inputs),
+        cut(demos.input_counts),
+        cut(demos.n_inputs),
+        length,
+        steps=steps,
+    )
 
 
 def _sparse_rows(dense: np.ndarray, width: int | None = None):
@@ -158,15 +167,23 @@ class _FdcCache:
         crafts = np.flatnonzero(demos.kind[s, :length] == ActionKind.CRAFT)
         key = b"".join(
             [np.int32(goal).tobytes(), crafts.astype(np.int16).tobytes()]
-            + [np.asarray(getattr(demos, f)[s, crafts]).tobytes()
-               for f in ("item", "count", "inputs", "input_counts", "n_inputs")]
-        )  # fmt: skip
+            + [
+                np.asarray(getattr(demos, f)[s, crafts]).tobytes()
+                for f in ("item", "count", "inputs", "input_counts", "n_inputs")
+            ]
+        )
         if key not in self.cache:
             trajectory = sg.Trajectory(
-                goal=goal, kind=demos.kind[s], item=demos.item[s], inputs=demos.inputs[s],
-                input_counts=demos.input_counts[s], n_inputs=demos.n_inputs[s],
-                valid=demos.valid[s], length=length, count=demos.count[s],
-            )  # fmt: skip
+                goal=goal,
+                kind=demos.kind[s],
+                item=demos.item[s],
+                inputs=demos.inputs[s],
+                input_counts=demos.input_counts[s],
+                n_inputs=demos.n_inputs[s],
+                valid=demos.valid[s],
+                length=length,
+                count=demos.count[s],
+            )
             try:
                 rows = sg.f_dc(trajectory, self.world)
             except ValueError:  # a recipe cycle among the crafts: f_dc cannot expand it
@@ -187,14 +204,18 @@ class _Ragged:
     counts: np.ndarray  # [N, E]
 
 
-def _batch_subgoals(name: str, fdc: list, goals: np.ndarray, demos: Demos, index: np.ndarray,
-                    states: np.ndarray) -> _Ragged:  # fmt: skip
+def _batch_subgoals(
+    name: str, fdc: list, goals: np.ndarray, demos: Demos, index: np.ndarray, states: np.ndarray
+) -> _Ragged:
     """Subgoal rows of decomposition `name` for the trajectories `index` (a failed f_dc
     gives no rows; the trajectory is dropped later)."""
     b_size = index.size
     if name == "flat":
-        return _Ragged(np.ones(b_size, np.int64), goals[index, None].astype(np.int16),
-                       np.ones((b_size, 1), np.int16))  # fmt: skip
+        return _Ragged(
+            np.ones(b_size, np.int64),
+            goals[index, None].astype(np.int16),
+            np.ones((b_size, 1), np.int16),
+        )
     if name == "hand":  # the inventory after each successful craft
         steps = states.shape[1] - 1
         length = np.asarray(demos.length)[index][:, None]
@@ -271,8 +292,10 @@ def compute_subgoals(
         traj = np.concatenate([c[0] for c in chunks])
         n = np.concatenate([c[1] for c in chunks]).astype(np.int64)
         width = max(c[2].shape[1] for c in chunks)
-        pad = lambda a, fill, w=width: np.pad(a, ((0, 0), (0, w - a.shape[1])),  # noqa: E731
-                                               constant_values=fill)  # fmt: skip
+
+        def pad(a, fill, w=width):
+            return np.pad(a, ((0, 0), (0, w - a.shape[1])), constant_values=fill)
+
         items = np.concatenate([pad(c[2], -1) for c in chunks])
         counts = np.concatenate([pad(c[3], 0) for c in chunks])
         bounds = np.concatenate([c[4] for c in chunks])
@@ -282,10 +305,13 @@ def compute_subgoals(
         wanted = position[keep]
         rows = ragged_rows(starts[wanted], n[wanted])
         sets[name] = SubgoalSet(
-            name=name, completion=COMPLETION[name], n=n[wanted].astype(np.int16),
-            items=items[rows].astype(np.int16), counts=counts[rows].astype(np.int16),
+            name=name,
+            completion=COMPLETION[name],
+            n=n[wanted].astype(np.int16),
+            items=items[rows].astype(np.int16),
+            counts=counts[rows].astype(np.int16),
             boundaries=bounds[rows].astype(np.int16),
-        )  # fmt: skip
+        )
     return sets, ok
 
 
@@ -374,8 +400,9 @@ def build_dataset(
     names = check_decompositions(decompositions)
     for field, value in (("n_train", n_train), ("n_valid", n_valid), ("n_test", n_test)):
         if value < 0 or (field == "n_train" and value < 1):
-            raise ValueError(f"{field} must be {'>= 1' if field == 'n_train' else '>= 0'}, "
-                             f"got {value}")  # fmt: skip
+            raise ValueError(
+                f"{field} must be {'>= 1' if field == 'n_train' else '>= 0'}, got {value}"
+            )
     world = default_world() if world is None else world
     book = default_book() if book is None else book
     total = n_train + n_valid + n_test

@@ -63,8 +63,10 @@ def _defaults(world, tokenizer):
     from scope_jax.text.tokenizer import default_tokenizer
     from scope_jax.world.compiled import default_world
 
-    return (default_world() if world is None else world,
-            default_tokenizer() if tokenizer is None else tokenizer)  # fmt: skip
+    return (
+        default_world() if world is None else world,
+        default_tokenizer() if tokenizer is None else tokenizer,
+    )
 
 
 def _counts_need(tables: Tables, counts):
@@ -76,17 +78,33 @@ def _counts_need(tables: Tables, counts):
 
 
 @functools.partial(jax.jit, static_argnames=("state_length", "action_length"))
-def _render_steps(tables: Tables, states, kind, item, count, inputs, input_counts, n_inputs,
-                  command, state_length: int, action_length: int):  # fmt: skip
+def _render_steps(
+    tables: Tables,
+    states,
+    kind,
+    item,
+    count,
+    inputs,
+    input_counts,
+    n_inputs,
+    command,
+    state_length: int,
+    action_length: int,
+):
     """State tokens [B, T + 1, Ls] and action tokens [B, T, La], with the longest need."""
     state_tokens = jax.vmap(jax.vmap(lambda c: render_counts(tables, c, state_length)))(states)
     state_need = jnp.max(_counts_need(tables, states))
 
     def one_action(k, it, c, ins, cnts, n, cmd):
         action = Action(
-            kind=k, item=it, count=c, inputs=ins, input_counts=cnts, n_inputs=n,
+            kind=k,
+            item=it,
+            count=c,
+            inputs=ins,
+            input_counts=cnts,
+            n_inputs=n,
             bad_input=jnp.int32(-1),
-        )  # fmt: skip
+        )
         structured = render_action(tables, action, action_length)
         written = render_command(tables, jnp.maximum(cmd, 0), action_length)
         names = jnp.where(ins >= 0, tables.name_length[jnp.maximum(ins, 0)] + 2, 0)
@@ -97,10 +115,13 @@ def _render_steps(tables: Tables, states, kind, item, count, inputs, input_count
         )
         need = jnp.select(
             [cmd >= 0, k == ActionKind.CRAFT, k == ActionKind.GET],
-            [tables.command_length[jnp.maximum(cmd, 0)], craft_need,
-             2 + tables.name_length[jnp.maximum(it, 0)]],
+            [
+                tables.command_length[jnp.maximum(cmd, 0)],
+                craft_need,
+                2 + tables.name_length[jnp.maximum(it, 0)],
+            ],
             1,
-        )  # fmt: skip
+        )
         return jnp.where(cmd >= 0, written, structured), need
 
     i32 = lambda x: jnp.asarray(x, jnp.int32)  # noqa: E731
@@ -130,8 +151,17 @@ def _check_need(need, length: int, what: str):
 class _Batch:
     """Everything rendered for a batch of trajectories of one split."""
 
-    def __init__(self, split: Split, decomposition: str, index, world, tokenizer,
-                 state_length, action_length, subgoal_length):  # fmt: skip
+    def __init__(
+        self,
+        split: Split,
+        decomposition: str,
+        index,
+        world,
+        tokenizer,
+        state_length,
+        action_length,
+        subgoal_length,
+    ):
         if decomposition not in split.subgoals:
             raise ValueError(
                 f"decomposition {decomposition!r} is not in this dataset; it has "
@@ -145,12 +175,22 @@ class _Batch:
         states = replay_states(world, demos, self.index)  # [B, T + 1, I]
         self.steps = states.shape[1] - 1
         cut = lambda x: np.asarray(x)[self.index, : self.steps]  # noqa: E731
-        fields = (demos.kind, demos.item, demos.count, demos.inputs, demos.input_counts,
-                  demos.n_inputs, demos.command)  # fmt: skip
+        fields = (
+            demos.kind,
+            demos.item,
+            demos.count,
+            demos.inputs,
+            demos.input_counts,
+            demos.n_inputs,
+            demos.command,
+        )
         s_tok, a_tok, s_need, a_need = _render_steps(
-            tables, states, *map(cut, fields), state_length=state_length,
+            tables,
+            states,
+            *map(cut, fields),
+            state_length=state_length,
             action_length=action_length,
-        )  # fmt: skip
+        )
         _check_need(s_need, state_length, "state")
         _check_need(a_need, action_length, "action")
         self.states = states
@@ -198,11 +238,18 @@ def _concat(parts: list[dict], order_keys: Sequence[str]) -> dict:
 
 
 def phi(
-    split: Split, decomposition: str, index=None, valid_only: bool = False,
-    state_form: str = "tokens", world=None, tokenizer=None, state_length: int = STATE_LENGTH,
-    action_length: int = ACTION_LENGTH, subgoal_length: int = SUBGOAL_LENGTH,
+    split: Split,
+    decomposition: str,
+    index=None,
+    valid_only: bool = False,
+    state_form: str = "tokens",
+    world=None,
+    tokenizer=None,
+    state_length: int = STATE_LENGTH,
+    action_length: int = ACTION_LENGTH,
+    subgoal_length: int = SUBGOAL_LENGTH,
     batch: int = 1024,
-) -> dict[str, np.ndarray]:  # fmt: skip
+) -> dict[str, np.ndarray]:
     """Φ for the trajectories at `index` of `split` (all by default), rows ordered by
     (trajectory, t).  `state_form="counts"` gives int16 count vectors [N, n_items] instead
     of state tokens (for small batches)."""
@@ -210,8 +257,16 @@ def phi(
     world, tokenizer = _defaults(world, tokenizer)
     parts = []
     for chunk in _batches(split, index, batch):
-        r = _Batch(split, decomposition, chunk, world, tokenizer, state_length, action_length,
-                   subgoal_length)  # fmt: skip
+        r = _Batch(
+            split,
+            decomposition,
+            chunk,
+            world,
+            tokenizer,
+            state_length,
+            action_length,
+            subgoal_length,
+        )
         t_grid = np.arange(r.steps)[None, :]
         live = t_grid < r.length[:, None]  # [B, T]
         if valid_only:
@@ -224,37 +279,55 @@ def phi(
         k = np.argmax(after, axis=1)
         prev, state = r.state_pair(b, t, state_form)
         demos = r.demos
-        parts.append({
-            "state_prev": prev,
-            "state": state,
-            "action": r.action_tokens[b, t].astype(np.int32),
-            "subgoal": r.subgoal_tokens[b, k].astype(np.int32),
-            "subgoal_items": r.items[b, k],
-            "subgoal_counts": r.counts[b, k],
-            "subgoal_index": k.astype(np.int32),
-            "commands": r.commands[b],
-            "goal": r.goal[b].astype(np.int32),
-            "valid": np.asarray(demos.valid)[r.index[b], t],
-            "injected": np.asarray(demos.injected)[r.index[b], t],
-            "trajectory": r.index[b].astype(np.int32),
-            "t": t.astype(np.int32),
-        })  # fmt: skip
+        parts.append(
+            {
+                "state_prev": prev,
+                "state": state,
+                "action": r.action_tokens[b, t].astype(np.int32),
+                "subgoal": r.subgoal_tokens[b, k].astype(np.int32),
+                "subgoal_items": r.items[b, k],
+                "subgoal_counts": r.counts[b, k],
+                "subgoal_index": k.astype(np.int32),
+                "commands": r.commands[b],
+                "goal": r.goal[b].astype(np.int32),
+                "valid": np.asarray(demos.valid)[r.index[b], t],
+                "injected": np.asarray(demos.injected)[r.index[b], t],
+                "trajectory": r.index[b].astype(np.int32),
+                "t": t.astype(np.int32),
+            }
+        )
     return _concat(parts, ("trajectory", "t"))
 
 
 def phi0(
-    split: Split, decomposition: str, index=None, drop_empty: bool = False,
-    state_form: str = "tokens", world=None, tokenizer=None, state_length: int = STATE_LENGTH,
-    subgoal_length: int = SUBGOAL_LENGTH, goal_length: int = GOAL_LENGTH, batch: int = 1024,
-) -> dict[str, np.ndarray]:  # fmt: skip
+    split: Split,
+    decomposition: str,
+    index=None,
+    drop_empty: bool = False,
+    state_form: str = "tokens",
+    world=None,
+    tokenizer=None,
+    state_length: int = STATE_LENGTH,
+    subgoal_length: int = SUBGOAL_LENGTH,
+    goal_length: int = GOAL_LENGTH,
+    batch: int = 1024,
+) -> dict[str, np.ndarray]:
     """Φ0 for the trajectories at `index` of `split`: one row per reached subgoal, ordered
     by (trajectory, subgoal_index)."""
     _check_form(state_form)
     world, tokenizer = _defaults(world, tokenizer)
     parts = []
     for chunk in _batches(split, index, batch):
-        r = _Batch(split, decomposition, chunk, world, tokenizer, state_length, ACTION_LENGTH,
-                   subgoal_length)  # fmt: skip
+        r = _Batch(
+            split,
+            decomposition,
+            chunk,
+            world,
+            tokenizer,
+            state_length,
+            ACTION_LENGTH,
+            subgoal_length,
+        )
         # Start of subgoal k's subtrajectory: the previous reached boundary (0 for the first).
         reached_b = np.where(r.reached, r.boundaries, 0)
         previous = np.maximum.accumulate(reached_b, axis=1)
@@ -267,26 +340,34 @@ def phi0(
         goal_tokens = np.asarray(
             jax.vmap(lambda g: render_goal(tokenizer.tables, g, goal_length))(jnp.asarray(r.goal))
         )
-        parts.append({
-            "state_prev": prev,
-            "state": state,
-            "subgoal": r.subgoal_tokens[b, k].astype(np.int32),
-            "subgoal_items": r.items[b, k],
-            "subgoal_counts": r.counts[b, k],
-            "subgoal_index": k.astype(np.int32),
-            "goal": r.goal[b].astype(np.int32),
-            "goal_tokens": goal_tokens[b].astype(np.int32),
-            "commands": r.commands[b],
-            "start": i.astype(np.int32),
-            "end": r.boundaries[b, k].astype(np.int32),
-            "last": k == last_k[b],
-            "trajectory": r.index[b].astype(np.int32),
-        })  # fmt: skip
+        parts.append(
+            {
+                "state_prev": prev,
+                "state": state,
+                "subgoal": r.subgoal_tokens[b, k].astype(np.int32),
+                "subgoal_items": r.items[b, k],
+                "subgoal_counts": r.counts[b, k],
+                "subgoal_index": k.astype(np.int32),
+                "goal": r.goal[b].astype(np.int32),
+                "goal_tokens": goal_tokens[b].astype(np.int32),
+                "commands": r.commands[b],
+                "start": i.astype(np.int32),
+                "end": r.boundaries[b, k].astype(np.int32),
+                "last": k == last_k[b],
+                "trajectory": r.index[b].astype(np.int32),
+            }
+        )
     return _concat(parts, ("trajectory", "subgoal_index"))
 
 
-def iter_batches(build, split: Split, decomposition: str, trajectories: int = 4096,
-                 key: jax.Array | None = None, **options) -> Iterator[dict]:  # fmt: skip
+def iter_batches(
+    build,
+    split: Split,
+    decomposition: str,
+    trajectories: int = 4096,
+    key: jax.Array | None = None,
+    **options,
+) -> Iterator[dict]:
     """`build` (`phi` or `phi0`) over successive groups of `trajectories` trajectories
     (shuffled by `key` if given), so that a large split never sits in memory rendered."""
     index = np.arange(split.n)
@@ -297,10 +378,16 @@ def iter_batches(build, split: Split, decomposition: str, trajectories: int = 40
 
 
 def text_corpus(
-    split: Split, decompositions: Sequence[str] | None = None, length: int = STATE_LENGTH,
-    heldout_share: float = 0.05, seed: int = 0, world=None, tokenizer=None,
-    index=None, batch: int = 1024,
-) -> dict[str, np.ndarray]:  # fmt: skip
+    split: Split,
+    decompositions: Sequence[str] | None = None,
+    length: int = STATE_LENGTH,
+    heldout_share: float = 0.05,
+    seed: int = 0,
+    world=None,
+    tokenizer=None,
+    index=None,
+    batch: int = 1024,
+) -> dict[str, np.ndarray]:
     """The distinct texts of `CORPUS_KINDS`, `tokens [N, length]` int32 (PAD padded), each
     row's `kind` (index into CORPUS_KINDS of its first occurrence in that order) and
     `heldout` (a random `heldout_share` of the distinct rows, drawn from `seed`)."""
@@ -320,16 +407,18 @@ def text_corpus(
         kinds.append(np.full(rows[-1].shape[0], CORPUS_KINDS.index(kind), np.int8))
 
     for chunk in _batches(split, index, batch):
-        r = _Batch(split, names[0], chunk, world, tokenizer, length, min(length, ACTION_LENGTH),
-                   length)  # fmt: skip
+        r = _Batch(
+            split, names[0], chunk, world, tokenizer, length, min(length, ACTION_LENGTH), length
+        )
         live = np.arange(r.steps + 1)[None, :] <= r.length[:, None]
         add(r.state_tokens[live], "inventory")
         add(r.action_tokens[live[:, 1:]], "action")
         for name in names:
             items, counts, _, exists = split.subgoals[name].padded(chunk)
             shown = shown_items(name, items, world.n_items)
-            tokens, need = _render_subgoals(tables, shown, counts, length=length,
-                                            n_items=world.n_items)  # fmt: skip
+            tokens, need = _render_subgoals(
+                tables, shown, counts, length=length, n_items=world.n_items
+            )
             _check_need(need, length, "subgoal")
             add(np.asarray(tokens)[exists], "subgoal")
     goals = jnp.asarray(world.goals)

@@ -78,8 +78,9 @@ def world_fingerprint(book: RecipeBook) -> str:
 def _split_arrays(split: Split) -> dict[str, np.ndarray]:
     demos = split.demos
     mask = np.asarray(demos.step_mask())
-    arrays = {name: np.asarray(getattr(demos, name)).astype(dt)
-              for name, dt in _TRAJECTORY_FIELDS.items()}  # fmt: skip
+    arrays = {
+        name: np.asarray(getattr(demos, name)).astype(dt) for name, dt in _TRAJECTORY_FIELDS.items()
+    }
     arrays["commands"] = np.asarray(demos.commands).astype(np.int16)
     for name, dtype in _STEP_FIELDS.items():
         arrays[f"step_{name}"] = np.asarray(getattr(demos, name))[mask].astype(dtype)
@@ -183,9 +184,11 @@ def check_manifest(manifest: dict, book: RecipeBook, tokenizer) -> None:
 def _unpack_split(arrays, manifest: dict, where: str) -> Split:
     names = manifest["decompositions"]
     expected = (
-        list(_TRAJECTORY_FIELDS) + ["commands"] + [f"step_{n}" for n in _STEP_FIELDS]
+        list(_TRAJECTORY_FIELDS)
+        + ["commands"]
+        + [f"step_{n}" for n in _STEP_FIELDS]
         + [f"sg__{n}__{f}" for n in names for f in _SUBGOAL_FIELDS]
-    )  # fmt: skip
+    )
     missing = [k for k in expected if k not in arrays]
     if missing:
         raise DatasetError(f"{where} lacks arrays: {', '.join(missing)}")
@@ -193,8 +196,10 @@ def _unpack_split(arrays, manifest: dict, where: str) -> Split:
     n_steps, max_steps = int(length.sum()), int(manifest["max_steps"])
     for field in _STEP_FIELDS:
         if arrays[f"step_{field}"].shape[0] != n_steps:
-            raise DatasetError(f"{where}: step_{field} has {arrays[f'step_{field}'].shape[0]} "
-                               f"steps, the lengths sum to {n_steps}")  # fmt: skip
+            raise DatasetError(
+                f"{where}: step_{field} has {arrays[f'step_{field}'].shape[0]} "
+                f"steps, the lengths sum to {n_steps}"
+            )
     s = length.size
     mask = np.arange(max_steps)[None, :] < length[:, None]
     fields = {}
@@ -224,9 +229,12 @@ def _unpack_split(arrays, manifest: dict, where: str) -> Split:
 
 
 def load_dataset(
-    path: str, splits: Sequence[str] = SPLITS, book: RecipeBook | None = None, tokenizer=None,
+    path: str,
+    splits: Sequence[str] = SPLITS,
+    book: RecipeBook | None = None,
+    tokenizer=None,
     verify: bool = True,
-) -> Dataset:  # fmt: skip
+) -> Dataset:
     """Load a dataset folder written by `save_dataset`, refusing one built with another
     world, tokenizer or format version (`DatasetError` says which).  `verify` checks each
     split file's sha256 against the manifest."""
