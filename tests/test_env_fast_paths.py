@@ -44,7 +44,7 @@ def benchmark():
 
 # --------------------------------------------------------------------- world facts
 def test_no_recipe_has_two_slots_one_item_could_fill(world):
-    """What makes the greedy match order-independent (see core._matched_recipes)."""
+    """What makes the greedy match order-independent (see core.matched_recipes)."""
     kind = np.asarray(world.recipe_input_kind)
     index = np.asarray(world.recipe_input_index)
     item_tag = np.asarray(world.item_tag)
@@ -137,7 +137,7 @@ def test_recipe_matching_equals_the_greedy_rule_on_every_recipe(book, world):
 
     def new(action):
         written = jnp.arange(action.inputs.shape[0]) < action.n_inputs
-        return core._matched_recipes(world, action, written, action.item)
+        return core.matched_recipes(world, action, written, action.item)
 
     a = np.asarray(jax.jit(jax.vmap(old))(batch))
     b = np.asarray(jax.jit(jax.vmap(new))(batch))

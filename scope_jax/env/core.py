@@ -53,7 +53,7 @@ def reset(world: World, task: Task) -> EnvState:
     )
 
 
-def _matched_recipes(world: World, action: Action, written, safe_item):
+def matched_recipes(world: World, action: Action, written, safe_item):
     """Which of the item's (up to A) recipes the written input list matches exactly.
 
     The reference takes a recipe's slots in order, each by the *first* unused written
@@ -122,7 +122,7 @@ def step(
     have_all = jnp.all(held | ~written)
     candidates = world.output_recipes[jnp.minimum(safe_item, n - 1)]
     candidates = jnp.where(item_is_item, candidates, -1)
-    matched = _matched_recipes(world, action, written, safe_item)
+    matched = matched_recipes(world, action, written, safe_item)
     if strict_commands:
         commands = state.task.commands
         in_task = jnp.any(
