@@ -5,7 +5,8 @@ its splits (`SPLITS`: train, valid, test, split by task instance).  A `Split` ho
 successful demonstrations (`demos.Demos`, numpy arrays padded to `max_steps`) and, per
 decomposition name, a `SubgoalSet`: that decomposition's *true* subgoals of every
 trajectory, stored ragged (trajectory s owns rows `offsets[s] : offsets[s] + n[s]`), with
-the boundary `i_k` of each (the first state at which the subgoal holds).
+the boundary `i_k` of each (the first state, from the last reached boundary on, whose
+inventory satisfies the subgoal; -1 if none).
 
 What the agents see under `remap-p` is not stored: `shown_items` applies the fixed
 remapping of `subgoals.remap_permutation` to the true items.  `COMPLETION` names the rule
