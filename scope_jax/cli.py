@@ -84,12 +84,9 @@ def _data(args) -> int:
 
     from tqdm import tqdm
 
-    from scope_jax.data.dataset import (
-        build_dataset,
-        check_decompositions,
-        format_summary,
-        save_dataset,
-    )
+    from scope_jax.data.build import build_dataset, format_summary
+    from scope_jax.data.storage import save_dataset
+    from scope_jax.data.types import check_decompositions
     from scope_jax.presets import get_preset
 
     try:

@@ -10,22 +10,22 @@ import numpy as np
 import pytest
 
 from scope_jax.cli import main
-from scope_jax.data import dataset as ds
+from scope_jax.data.storage import MANIFEST, load_dataset
+from scope_jax.data.types import SPLITS
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SMALL = ["--preset", "smoke", "--n", "24", "--n-valid", "4", "--n-test", "4",
-         "--decompositions", "llm,hand"]  # fmt: skip
+SMALL = "--preset smoke --n 24 --n-valid 4 --n-test 4 --decompositions llm,hand".split()
 
 
 def _run(tmp_path, name, seed, capsys):
     out = str(tmp_path / name)
     assert main(["data", *SMALL, "--out", out, "--seed", str(seed)]) == 0
-    return ds.load_dataset(out), capsys.readouterr().out
+    return load_dataset(out), capsys.readouterr().out
 
 
 def _arrays(dataset):
     out = []
-    for split in ds.SPLITS:
+    for split in SPLITS:
         out += [np.asarray(x) for x in jax.tree.leaves(dataset[split].demos)]
         for s in dataset[split].subgoals.values():
             out += [s.n, s.items, s.counts, s.boundaries]
@@ -55,8 +55,8 @@ def test_deterministic_for_a_seed_and_different_across_seeds(tmp_path, capsys):
         "hand",
         "wall time",
     ):
-        assert words in summary, words  # fmt: skip
-    assert json.loads((tmp_path / "a" / ds.MANIFEST).read_text())["stats"]["demos"]
+        assert words in summary, words
+    assert json.loads((tmp_path / "a" / MANIFEST).read_text())["stats"]["demos"]
 
 
 def test_bad_arguments_get_clear_messages(tmp_path, capsys):
@@ -97,7 +97,7 @@ def test_benchmark_quick_run_writes_the_results(tmp_path, capsys):
         "jax",
         "reference",
     ):
-        assert key in result, key  # fmt: skip
+        assert key in result, key
     assert result["jax"]["trajectories"] > 0 and result["jax"]["trajectories_per_s"] > 0
     assert result["reference"]["trajectories"] == 3
     assert result["reference"]["solved"] == 3  # the reference env + planner reaches the goals

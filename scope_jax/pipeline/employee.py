@@ -19,7 +19,7 @@ import numpy as np
 from scope_jax import keys
 from scope_jax.agents import policies
 from scope_jax.agents.rollout import held
-from scope_jax.data.dataset import Dataset
+from scope_jax.data.types import Dataset
 from scope_jax.env.types import ActionKind
 from scope_jax.errors import ConfigError
 from scope_jax.models.config import ModelsConfig

@@ -2,7 +2,7 @@
 
     <out>/run.json       what the run is (preset, seed, subgoals): `eval` and `trace`
                          rebuild the agent from it (`trained.load_run`)
-    <out>/data/          the dataset (`data.dataset`), generated unless already there
+    <out>/data/          the dataset (`data.build`, `data.storage`), generated unless already there
     <out>/<stage>/       one folder per stage: checkpoints, metrics.jsonl, result.json
     <out>/results.json   every stage's measured figures, timings removed: a pure function
                          of (preset, seed, subgoals), the same bit for bit on rerun
@@ -103,7 +103,8 @@ def prepare_dataset(out: str, preset: str, seed: int, subgoals: Sequence[str],
                     progress: bool = True):  # fmt: skip
     """The run's dataset: loaded from `<out>/data` if there, else generated there with the
     decompositions `subgoals`."""
-    from scope_jax.data.dataset import build_dataset, load_dataset, save_dataset
+    from scope_jax.data.build import build_dataset
+    from scope_jax.data.storage import load_dataset, save_dataset
 
     path = os.path.join(out, "data")
     if os.path.exists(os.path.join(path, "manifest.json")):

@@ -13,8 +13,8 @@ from scope_jax import keys
 from scope_jax.agents import cem
 from scope_jax.agents.rollout import held
 from scope_jax.data import corpus
-from scope_jax.data.dataset import Dataset, shown_items
 from scope_jax.data.subgoals import dense_subgoals
+from scope_jax.data.types import Dataset, shown_items
 from scope_jax.env import core
 from scope_jax.env.types import Task
 from scope_jax.evaluation.games import agent_evaluate, as_task

@@ -72,7 +72,7 @@ def _check_run_file(folder: str, identity: dict) -> None:
 
 def load_run(folder: str) -> TrainedRun:
     """The trained agent of a finished run folder (its stages are loaded, none is rerun)."""
-    from scope_jax.data.dataset import load_dataset
+    from scope_jax.data.storage import load_dataset
 
     identity = read_run(folder)
     if identity is None:
