@@ -143,7 +143,7 @@ def main(argv=None) -> dict:
     if os.path.exists(args.tasks):
         tasks, _, _ = load_games(args.tasks, book, world)
         task_source = os.path.relpath(args.tasks)
-    else:  # no ADaPT file: 200 generated games (SPEC.md §1.3's sampler)
+    else:  # no ADaPT file: 200 generated games (the reference's task sampler)
         from scope_jax.env import tasks as T
 
         keys = jax.random.split(jax.random.key(0), max(args.batch_sizes))

@@ -118,7 +118,7 @@ def test_adapt_games_are_solved(world, solved):
     assert not overflow.any()
     _assert_plans_are_sound(world, tasks, out)
     length = np.asarray(out.length)
-    # SPEC.md §1.6: a naive planner needs 9.0 actions on average, 28 at most.
+    # A naive planner needs 9.0 actions on average, 28 at most.
     assert length.mean() <= 9.0 and length.max() <= 28
 
 

@@ -1,4 +1,4 @@
-"""Subgoal decompositions and completion (scope_jax/data/subgoals.py, SPEC.md §2).
+"""Subgoal decompositions and completion (scope_jax/data/subgoals.py).
 
 Fixtures: tests/data/appendix_trajectories.json (the paper's Figure 3 and Appendix D
 trajectories and subgoal boxes, transcribed) and tests/data/appendix_fdc.txt (the

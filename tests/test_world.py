@@ -95,7 +95,7 @@ def test_compiled_arrays_agree_with_book(book, world):
 
 
 def test_ascending_order_keeps_iron_ingot_from_nuggets():
-    # SPEC §1.1: the file order decides which recipe of a cycle survives.
+    # The file order decides which recipe of a cycle survives.
     ascending = RecipeBook(order="ascending")
     descending = RecipeBook(order="descending")
     assert "minecraft:iron_ingot" in ascending.recipes_of

@@ -1,4 +1,4 @@
-"""Suboptimal demonstrations (SPEC.md §2, first bullet), generated in JAX.
+"""Suboptimal demonstrations, generated in JAX.
 
 A demonstration is the expert planner (`scope_jax.planning.planner`), re-planned from the
 current state at every step, with a random action injected instead at rate `inject_rate`:

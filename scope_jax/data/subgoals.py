@@ -1,4 +1,4 @@
-"""Subgoal decompositions (`f_dc` and its variants) and subgoal completion (`f_sg`), SPEC.md §2.
+"""Subgoal decompositions (`f_dc` and its variants) and subgoal completion (`f_sg`).
 
 Three layers, one job each:
 

@@ -1,4 +1,4 @@
-"""The hierarchical agent in the true JAX env, batched over games (SPEC.md §5).
+"""The hierarchical agent in the true JAX env, batched over games.
 
 The manager proposes a subgoal, the employee acts for at most `employee_steps` steps (one
 retry per failed step), until the goal item is held or `budget` subgoals have been

@@ -1,4 +1,4 @@
-"""SCOPE's models as pure Flax linen modules with functional wrappers (SPEC.md §3)."""
+"""SCOPE's models as pure Flax linen modules with functional wrappers."""
 
 from scope_jax.models.autoencoder import Autoencoder, AutoencoderModule
 from scope_jax.models.config import (

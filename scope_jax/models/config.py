@@ -1,4 +1,4 @@
-"""Model and optimiser hyper-parameters as frozen dataclasses (SPEC.md §3, paper App. B).
+"""Model and optimiser hyper-parameters as frozen dataclasses (paper App. B).
 
 A preset is data: `preset("paper", vocab_size)` returns a `ModelsConfig` holding one config
 per model. `paper` is Appendix B verbatim; `cpu` and `quick` keep every architectural

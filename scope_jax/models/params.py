@@ -1,4 +1,4 @@
-"""Parameter counts per component (SPEC.md §3: the paper reports 11.04M in total).
+"""Parameter counts per component (the paper reports 11.04M in total).
 
 Counts come from the real modules' init under `jax.eval_shape`, so nothing is allocated and
 the numbers cannot drift from the code. A policy's decoder embedding and output projection

@@ -249,8 +249,8 @@ def is_shared_text_io(path: tuple[str, ...]) -> bool:
 
 
 def init_decoder_from_autoencoder(policy_params, autoencoder_params, policy_config, ae_config):
-    """Policy params whose text decoder is a copy of the autoencoder's (SPEC §6): the action
-    latent y lives in the 64-d space the autoencoder was trained to decode."""
+    """Policy params whose text decoder is a copy of the autoencoder's, as the paper
+    initialises it: the action latent y lives in the space the autoencoder decodes."""
     pairs = (
         ("vocab_size", "vocab_size"),
         ("embed_dim", "embed_dim"),

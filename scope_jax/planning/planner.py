@@ -1,4 +1,4 @@
-"""The expert planner (SPEC.md §1.6): from any state of a task, the next action of a plan
+"""The expert planner: from any state of a task, the next action of a plan
 that uses only the task's crafting commands, re-planned from the current inventory.
 
 Everything is a pure JAX function over arrays (jit / vmap / `lax.scan` friendly).  It works

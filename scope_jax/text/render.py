@@ -1,4 +1,4 @@
-"""Rendering structured values to fixed-length token arrays, in JAX (SPEC.md §1.4).
+"""Rendering structured values to fixed-length token arrays, in JAX.
 
 Every renderer writes content-only tokens (no <bos>/<eos>), PAD padded to `length` and
 truncated beyond it, in the grammar `scope_jax.text.parse` reads:

@@ -1,4 +1,4 @@
-"""Word-level vocabulary derived deterministically from the world (SPEC.md §1.4).
+"""Word-level vocabulary derived deterministically from the world.
 
 Layout of the ids (stable for a given recipe book):
   0 <pad>, 1 <bos>, 2 <eos>, 3 <unk>, 4 <num>  -- specials; <num> is a number written

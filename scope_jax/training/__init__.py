@@ -1,4 +1,4 @@
-"""Jitted optax train steps, epoch loops and orbax checkpoints (SPEC.md §4)."""
+"""Jitted optax train steps, epoch loops and orbax checkpoints."""
 
 from scope_jax.training.checkpoint import (
     CheckpointMismatchError,

@@ -1,4 +1,4 @@
-"""One jitted optax step per model, plus its evaluation step (SPEC.md §4).
+"""One jitted optax step per model, plus its evaluation step.
 
 `make_training(config)` returns a `ModelTraining`: the optimiser, `init(key) -> TrainState`,
 `train_step(state, batch, key) -> (state, metrics)` and `eval_step(params, batch) -> sums`.
