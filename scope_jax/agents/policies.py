@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from scope_jax.agents.rollout import AgentView, held
+from scope_jax.agents.rollout import AgentView, Employee, Manager, Transition, held
 from scope_jax.env import core
 from scope_jax.env.types import ActionKind
 from scope_jax.models.autoencoder import Autoencoder
@@ -135,10 +135,13 @@ def _decode(policy, policy_params, key, inputs, greedy: bool):
     return policy.sample(policy_params, key, inputs)
 
 
-def employee_fn(models: Models, params: AgentParams, tables: Tables, greedy: bool = False):
-    """`act(key, view) -> (tokens, action)`, with the rollouts' fast path: `act.encode`
-    (counts -> latent) and `act.act_encoded(key, view, (subgoal, s_prev, s) latents)`,
-    the same policy given its inputs' latents (`rollout.employee_rollout` caches them)."""
+def employee_fn(models: Models, params: AgentParams, tables: Tables,
+                greedy: bool = False) -> Employee:  # fmt: skip
+    """The employee as a `rollout.Employee`: `act(key, view) -> (tokens, action)`, with the
+    rollouts' fast path: `encode` (counts -> latent) and `act_encoded(key, view, (subgoal,
+    s_prev, s) latents)`, the same policy given its inputs' latents (`rollout.
+    employee_rollout` caches them). A greedy one carries its sampling twin as `sampler`
+    (for a sampled retry)."""
 
     def act_encoded(key, view: AgentView, latents):
         commands, mask = task_command_latents(models, params, view.commands)
@@ -155,9 +158,9 @@ def employee_fn(models: Models, params: AgentParams, tables: Tables, greedy: boo
         latents = (encode(view.target), encode(view.prev_counts), encode(view.counts))
         return act_encoded(key, view, latents)
 
-    act.encode, act.act_encoded = encode, act_encoded
-    act.deterministic = greedy  # the key is unused: a retry would repeat the action
-    return act
+    # Greedy: the key is unused, so a retry would repeat the action.
+    sampler = employee_fn(models, params, tables, greedy=False) if greedy else None
+    return Employee(act, encode, act_encoded, deterministic=greedy, sampler=sampler)
 
 
 def manager_fn(
@@ -166,9 +169,10 @@ def manager_fn(
     tables: Tables,
     greedy: bool = False,
     shown_to_true=None,
-):
-    """`shown_to_true` ([I] int32, optional): the true item of each item name the agents
-    see, for the remapped-names variants (completion is checked on the true subgoal)."""
+) -> Manager:
+    """The manager as a `rollout.Manager`. `shown_to_true` ([I] int32, optional): the true
+    item of each item name the agents see, for the remapped-names variants (completion is
+    checked on the true subgoal). A greedy one carries its sampling twin as `sampler`."""
 
     def propose(key, view: AgentView):
         inputs = manager_inputs(models, params, tables, view)
@@ -181,7 +185,8 @@ def manager_fn(
             true = jnp.zeros_like(seen).at[shown_to_true].add(seen)
         return tokens, seen, true, ok
 
-    return propose
+    sampler = manager_fn(models, params, tables, False, shown_to_true) if greedy else None
+    return Manager(propose, deterministic=greedy, sampler=sampler)
 
 
 def fixed_sequence_manager(models: Models, tables: Tables):
@@ -193,12 +198,27 @@ def fixed_sequence_manager(models: Models, tables: Tables):
         tokens = render_counts(tables, fixed, models.length)
         return tokens, fixed, fixed, jnp.any(fixed > 0)
 
-    return propose
+    return Manager(propose, deterministic=True)
 
 
-def ewm_transition(models: Models, params: AgentParams, world: World, tables: Tables):
-    """The EWM as a transition; `transition.encoded(..., (s_prev, s) latents)` is the same
-    given the states' latents (the employee's, cached by `rollout.employee_rollout`)."""
+def ewm_transition(
+    models: Models,
+    params: AgentParams,
+    world: World,
+    tables: Tables,
+    threshold: float = 0.0,
+    valid_if_applied: bool = False,
+) -> Transition:
+    """The EWM as a `rollout.Transition`; its `step_encoded(..., (s_prev, s) latents)` is
+    the same given the states' latents (the employee's, cached by `rollout.
+    employee_rollout`).
+
+    The network accepts an action when its logit exceeds `threshold` (0: probability 1/2;
+    `models.ewm.calibrate_threshold` picks one on held-out labelled transitions). An
+    accepted action is applied only where the strict symbolic step allows it. By default
+    `valid` is the network's acceptance alone, so an accepted but inapplicable action
+    leaves the state unchanged and is not retried; `valid_if_applied` reports it invalid
+    (valid = accepted and applied), so it counts as a failure and is retried."""
 
     def encoded(key, prev_state, state, action, tokens, latents):
         del key, prev_state
@@ -211,19 +231,18 @@ def ewm_transition(models: Models, params: AgentParams, world: World, tables: Ta
             state=state_latent,
             action=encode_tokens(models, params, tokens),
         )
-        predicted = models.ewm.logit(params.ewm, inputs) > 0
+        predicted = models.ewm.logit(params.ewm, inputs) > threshold
         parseable = (action.kind == ActionKind.GET) | (action.kind == ActionKind.CRAFT)
         valid = predicted & parseable
         next_state, result = core.step(world, state, action, strict_commands=True)
         # Accepted but not applicable by the symbolic rules: the state stays as it was.
         apply = valid & result.valid
         next_state = jax.tree.map(lambda n, o: jnp.where(apply, n, o), next_state, state)
-        return next_state, valid
+        return next_state, apply if valid_if_applied else valid
 
     def transition(key, prev_state, state, action, tokens):
         latents = (encode_counts(models, params, tables, held(prev_state)),
                    encode_counts(models, params, tables, held(state)))  # fmt: skip
         return encoded(key, prev_state, state, action, tokens, latents)
 
-    transition.encoded = encoded
-    return transition
+    return Transition(transition, encoded)
