@@ -8,10 +8,11 @@ One `iteration(state, agent, key, starts) -> (state, metrics)`:
      probability `exploration` a step's action (subgoal) is a random one instead;
   2. weight every (s, a) of a trajectory that succeeded (employee: f_sg on its subgoal;
      manager: the goal item is held) by 1/|traj|, and a random `keep_failed` share of the
-     failed trajectories likewise;
+     failed trajectories by `kept_failure_weight`/|traj|;
   3. put the weighted tuples in a replay buffer of `buffer_size` (appended until full,
      then written over random slots);
-  4. `updates_per_rollout` Adam steps on the NLL of batches drawn with probability
+  4. `updates_per_rollout` Adam steps on the NLL (or, with `imitation_loss`, on the
+     imitation objective itself) of batches drawn with probability
      proportional to the weights (the reciprocal weighting): all from this rollout's tuples
      until the buffer holds `replay_after` tuples, then `replay_share` from the buffer and
      the rest from this rollout; no update when nothing has a weight;
@@ -25,6 +26,24 @@ Drawing tuples in proportion to their weights and averaging their NLL has the sa
 expectation as the paper's weighted NLL over all tuples, -(1/|T|) sum_k w_k log pi(a_k|..).
 The appendix does not say which parameters the EMA smooths; here the rollouts (and the
 policy the stage returns) use the smoothed ones, the gradient steps the raw ones.
+
+Kept failures: the appendix retains 15% of failed trajectories "to improve robustness"
+and says no more. The reading here: a kept failure is weighted like a success of the same
+length scaled by `kept_failure_weight`, so with weight w it is drawn w times as often per
+tuple as a success (1.0, the default, weighs it as a success; 0 drops it again). Since the
+batch rows are drawn in proportion to the weights and then count equally, the weight acts
+on how often a kept failure is learnt from, not on the size of its gradient.
+
+Options that bring the rollouts closer to the paper's method, each off by default (the
+numbers of the defaults are those from before the options existed); see
+`rollout.employee_rollout` / `manager_rollout` for what they do there:
+  * `sampled_retry`, `resample_proposals`, `revert_unreached` (the MWM's revert);
+  * `kept_failure_weight` (above), `imitation_loss` (the CEM step minimises the loss the
+    policy was pretrained on, `training.steps.policy_loss`, latent-match term included,
+    its target the autoencoder's latent of the tuple's tokens, as in imitation);
+  * `ewm_threshold`, `ewm_valid_if_applied`: the EWM's acceptance (`policies.
+    ewm_transition`);
+  * manager starts from given inventories (`TaskStarts.counts`, e.g. Φ0 states).
 """
 
 from __future__ import annotations
@@ -45,6 +64,7 @@ from scope_jax.models.policy import PolicyInputs, is_shared_text_io
 from scope_jax.text.parse import parse_action
 from scope_jax.text.render import render_counts, render_goal
 from scope_jax.text.tokenizer import Tables
+from scope_jax.training.steps import policy_loss
 from scope_jax.world.compiled import World
 
 
@@ -63,9 +83,16 @@ class CEMConfig:
     buffer_size: int = 10_000
     replay_after: int = 4096  # tuples in the buffer before replay is mixed in
     replay_share: float = 0.9
-    keep_failed: float = 0.15  # share of failed trajectories kept (weighted as successes)
+    keep_failed: float = 0.15  # share of failed trajectories kept
+    kept_failure_weight: float = 1.0  # a kept failure's weight relative to a success's
     retry: bool = True  # one retry per failed step
     greedy_employee: bool = True  # manager CEM: how the frozen employee decodes in the MWM
+    sampled_retry: bool = False  # a greedy employee retries with a sample (else: no retry)
+    resample_proposals: bool = False  # manager: redraw an unparseable / already-held subgoal
+    revert_unreached: bool = False  # MWM: an unreached subgoal returns the start state
+    imitation_loss: bool = False  # CEM step on the imitation objective (else the NLL alone)
+    ewm_threshold: float = 0.0  # the EWM accepts an action when its logit exceeds this
+    ewm_valid_if_applied: bool = False  # EWM: valid = accepted and applicable
 
     def __post_init__(self):
         checks = {
@@ -76,6 +103,7 @@ class CEMConfig:
             "ema_tau": 0.0 < self.ema_tau <= 1.0, "exploration": 0.0 <= self.exploration <= 1.0,
             "replay_share": 0.0 <= self.replay_share <= 1.0,
             "keep_failed": 0.0 <= self.keep_failed <= 1.0,
+            "kept_failure_weight": self.kept_failure_weight >= 0.0,
         }  # fmt: skip
         bad = [name for name, ok in checks.items() if not ok]
         if bad:
@@ -104,10 +132,16 @@ class Starts:
 
 @struct.dataclass
 class TaskStarts:
-    """Manager starts: tasks, from the empty inventory."""
+    """Manager starts: tasks, from the empty inventory or from given ones.
+
+    `counts` ([N, I], optional): the start inventories (e.g. the states s of Φ0 rows, as
+    the paper's manager RL samples them); None: empty. `prev_counts` ([N, I], optional):
+    the state before each (the manager's s_{t-1}); None: the start itself."""
 
     goal: jnp.ndarray  # [N]
     commands: jnp.ndarray  # [N, M]
+    counts: jnp.ndarray | None = None
+    prev_counts: jnp.ndarray | None = None
 
 
 @struct.dataclass
@@ -193,6 +227,15 @@ def trajectory_weights(active, success) -> jnp.ndarray:
     return active * per_trajectory[:, None]
 
 
+def learning_weights(active, success, kept, kept_failure_weight: float) -> jnp.ndarray:
+    """[B, T]: successes at 1/|traj|, kept failures at `kept_failure_weight`/|traj|."""
+    if kept_failure_weight == 1.0:  # the two are weighed alike: today's expression
+        return trajectory_weights(active, success | kept)
+    return trajectory_weights(active, success) + kept_failure_weight * trajectory_weights(
+        active, kept & ~success
+    )
+
+
 # ---------------------------------------------------------------------------------------
 # Collectors: rollouts in the world models -> tuples
 # ---------------------------------------------------------------------------------------
@@ -202,6 +245,7 @@ def exploring_employee(act, world: World, tables: Tables, rate: float):
     """`act` with probability `rate` replaced by a random action of the task."""
     if rate <= 0:
         return act
+    act = rollout.as_employee(act)
 
     def mix(key, view, chosen):
         k_act, k_coin, k_random = jax.random.split(key, 3)
@@ -216,12 +260,13 @@ def exploring_employee(act, world: World, tables: Tables, rate: float):
     def explore(key, view):
         return mix(key, view, lambda k: act(k, view))
 
-    if hasattr(act, "act_encoded"):  # keep the rollouts' cached-latent fast path
-        explore.encode = act.encode
-        explore.act_encoded = lambda key, view, latents: mix(
-            key, view, lambda k: act.act_encoded(k, view, latents)
-        )  # fmt: skip
-    return explore
+    if not act.cached:
+        return rollout.Employee(explore)
+
+    def explore_encoded(key, view, latents):  # keep the rollouts' cached-latent fast path
+        return mix(key, view, lambda k: act.act_encoded(k, view, latents))
+
+    return rollout.Employee(explore, act.encode, explore_encoded)
 
 
 def exploring_manager(propose, world: World, tables: Tables, rate: float, length: int,
@@ -245,7 +290,7 @@ def exploring_manager(propose, world: World, tables: Tables, rate: float, length
         return (pick(render_counts(tables, shown, tokens.shape[-1]), tokens),
                 pick(shown, seen), pick(subgoal, true), pick(jnp.bool_(True), ok))  # fmt: skip
 
-    return explore
+    return rollout.Manager(explore)
 
 
 def _task_state(world: World, goal, commands, counts):
@@ -261,24 +306,36 @@ def employee_episode(models, world, tables, config: CEMConfig, agent, key, start
     act = exploring_employee(policies.employee_fn(models, agent, tables), world, tables,
                              config.exploration)  # fmt: skip
     return rollout.employee_rollout(
-        key, act, policies.ewm_transition(models, agent, world, tables), state, prev,
+        key, act, _ewm(models, agent, world, tables, config), state, prev,
         start.seen, start.true, config.max_steps, config.retry,
+        sampled_retry=config.sampled_retry,
     )  # fmt: skip
+
+
+def _ewm(models, agent, world, tables, config: CEMConfig):
+    return policies.ewm_transition(models, agent, world, tables, config.ewm_threshold,
+                                   config.ewm_valid_if_applied)  # fmt: skip
 
 
 def manager_episode(models, world, tables, config: CEMConfig, agent, key, start: TaskStarts,
                     shown_to_true=None):  # fmt: skip
-    """One manager episode in the MWM: each subgoal is an employee episode in the EWM."""
-    state = _task_state(world, start.goal, start.commands,
-                        jnp.zeros(world.n_items, jnp.int32))  # fmt: skip
+    """One manager episode in the MWM: each subgoal is an employee episode in the EWM,
+    from the start's inventory (`TaskStarts.counts`; empty when it has none)."""
+    counts = jnp.zeros(world.n_items, jnp.int32) if start.counts is None else start.counts
+    state = _task_state(world, start.goal, start.commands, counts)
+    prev = None
+    if start.prev_counts is not None:
+        prev = _task_state(world, start.goal, start.commands, start.prev_counts)
     propose = exploring_manager(policies.manager_fn(models, agent, tables,
                                                     shown_to_true=shown_to_true),
                                 world, tables, config.exploration, models.length,
                                 shown_to_true)  # fmt: skip
     employee = policies.employee_fn(models, agent, tables, greedy=config.greedy_employee)
     return rollout.manager_rollout(
-        key, propose, employee, policies.ewm_transition(models, agent, world, tables), state,
+        key, propose, employee, _ewm(models, agent, world, tables, config), state,
         config.subgoal_budget, config.max_steps, config.retry,
+        sampled_retry=config.sampled_retry, resample_proposals=config.resample_proposals,
+        revert_unreached=config.revert_unreached, prev_state=prev,
     )  # fmt: skip
 
 
@@ -395,14 +452,22 @@ def make_iteration(models, world: World, tables: Tables, config: CEMConfig, role
                         opt_state=optimizer.init(policy_params), buffer=buffer,
                         filled=jnp.int32(0), iteration=jnp.int32(0))  # fmt: skip
 
-    def loss_fn(params, inputs, tokens, row_weight, key):
+    def loss_fn(params, agent, inputs, tokens, row_weight, key):
+        """The loss of one batch of drawn rows (`row_weight` 1: a drawn row, 0: none)."""
+        if config.imitation_loss:
+            # The imitation step's own loss on the same batch; the latent-match target is,
+            # as there, the frozen autoencoder's latent of the target text.
+            target = jax.lax.stop_gradient(policies.encode_tokens(models, agent, tokens))
+            batch = {f: getattr(inputs, f) for f in PolicyInputs.__dataclass_fields__}
+            batch |= {"tokens": tokens, "weight": row_weight, "target_latent": target}
+            return policy_loss(policy, params, batch, key)[0]
         logp = policy.forward(params, key, inputs, tokens, train=True)["log_prob"]
         return -jnp.sum(row_weight * logp) / jnp.maximum(jnp.sum(row_weight), 1.0)
 
     def learn(state: CEMState, agent, key, success, active, tuples_fn):
         k_keep, k_add, k_updates = jax.random.split(key, 3)
         kept = jax.random.bernoulli(k_keep, config.keep_failed, success.shape) & ~success
-        weights = trajectory_weights(active, success | kept)
+        weights = learning_weights(active, success, kept, config.kept_failure_weight)
         fresh = tuples_fn(weights)
         buffer, filled = add_to_buffer(state.buffer, state.filled, fresh, k_add)
         replaying = filled >= config.replay_after
@@ -421,8 +486,8 @@ def make_iteration(models, world: World, tables: Tables, config: CEMConfig, role
             row_weight = jnp.where(from_buffer, buf_ok, fresh_ok).astype(jnp.float32)
             rows, row_weight = parallel.constrain_batch((rows, row_weight), mesh)
             inputs = rows.inputs(agent.command_latents)
-            loss, grads = jax.value_and_grad(loss_fn)(params, inputs, rows.tokens, row_weight,
-                                                      k_loss)  # fmt: skip
+            loss, grads = jax.value_and_grad(loss_fn)(params, agent, inputs, rows.tokens,
+                                                      row_weight, k_loss)  # fmt: skip
             updates, new_opt = optimizer.update(grads, opt_state, params)
             new_params = optax.apply_updates(params, updates)
             moved = jnp.any(row_weight > 0)
@@ -460,4 +525,5 @@ def make_iteration(models, world: World, tables: Tables, config: CEMConfig, role
 
     iteration.learn = learn
     iteration.collect = collect
+    iteration.loss = loss_fn
     return init, iteration

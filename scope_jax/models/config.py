@@ -57,6 +57,9 @@ class EWMConfig:
     weight_decay: float = 1e-5  # PyTorch-Adam style: L2 added to the gradient
     lr_halve_every_epochs: int = 50
     batch_size: int = 64
+    # Class imbalance: an invalid example's weight in the BCE (a valid one's is 1), e.g.
+    # n_valid / n_invalid of the training set; 1 is the unweighted loss.
+    invalid_weight: float = 1.0
 
 
 @dataclass(frozen=True)

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
 
@@ -128,11 +129,15 @@ class EWM:
 
     @_jit_method
     def loss(self, params, inputs: EWMInputs, valid: jax.Array, key=None):
-        """Mean binary cross-entropy and batch metrics ("positive" = invalid, the class the
-        CEM must not miss)."""
+        """Mean binary cross-entropy, an invalid example weighted `config.invalid_weight`
+        (a valid one 1), and batch metrics ("positive" = invalid, the class the CEM must not
+        miss)."""
         logits = self.logit(params, inputs, key)
         labels = valid.astype(jnp.float32)
-        loss = jnp.mean(optax.sigmoid_binary_cross_entropy(logits, labels))
+        bce = optax.sigmoid_binary_cross_entropy(logits, labels)
+        if self.config.invalid_weight != 1.0:  # (1.0: the plain mean, as it always was)
+            bce = jnp.where(valid.astype(bool), 1.0, self.config.invalid_weight) * bce
+        loss = jnp.mean(bce)
         return loss, validity_counts(logits, valid) | {"loss": loss}
 
 
@@ -146,3 +151,36 @@ def validity_counts(logits: jax.Array, valid: jax.Array) -> dict[str, jax.Array]
         "false_invalid": jnp.sum(predicted_invalid & ~invalid),
         "missed_invalid": jnp.sum(~predicted_invalid & invalid),
     }
+
+
+def calibrate_threshold(logits, valid, max_false_reject: float = 0.02) -> float:
+    """The acceptance threshold t (accept an action iff its logit > t) of highest accuracy
+    on labelled transitions among those that reject at most `max_false_reject` of the
+    valid ones; ties go to the lowest t (fewest valid actions rejected).
+
+    Pure numpy on held-out `logits` [N] and `valid` [N] labels. The candidates are every
+    midpoint between consecutive distinct logits and one below the lowest (accept all),
+    so the result is exact on the given set. A set without valid examples has no
+    false rejects: the accuracy alone decides."""
+    logits = np.asarray(logits, np.float64).reshape(-1)
+    valid = np.asarray(valid).astype(bool).reshape(-1)
+    if logits.shape != valid.shape or logits.size == 0:
+        raise ValueError(f"calibrate_threshold: logits {logits.shape} and valid {valid.shape} "
+                         "must be one non-empty [N] each")  # fmt: skip
+    if not 0.0 <= max_false_reject <= 1.0:
+        raise ValueError(f"max_false_reject must be in [0, 1], got {max_false_reject}")
+    distinct, group = np.unique(logits, return_inverse=True)
+    # Candidate j rejects the logits below distinct[j] (candidate 0: none): the rejected
+    # valid / invalid counts are prefix sums over the distinct values.
+    candidates = np.concatenate([[distinct[0] - 1.0], (distinct[:-1] + distinct[1:]) / 2])
+    per_valid = np.bincount(group, weights=valid, minlength=distinct.size)
+    per_invalid = np.bincount(group, weights=~valid, minlength=distinct.size)
+    rejected_valid = np.concatenate([[0.0], np.cumsum(per_valid)[:-1]])
+    rejected_invalid = np.concatenate([[0.0], np.cumsum(per_invalid)[:-1]])
+    n_valid = valid.sum()
+    accuracy = (rejected_invalid + n_valid - rejected_valid) / valid.size
+    false_reject = rejected_valid / max(n_valid, 1)
+    allowed = false_reject <= max_false_reject + 1e-12
+    # Accept-all (candidate 0) rejects no valid action, so one is always allowed.
+    best = np.flatnonzero(allowed & (accuracy == accuracy[allowed].max()))[0]
+    return float(candidates[best])

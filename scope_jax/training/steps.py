@@ -166,6 +166,16 @@ def policy_optimizer(config: PolicyConfig) -> optax.GradientTransformation:
     return optax.multi_transform({"train": adam, "frozen": optax.set_to_zero()}, labels)
 
 
+def policy_loss(model: Policy, params, batch, key):
+    """(loss, metrics) of the policy objective on a batch: the weighted NLL plus the
+    config's KL and latent-match terms (`Policy.weighted_loss`). Imitation trains on it
+    with no weights (all ones); the CEM's `imitation_loss` option on its drawn rows."""
+    tokens = batch["tokens"]
+    weight = batch.get("weight", jnp.ones(tokens.shape[0]))
+    inputs = PolicyInputs.from_batch(batch)
+    return model.weighted_loss(params, key, inputs, tokens, weight, batch.get("target_latent"))
+
+
 @_cached
 def policy_training(config: PolicyConfig) -> ModelTraining:
     """Imitation and the CEM share this step: imitation passes no weights (all ones)."""
@@ -173,10 +183,7 @@ def policy_training(config: PolicyConfig) -> ModelTraining:
     optimizer = policy_optimizer(config)
 
     def loss_fn(params, batch, key):
-        tokens = batch["tokens"]
-        weight = batch.get("weight", jnp.ones(tokens.shape[0]))
-        inputs = PolicyInputs.from_batch(batch)
-        return model.weighted_loss(params, key, inputs, tokens, weight, batch.get("target_latent"))
+        return policy_loss(model, params, batch, key)
 
     def eval_step(params, batch):
         inputs, tokens = PolicyInputs.from_batch(batch), batch["tokens"]
