@@ -1,0 +1,414 @@
+"""The options that move the rollouts, the CEM and the EWM towards the paper's method, each
+on a tiny hand-made case that shows what it does (and that its default is the old
+behaviour): sampled retry, proposal resampling, the MWM's revert, manager starts from
+given inventories, the kept-failure weight, the CEM on the imitation loss, the EWM's
+acceptance threshold / applied validity / class weight / calibration, the rollouts'
+explicit contracts."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from helpers.cem_setup import small_setup  # tests/ is on sys.path (rootdir conftest)
+
+from scope_jax.agents import cem, policies, rollout
+from scope_jax.env import core, tasks
+from scope_jax.env.types import Action, ActionKind
+from scope_jax.models.config import EWMConfig
+from scope_jax.models.ewm import EWM, EWMInputs, calibrate_threshold
+from scope_jax.text.render import render_action
+from scope_jax.training.steps import policy_training
+
+STICK_COMMANDS = ["craft 4 stick using 2 planks", "craft 4 oak planks using 1 oak logs"]
+
+
+@pytest.fixture(scope="module")
+def stick(book, world):
+    """The stick task, item ids, and scripted actions of it."""
+    task = tasks.make_task(book, world, "stick", STICK_COMMANDS)
+    ids = {n: book.items.index(f"minecraft:{n}") for n in ("oak_logs", "oak_planks", "stick")}
+    get_log = Action.make(ActionKind.GET, ids["oak_logs"], 1)
+    craft_planks = Action.make(ActionKind.CRAFT, ids["oak_planks"], 4, [ids["oak_logs"]], [1])
+    return task, ids, get_log, craft_planks
+
+
+def _scripted(tables, action, deterministic=False, sampler=None):
+    """An employee that always plays `action`."""
+    tokens = render_action(tables, action, 30)
+    return rollout.Employee(lambda key, view: (tokens, action), deterministic=deterministic,
+                            sampler=sampler)  # fmt: skip
+
+
+# -- 1. The retry ----------------------------------------------------------------------
+
+
+def test_a_greedy_employee_retries_with_a_sample_only_under_sampled_retry(world, tokenizer,
+                                                                          stick):  # fmt: skip
+    task, ids, get_log, craft_planks = stick
+    tables = tokenizer.tables
+    start = core.reset(world, task)  # empty: the craft fails, the get succeeds
+    greedy = _scripted(tables, craft_planks, deterministic=True,
+                       sampler=_scripted(tables, get_log))  # fmt: skip
+    subgoal = jnp.zeros(world.n_items, jnp.int32).at[ids["stick"]].set(1)  # never reached
+
+    def run(sampled_retry):
+        return jax.jit(lambda k: rollout.employee_rollout(
+            k, greedy, rollout.env_transition(world), start, start, subgoal, subgoal,
+            max_steps=1, sampled_retry=sampled_retry))(jax.random.key(0))  # fmt: skip
+
+    default, sampled = run(False), run(True)
+    # Default: the retry is the failed craft again (counted, never computed).
+    assert bool(default.retried[0]) and not bool(default.valid[0])
+    assert int(default.steps) == 2 and int(default.invalid) == 2
+    assert int(default.final_state.counts[ids["oak_logs"]]) == 0
+    # Sampled retry: the second attempt is the sampler's get, which succeeds.
+    assert bool(sampled.retried[0]) and bool(sampled.valid[0])
+    assert int(sampled.steps) == 2 and int(sampled.invalid) == 1
+    assert int(sampled.final_state.counts[ids["oak_logs"]]) == 1
+    get_tokens = np.asarray(render_action(tables, get_log, 30))
+    assert (np.asarray(sampled.tokens[0]) == get_tokens).all()
+
+
+def test_sampled_retry_needs_a_sampler(world, tokenizer, stick):
+    task, ids, _, craft_planks = stick
+    start = core.reset(world, task)
+    greedy = _scripted(tokenizer.tables, craft_planks, deterministic=True)
+    with pytest.raises(ValueError, match="sampler"):
+        rollout.employee_rollout(jax.random.key(0), greedy, rollout.env_transition(world),
+                                 start, start, start.counts, start.counts, max_steps=1,
+                                 sampled_retry=True)  # fmt: skip
+
+
+def _manager(world, subgoal_counts, deterministic=False, sampler=None):
+    def propose(key, view):
+        return jnp.zeros(30, jnp.int32).at[0].set(subgoal_counts.argmax() + 5), \
+            subgoal_counts, subgoal_counts, jnp.bool_(True)  # fmt: skip
+
+    return rollout.Manager(propose, deterministic=deterministic, sampler=sampler)
+
+
+def test_an_already_held_proposal_is_resampled_only_when_asked(world, tokenizer, stick):
+    task, ids, _, craft_planks = stick
+    log = jnp.zeros(world.n_items, jnp.int32).at[ids["oak_logs"]].set(1)
+    start = core.state_from_counts(world, task, log)  # the log is held from the start
+    planks = jnp.zeros(world.n_items, jnp.int32).at[ids["oak_planks"]].set(4)
+    greedy = _manager(world, log, deterministic=True, sampler=_manager(world, planks))
+    employee = _scripted(tokenizer.tables, craft_planks)
+
+    def run(resample):
+        return jax.jit(lambda k: rollout.manager_rollout(
+            k, greedy, employee, rollout.env_transition(world), start, budget=2,
+            employee_steps=2, resample_proposals=resample))(jax.random.key(0))  # fmt: skip
+
+    default, resampled = run(False), run(True)
+    # Default: the held log is proposed again and again; nothing is done.
+    assert np.asarray(default.already_held).tolist() == [True, True]
+    assert not np.asarray(default.resampled).any() and int(default.steps) == 0
+    assert int(default.final_state.counts[ids["oak_planks"]]) == 0
+    # Resampled: the sampler's planks replace it and the employee crafts them.
+    assert bool(resampled.resampled[0]) and not bool(resampled.already_held[0])
+    assert bool(resampled.reached[0])
+    assert int(resampled.final_state.counts[ids["oak_planks"]]) >= 4
+    with pytest.raises(ValueError, match="sampler"):
+        rollout.manager_rollout(jax.random.key(0), _manager(world, log, deterministic=True),
+                                employee, rollout.env_transition(world), start, budget=1,
+                                resample_proposals=True)  # fmt: skip
+
+
+# -- 2. The MWM's revert ---------------------------------------------------------------
+
+
+def test_an_unreached_subgoal_returns_the_start_state_only_in_the_reverting_mwm(
+        world, tokenizer, stick):  # fmt: skip
+    task, ids, get_log, _ = stick
+    start = core.reset(world, task)
+    stick_goal = jnp.zeros(world.n_items, jnp.int32).at[ids["stick"]].set(1)
+    manager = _manager(world, stick_goal)  # a subgoal the log-getting employee never reaches
+    employee = _scripted(tokenizer.tables, get_log)
+
+    def run(revert):
+        return jax.jit(lambda k: rollout.manager_rollout(
+            k, manager, employee, rollout.env_transition(world), start, budget=2,
+            employee_steps=3, revert_unreached=revert))(jax.random.key(0))  # fmt: skip
+
+    kept, reverted = run(False), run(True)
+    assert not np.asarray(kept.reached).any() and not np.asarray(reverted.reached).any()
+    # The true env (the evaluation's default) keeps the logs the episodes got ...
+    assert int(kept.final_state.counts[ids["oak_logs"]]) == 6
+    # ... the MWM returns the initial state after each unreached subgoal; steps still count.
+    assert (np.asarray(rollout.held(reverted.final_state)) == 0).all()
+    assert int(reverted.steps) == int(kept.steps) == 6
+    assert (np.asarray(reverted.view.counts) == 0).all()
+
+
+def test_a_reached_subgoal_is_kept_by_the_reverting_mwm(world, tokenizer, stick):
+    task, ids, get_log, _ = stick
+    start = core.reset(world, task)
+    log = jnp.zeros(world.n_items, jnp.int32).at[ids["oak_logs"]].set(1)
+    trace = rollout.manager_rollout(jax.random.key(0), _manager(world, log),
+                                    _scripted(tokenizer.tables, get_log),
+                                    rollout.env_transition(world), start, budget=1,
+                                    employee_steps=3, revert_unreached=True)  # fmt: skip
+    assert bool(trace.reached[0]) and int(trace.final_state.counts[ids["oak_logs"]]) == 1
+
+
+# -- 3. Manager starts from given inventories -----------------------------------------
+
+
+@pytest.fixture(scope="module")
+def small(tokenizer, world):
+    models, agent, starts, task_starts = small_setup(tokenizer, world, "tiny", 2)
+    return models, agent, starts, task_starts, tokenizer.tables
+
+
+def test_a_manager_episode_begins_with_the_start_inventory(small, world):
+    models, agent, _, task_starts, tables = small
+    config = cem.manager_cem(subgoal_budget=1, max_steps=1, exploration=0.0)
+    one = jax.tree.map(lambda x: x[0], task_starts)
+    given = jnp.zeros(world.n_items, jnp.int32).at[jnp.array([3, 7])].set(jnp.array([2, 5]))
+    before = given.at[7].set(0)
+    run = jax.jit(lambda s: cem.manager_episode(models, world, tables, config, agent,
+                                                jax.random.key(0), s))  # fmt: skip
+    empty = run(one)
+    from_state = run(one.replace(counts=given, prev_counts=before))
+    assert (np.asarray(empty.view.counts[0]) == 0).all()
+    assert (np.asarray(from_state.view.counts[0]) == np.asarray(given)).all()
+    assert (np.asarray(from_state.view.prev_counts[0]) == np.asarray(before)).all()
+
+
+# -- 4. The kept-failure weight --------------------------------------------------------
+
+
+def test_kept_failures_weigh_what_the_config_says():
+    active = jnp.array([[1, 1, 0, 0], [1, 1, 1, 1], [1, 0, 0, 0]], bool)
+    success = jnp.array([True, False, False])
+    kept = jnp.array([False, True, False])
+    w = np.asarray(cem.learning_weights(active, success, kept, 0.25))
+    np.testing.assert_allclose(w[0], [0.5, 0.5, 0, 0])
+    np.testing.assert_allclose(w[1], [0.0625] * 4)  # 0.25 x 1/4
+    np.testing.assert_allclose(w[2], 0)
+    # 1.0: a kept failure weighs as a success (the default, as before the option).
+    same = cem.learning_weights(active, success, kept, 1.0)
+    np.testing.assert_array_equal(same, cem.trajectory_weights(active, success | kept))
+    with pytest.raises(ValueError, match="kept_failure_weight"):
+        cem.CEMConfig(kept_failure_weight=-1.0)
+
+
+def test_the_learning_step_buffers_kept_failures_at_their_weight(small, world):
+    models, agent, _, _, tables = small
+    config = cem.CEMConfig(n_rollouts=2, max_steps=2, updates_per_rollout=1, batch_size=2,
+                           buffer_size=8, keep_failed=1.0, kept_failure_weight=0.5)  # fmt: skip
+    init, iteration = cem.make_iteration(models, world, tables, config, "employee")
+    d, m, length = models.employee.config.latent_dim, models.max_commands, models.length
+
+    def tuples_fn(weights):
+        flat = weights.reshape(-1)
+        t = cem.empty_tuples(flat.shape[0], d, m, length)
+        return t.replace(weight=flat, tokens=t.tokens.at[:, 0].set(5))
+
+    success = jnp.array([True, False])
+    active = jnp.ones((2, 2), bool)
+    state, _ = iteration.learn(init(agent.employee), agent, jax.random.key(0), success, active,
+                               tuples_fn)  # fmt: skip
+    assert sorted(np.asarray(state.buffer.weight[: int(state.filled)]).tolist()) == \
+        [0.25, 0.25, 0.5, 0.5]  # fmt: skip
+
+
+# -- 5. The CEM objective --------------------------------------------------------------
+
+
+def test_the_cem_loss_option_is_the_imitation_loss_on_the_same_batch(small, world):
+    models, agent, starts, _, tables = small
+    assert models.employee.config.latent_match_weight > 0  # the term that tells them apart
+    n = 4
+    encode = jax.vmap(lambda c: policies.encode_counts(models, agent, tables, c))
+    counts = jnp.zeros((n, starts.counts.shape[1]), jnp.int32).at[jnp.arange(n), 0].set(1)
+    rows = cem.Tuples(goal=encode(counts), state_prev=encode(counts * 0), state=encode(counts),
+                      commands=cem._command_ids(models, jnp.repeat(starts.commands[:1], n, 0)),
+                      tokens=jnp.tile(jnp.arange(5, 5 + models.length), (n, 1)).at[:, 6:].set(0),
+                      weight=jnp.ones(n))  # fmt: skip
+    inputs = rows.inputs(agent.command_latents)
+    row_weight = jnp.array([1.0, 1.0, 0.0, 1.0])
+    key = jax.random.key(3)
+    params = agent.employee
+
+    def cem_loss(imitation):
+        config = cem.CEMConfig(imitation_loss=imitation)
+        _, iteration = cem.make_iteration(models, world, tables, config, "employee")
+        return float(jax.jit(iteration.loss)(params, agent, inputs, rows.tokens, row_weight,
+                                             key))  # fmt: skip
+
+    # The imitation stage's own train step on the batch it would build: the same rows,
+    # the target latent the autoencoder's latent of the target text.
+    training = policy_training(models.employee.config)
+    batch = {f: getattr(inputs, f) for f in ("commands", "command_mask", "goal", "state_prev",
+                                             "state")}  # fmt: skip
+    batch |= {"tokens": rows.tokens, "weight": row_weight,
+              "target_latent": policies.encode_tokens(models, agent, rows.tokens)}  # fmt: skip
+    _, metrics = training.train_step(training.state_from_params(params), batch, key)
+    np.testing.assert_allclose(cem_loss(True), float(metrics["loss"]), rtol=1e-5)
+    np.testing.assert_allclose(cem_loss(False), float(metrics["nll"]), rtol=1e-5)
+    assert abs(cem_loss(True) - cem_loss(False)) > 1e-3
+
+
+# -- 6. The EWM's acceptance -----------------------------------------------------------
+
+
+def test_the_ewm_threshold_and_applied_validity(small, world, book, stick):
+    models, agent, _, _, tables = small
+    task, ids, get_log, craft_planks = stick
+    task = task.replace(commands=task.commands[:16])
+    state = core.reset(world, task)  # empty: the craft is inapplicable, the get applicable
+    craft_tokens = render_action(tables, craft_planks, models.length)
+    get_tokens = render_action(tables, get_log, models.length)
+
+    def step(action, tokens, **options):
+        transition = policies.ewm_transition(models, agent, world, tables, **options)
+        return jax.jit(transition)(jax.random.key(0), state, state, action, tokens)
+
+    # Accept everything: the inapplicable craft is "valid" but changes nothing (default)
+    # or is reported invalid (valid = accepted and applied), so a retry would follow.
+    new, valid = step(craft_planks, craft_tokens, threshold=-1e9)
+    assert bool(valid) and (np.asarray(new.counts) == np.asarray(state.counts)).all()
+    _, valid = step(craft_planks, craft_tokens, threshold=-1e9, valid_if_applied=True)
+    assert not bool(valid)
+    new, valid = step(get_log, get_tokens, threshold=-1e9, valid_if_applied=True)
+    assert bool(valid) and int(new.counts[ids["oak_logs"]]) == 1
+    # Reject everything: the applicable get is refused and not applied.
+    new, valid = step(get_log, get_tokens, threshold=1e9)
+    assert not bool(valid) and int(new.counts[ids["oak_logs"]]) == 0
+
+
+def test_calibrated_threshold_maximises_accuracy_within_the_false_reject_budget():
+    logits = np.array([-3.0, -2.0, -1.0, 0.5, 1.0, 2.0, 3.0, 4.0])
+    valid = np.array([False, False, True, False, True, True, True, True])
+    # Best accuracy rejects the two lowest (threshold between -2 and -1): 7/8, no valid lost.
+    assert calibrate_threshold(logits, valid, 0.02) == -1.5
+    # Rejecting the valid -1.0 too (threshold 0.75) is also 7/8 and costs 1/6 of the valid
+    # ones; with a large budget the tie goes to the lower threshold, still -1.5.
+    assert calibrate_threshold(logits, valid, 0.5) == -1.5
+    # Invalid ones hidden among the lowest valid: accept all is the only allowed choice.
+    valid2 = np.array([True, False, False, False, False, True, True, True])
+    assert calibrate_threshold(logits, valid2, 0.0) == -4.0
+    # A budget of 1/4 of the valid ones: reject the valid -3 with all four invalid, 7/8.
+    assert calibrate_threshold(logits, valid2, 0.25) == 1.5
+    with pytest.raises(ValueError, match="logits"):
+        calibrate_threshold(logits, valid[:3])
+
+
+def test_the_ewm_loss_weights_invalid_examples_by_its_class_weight():
+    config = EWMConfig(latent_dim=8, d_model=16, n_layers=1, n_heads=2, ff_dim=32,
+                       max_commands=3)  # fmt: skip
+    k = jax.random.split(jax.random.key(0), 4)
+    inputs = EWMInputs(commands=jax.random.normal(k[0], (6, 3, 8)),
+                       command_mask=jnp.ones((6, 3), bool),
+                       state_prev=jax.random.normal(k[1], (6, 8)),
+                       state=jax.random.normal(k[2], (6, 8)),
+                       action=jax.random.normal(k[3], (6, 8)))  # fmt: skip
+    valid = jnp.array([True, True, True, True, False, False])
+    plain = EWM(config)
+    params = plain.init(jax.random.key(1))
+    weighted = EWM(dataclasses.replace(config, invalid_weight=2.0))
+    bce = optax.sigmoid_binary_cross_entropy(plain.logit(params, inputs),
+                                             valid.astype(jnp.float32))  # fmt: skip
+    np.testing.assert_allclose(float(plain.loss(params, inputs, valid)[0]), float(bce.mean()),
+                               rtol=1e-6)  # fmt: skip
+    expected = (bce[:4].sum() + 2.0 * bce[4:].sum()) / 6
+    np.testing.assert_allclose(float(weighted.loss(params, inputs, valid)[0]), float(expected),
+                               rtol=1e-6)  # fmt: skip
+
+
+# -- 8. The contracts ------------------------------------------------------------------
+
+
+def test_the_rollouts_contracts_are_explicit(small):
+    models, agent, _, _, tables = small
+    plain = lambda key, view: None  # noqa: E731
+    assert rollout.as_employee(plain).act is plain and not rollout.as_employee(plain).cached
+    assert rollout.as_transition(plain).step_encoded is None
+    with pytest.raises(TypeError, match="employee"):
+        rollout.as_employee(3)
+    with pytest.raises(ValueError, match="act_encoded"):
+        rollout.Employee(plain, encode=plain)
+    greedy = policies.employee_fn(models, agent, tables, greedy=True)
+    assert greedy.cached and greedy.deterministic
+    assert greedy.sampler.cached and not greedy.sampler.deterministic
+    manager = policies.manager_fn(models, agent, tables, greedy=True)
+    assert manager.deterministic and not manager.sampler.deterministic
+    assert policies.ewm_transition(models, agent, None, tables).step_encoded is not None
+
+
+# -- 7. Evaluation reports -------------------------------------------------------------
+
+
+def _trace(**fields):
+    """A hand-made batched ManagerTrace stand-in: only the fields the reports read."""
+    import types
+
+    return types.SimpleNamespace(**{k: np.asarray(v) for k, v in fields.items()})
+
+
+def test_invalid_rates_per_attempt_and_per_decision():
+    # Game 0: 3 executed steps, the 2nd retried after a failed attempt and still invalid
+    # (2 failures) -> 4 attempts, 2 invalid; game 1: 1 step, valid, no retry.
+    trace = _trace(steps=[4, 1], invalid=[2, 0],
+                   employee_active=[[[1, 1, 1]], [[1, 0, 0]]],
+                   employee_valid=[[[1, 0, 1]], [[1, 0, 0]]])  # fmt: skip
+    from scope_jax.evaluation.reports import invalid_rates
+
+    out = invalid_rates(trace)
+    assert out["attempts"] == 5 and out["invalid_attempts"] == 2
+    assert out["invalid_per_attempt"] == 2 / 5
+    assert out["decisions"] == 4 and out["invalid_decisions"] == 1
+    assert out["invalid_per_decision"] == 1 / 4
+
+
+def test_success_by_plan_length_buckets():
+    from scope_jax.evaluation.reports import success_by_plan_length
+
+    length = [3, 4, 5, 8, 9, 16, 17, 40, 2, -1]
+    success = [1, 0, 1, 1, 0, 0, 1, 0, 1, 0]
+    out = success_by_plan_length(success, length)
+    assert out["3-4"] == {"games": 2, "success": 0.5}
+    assert out["5-8"] == {"games": 2, "success": 1.0}
+    assert out["9-16"] == {"games": 2, "success": 0.0}
+    assert out["17+"] == {"games": 2, "success": 0.5}
+    assert out["shorter"] == {"games": 1, "success": 1.0}
+    assert out["no_plan"] == {"games": 1, "success": 0.0}
+    assert success_by_plan_length([1], [3])["5-8"] == {"games": 0, "success": None}
+    with pytest.raises(ValueError, match="plan_length"):
+        success_by_plan_length([1, 0], [3])
+
+
+def test_proposal_report_counts_unparseable_held_and_repeated():
+    from scope_jax.evaluation.reports import proposal_flags, proposal_report
+
+    a, b, c = [5, 6, 0], [7, 0, 0], [9, 9, 0]
+    # Game 0: a, b, a (repeat), unparseable c, c again (unparseable, not a repeat), then
+    # inactive a. Game 1: b already held, then b (repeat of a parsed one), a.
+    trace = _trace(
+        tokens=[[a, b, a, c, c, a], [b, b, a, a, a, a]],
+        active=[[1, 1, 1, 1, 1, 0], [1, 1, 1, 0, 0, 0]],
+        ok=[[1, 1, 1, 0, 0, 0], [1, 1, 1, 0, 0, 0]],
+        already_held=[[0, 0, 0, 0, 0, 0], [1, 0, 0, 0, 0, 0]],
+    )
+    flags = proposal_flags(trace)
+    assert flags["repeated"].astype(int).tolist() == [[0, 0, 1, 0, 0, 0], [0, 1, 0, 0, 0, 0]]
+    assert flags["unparseable"].sum() == 2 and flags["already_held"].sum() == 1
+    out = proposal_report(trace)
+    assert out["proposals"] == 8 and out["repeated"] == 2 and out["unparseable"] == 2
+    assert out["already_held"] == 1 and out["repeated_share"] == 2 / 8
+
+
+def test_plan_lengths_are_the_planners_and_minus_one_when_unsolved(world, stick):
+    from scope_jax.evaluation.reports import plan_lengths
+    from scope_jax.planning.planner import rollout_plan
+
+    task, *_ = stick
+    batch = jax.tree.map(lambda x: x[None], task)
+    expected = int(rollout_plan(world, task, 64).length)
+    assert expected >= 3 and plan_lengths(world, batch).tolist() == [expected]
+    assert plan_lengths(world, batch, max_steps=1).tolist() == [-1]
