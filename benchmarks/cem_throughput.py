@@ -150,8 +150,8 @@ def python_rollout(models, world, tables, config, agent):
 
     @jax.jit
     def start(b):
-        return (cem._task_state(world, b.goal, b.commands, b.counts),
-                cem._task_state(world, b.goal, b.commands, b.prev_counts))  # fmt: skip
+        return (cem.task_state(world, b.goal, b.commands, b.counts),
+                cem.task_state(world, b.goal, b.commands, b.prev_counts))  # fmt: skip
 
     @jax.jit
     def step(key, state, prev, seen, true):

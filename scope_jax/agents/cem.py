@@ -293,7 +293,8 @@ def exploring_manager(propose, world: World, tables: Tables, rate: float, length
     return rollout.Manager(explore)
 
 
-def _task_state(world: World, goal, commands, counts):
+def task_state(world: World, goal, commands, counts):
+    """The env state of a task with the inventory `counts`."""
     task = Task(goal=goal, commands=commands,
                 n_commands=jnp.sum(commands >= 0).astype(jnp.int32))  # fmt: skip
     return core.state_from_counts(world, task, counts)
@@ -301,8 +302,8 @@ def _task_state(world: World, goal, commands, counts):
 
 def employee_episode(models, world, tables, config: CEMConfig, agent, key, start: Starts):
     """One employee episode in the EWM from one start, exploring at `config.exploration`."""
-    state = _task_state(world, start.goal, start.commands, start.counts)
-    prev = _task_state(world, start.goal, start.commands, start.prev_counts)
+    state = task_state(world, start.goal, start.commands, start.counts)
+    prev = task_state(world, start.goal, start.commands, start.prev_counts)
     act = exploring_employee(policies.employee_fn(models, agent, tables), world, tables,
                              config.exploration)  # fmt: skip
     return rollout.employee_rollout(
@@ -322,10 +323,10 @@ def manager_episode(models, world, tables, config: CEMConfig, agent, key, start:
     """One manager episode in the MWM: each subgoal is an employee episode in the EWM,
     from the start's inventory (`TaskStarts.counts`; empty when it has none)."""
     counts = jnp.zeros(world.n_items, jnp.int32) if start.counts is None else start.counts
-    state = _task_state(world, start.goal, start.commands, counts)
+    state = task_state(world, start.goal, start.commands, counts)
     prev = None
     if start.prev_counts is not None:
-        prev = _task_state(world, start.goal, start.commands, start.prev_counts)
+        prev = task_state(world, start.goal, start.commands, start.prev_counts)
     propose = exploring_manager(policies.manager_fn(models, agent, tables,
                                                     shown_to_true=shown_to_true),
                                 world, tables, config.exploration, models.length,
