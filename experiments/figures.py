@@ -89,8 +89,10 @@ def employee_checkpoint_points(folder: str) -> list[dict]:
     points = []
     for iteration, params in sorted(employees.items()):
         agent = run.agent.replace(employee=params)
-        sub = St.employee_subgoal_success(models, agent, tokenizer.tables, world, starts,
-                                          key_employee, b.rollout_steps)  # fmt: skip
+        sub = St.employee_subgoal_success(
+            models, agent, tokenizer.tables, world, starts, key_employee, b.rollout_steps,
+            b.sampled_retry,
+        )  # fmt: skip
         ult = St.hierarchical_success(models, agent, world, tokenizer.tables, games, key_games, b)
         points.append({"iteration": iteration, "subgoal_success": sub["subgoal_success"],
                        "success": ult["success"],

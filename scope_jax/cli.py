@@ -223,6 +223,7 @@ def _trace(args) -> int:
 
     from scope_jax import keys
     from scope_jax.evaluation.games import agent_evaluate, as_task, format_trace
+    from scope_jax.pipeline.budget import acting
     from scope_jax.pipeline.setup import rollout_models, rollout_width
     from scope_jax.pipeline.starts import split_tasks
     from scope_jax.pipeline.trained import evaluate_file
@@ -253,7 +254,7 @@ def _trace(args) -> int:
         key = keys.key_for(0, "evaluation", keys.MEASURE)
         evaluate = agent_evaluate(
             models, world, tokenizer.tables, run.budget.subgoal_budget,
-            run.budget.rollout_steps, run.budget.decomposition,
+            run.budget.rollout_steps, run.budget.decomposition, **acting(run.budget),
         )  # fmt: skip
         trace = evaluate(run.agent, key, task)
         print(format_trace(trace, task, 0, tokenizer, book))

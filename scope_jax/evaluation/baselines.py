@@ -19,6 +19,7 @@ from scope_jax.agents import policies
 from scope_jax.agents.exploration import random_action_tokens
 from scope_jax.env.types import Task
 from scope_jax.evaluation.hierarchical import make_evaluate, summarize
+from scope_jax.evaluation.reports import success_by_plan_length
 from scope_jax.planning.planner import rollout_plan
 from scope_jax.text.parse import parse_action
 from scope_jax.world.compiled import World
@@ -81,8 +82,9 @@ def random_employee(world: World, tables, length: int):
 
 
 def random_agent_success(models, world: World, tables, tasks: Task, key, budget: int,
-                         employee_steps: int) -> dict:  # fmt: skip
-    """Random actions for `budget` x `employee_steps` steps, the goal as the only subgoal."""
+                         employee_steps: int, plan_length=None) -> dict:  # fmt: skip
+    """Random actions for `budget` x `employee_steps` steps, the goal as the only subgoal
+    (with `plan_length` [B], also its success per planner-plan-length bucket)."""
     n = tasks.goal.shape[0]
     proposals = jnp.zeros((n, budget, world.n_items), jnp.int32)
     proposals = proposals.at[jnp.arange(n), :, tasks.goal].set(1)
@@ -90,7 +92,11 @@ def random_agent_success(models, world: World, tables, tasks: Task, key, budget:
         world, policies.fixed_sequence_manager(models, tables),
         random_employee(world, tables, models.length), budget, employee_steps,
     )  # fmt: skip
-    return summarize(jax.jit(evaluate)(key, tasks, proposals))
+    trace = jax.jit(evaluate)(key, tasks, proposals)
+    out = summarize(trace)
+    if plan_length is not None:
+        out["success_by_plan_length"] = success_by_plan_length(trace.success, plan_length)
+    return out
 
 
 def planner_success(world: World, tasks: Task, max_steps: int) -> dict:

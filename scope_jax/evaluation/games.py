@@ -58,11 +58,13 @@ def as_task(starts: cem.TaskStarts) -> Task:
 
 @cached_by_identity
 def agent_evaluate(models, world, tables, subgoal_budget: int, employee_steps: int,
-                   decomposition: str = "llm"):  # fmt: skip
+                   decomposition: str = "llm", sampled_retry: bool = False,
+                   resample_proposals: bool = False):  # fmt: skip
     """Jitted `evaluate(agent, key, task) -> ManagerTrace`: greedy manager and employee in
     the true env. The agent's parameters are an argument, so evaluating other parameters
     of the same shapes (before / after a stage) reuses the compiled program.  Under a
-    remap-p `decomposition` the manager's proposals are unmapped for the completion check."""
+    remap-p `decomposition` the manager's proposals are unmapped for the completion check.
+    `sampled_retry`, `resample_proposals`: as in `rollout.manager_rollout`."""
     mapping = shown_to_true(decomposition, world.n_items)
 
     def evaluate(agent, key, task):
@@ -70,7 +72,7 @@ def agent_evaluate(models, world, tables, subgoal_budget: int, employee_steps: i
             world, policies.manager_fn(models, agent, tables, greedy=True,
                                        shown_to_true=mapping),
             policies.employee_fn(models, agent, tables, greedy=True), subgoal_budget,
-            employee_steps,
+            employee_steps, sampled_retry=sampled_retry, resample_proposals=resample_proposals,
         )  # fmt: skip
         return run(key, task)
 
@@ -79,11 +81,11 @@ def agent_evaluate(models, world, tables, subgoal_budget: int, employee_steps: i
 
 def evaluate_games(models, agent, world, tables, task: Task, key, subgoal_budget: int,
                    employee_steps: int, single_games: int = 4,
-                   decomposition: str = "llm"):  # fmt: skip
+                   decomposition: str = "llm", **acting):  # fmt: skip
     """(summary with timings, trace) of the agent on a batch of games: compiled ahead of
     time (its own figure), then one timed batched run and a few timed single games."""
     evaluate = agent_evaluate(models, world, tables, subgoal_budget, employee_steps,
-                              decomposition)  # fmt: skip
+                              decomposition, **acting)  # fmt: skip
     n = int(task.goal.shape[0])
     t0 = time.perf_counter()
     compiled = evaluate.lower(agent, key, task).compile()

@@ -31,8 +31,28 @@ class LatentsBudget:
 
 @dataclasses.dataclass(frozen=True)
 class EWMBudget:
-    examples: int = 36_000  # subset of (recorded + random) train transitions
+    examples: int = 36_000  # subset of the train transitions
     epochs: int = 1
+    # One extra env-labelled random action per recorded state (not in the paper, which
+    # trains on the demonstrations' own transitions; about 45% of the mix is then invalid
+    # where the demonstrations have 8%).
+    random_actions: bool = True
+    # An invalid example's weight in the loss: a number, or "balanced" (the train set's
+    # n_valid / n_invalid).
+    invalid_weight: float | str = 1.0
+    # The acceptance threshold: 0.0 (probability 1/2), or calibrated on held-out recorded
+    # transitions, the most accurate one that rejects at most `max_false_reject` of the
+    # valid actions.  The CEM stages' world models use it.
+    calibrate: bool = False
+    max_false_reject: float = 0.02
+
+    def __post_init__(self):
+        if not (
+            self.invalid_weight == "balanced"
+            or (isinstance(self.invalid_weight, int | float) and self.invalid_weight > 0)
+        ):
+            raise ValueError(f"ewm.invalid_weight must be a positive number or 'balanced', "
+                             f"got {self.invalid_weight!r}")  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,6 +110,13 @@ class Budget:
     eval_starts: int = 512  # held-out Φ0 starts for the employee's true-env rollouts
     rollout_steps: int = 8  # employee steps per subgoal (App. B)
     subgoal_budget: int = 10  # manager proposals per game
+    # How the agent acts wherever it is measured in the true env (the CEM stages' world
+    # models take the same from their `CEMConfig`): after a failed greedy action, retry
+    # with a sampled one (App. B's one retry per failed step; otherwise a greedy agent's
+    # retry repeats the same action, so it is skipped); redraw a manager proposal that is
+    # unparseable or already held.
+    sampled_retry: bool = False
+    resample_proposals: bool = False
     # How often resumable checkpoints are written: in no identity, since it does not
     # change what a stage computes.
     checkpoint_every: int = 200  # training steps
@@ -109,6 +136,12 @@ STAGE_PARTS = tuple(
 )
 SHARED_FIELDS = tuple(f.name for f in dataclasses.fields(Budget) if f.name not in STAGE_PARTS)
 UNTRACKED_FIELDS = ("checkpoint_every", "cem_checkpoint_every")
+
+
+def acting(budget: Budget) -> dict:
+    """How the agent acts in the true env (`agent_evaluate`'s keyword arguments)."""
+    return {"sampled_retry": budget.sampled_retry,
+            "resample_proposals": budget.resample_proposals}  # fmt: skip
 
 
 def jsonable(value):

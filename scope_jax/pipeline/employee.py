@@ -83,7 +83,7 @@ def employee_milestones(
         greedy = mode == "greedy"
         trace = M.employee_env_rollouts(
             models, params, tables, world, prev, state, seen, true, key, greedy=greedy,
-            max_steps=budget.rollout_steps,
+            max_steps=budget.rollout_steps, sampled_retry=budget.sampled_retry,
         )  # fmt: skip
         active = np.asarray(trace.active)
         steps = np.asarray(trace.steps)
@@ -133,7 +133,7 @@ def _ewm_on_views(models, params, tables, trace, active) -> np.ndarray:
 
 
 def run(ctx, inputs, budget) -> StageOutput:
-    ae_params, ewm_params, cache = inputs["autoencoder"], inputs["ewm"], inputs["latents"]
+    ae_params, ewm_params, cache = inputs["autoencoder"], inputs["ewm"]["params"], inputs["latents"]
     config = ctx.config
     training = make_training(config.employee)
     stage_seed = ctx.seed_for(NAME)

@@ -12,7 +12,12 @@ from scope_jax import keys, parallel
 from scope_jax.agents import cem
 from scope_jax.pipeline.cem_loop import CEMRun, restore_cem
 from scope_jax.pipeline.graph import Stage, StageOutput
-from scope_jax.pipeline.setup import agent_params, rollout_models, rollout_width
+from scope_jax.pipeline.setup import (
+    agent_params,
+    rollout_models,
+    rollout_width,
+    with_ewm_threshold,
+)
 from scope_jax.pipeline.starts import (
     employee_starts,
     employee_subgoal_success,
@@ -25,6 +30,11 @@ from scope_jax.world.compiled import default_world
 NAME = "employee_cem"
 
 
+def cem_config(budget, inputs) -> cem.CEMConfig:
+    """The employee's CEM options, with the EWM's threshold where it is calibrated."""
+    return with_ewm_threshold(budget.employee_cem.cem, budget, inputs["ewm"])
+
+
 def _setup(ctx, inputs, budget):
     world = default_world()
     train_starts = employee_starts(phi0_starts(
@@ -35,7 +45,7 @@ def _setup(ctx, inputs, budget):
     width = rollout_width(ctx.config, train_starts.commands, held_starts.commands)
     models = rollout_models(ctx.config, width)
     init, iteration = cem.make_iteration(models, world, default_tokenizer().tables,
-                                         budget.employee_cem.cem, "employee",
+                                         cem_config(budget, inputs), "employee",
                                          mesh=parallel.current_mesh())  # fmt: skip
     return models, train_starts, held_starts, init(inputs["employee"]), iteration
 
@@ -43,17 +53,18 @@ def _setup(ctx, inputs, budget):
 def run(ctx, inputs, budget) -> StageOutput:
     models, train_starts, held_starts, start_state, iteration = _setup(ctx, inputs, budget)
     tables, world = default_tokenizer().tables, default_world()
-    agent = agent_params(inputs["autoencoder"], inputs["ewm"], inputs["latents"],
+    agent = agent_params(inputs["autoencoder"], inputs["ewm"]["params"], inputs["latents"],
                          employee=inputs["employee"])  # fmt: skip
     eval_key = ctx.key_for(NAME, keys.MEASURE)
 
     def measure(agent):
         return employee_subgoal_success(models, agent, tables, world, held_starts, eval_key,
-                                        budget.rollout_steps)  # fmt: skip
+                                        budget.rollout_steps, budget.sampled_retry)  # fmt: skip
 
     part = budget.employee_cem
     loop = CEMRun(NAME, "employee", ctx.folder(NAME), part.iterations, ctx.seed_for(NAME),
-                  ctx.key_for(NAME, keys.CEM_ITERATIONS), ctx.config.employee, part.cem, budget,
+                  ctx.key_for(NAME, keys.CEM_ITERATIONS), ctx.config.employee,
+                  cem_config(budget, inputs), budget,
                   ctx.progress)  # fmt: skip
     state, metrics = loop.train(iteration, start_state, agent, train_starts, measure,
                                 "subgoal_success", "ewm")  # fmt: skip

@@ -16,6 +16,7 @@ import numpy as np
 
 from scope_jax import keys
 from scope_jax.env.types import Task
+from scope_jax.evaluation.baselines import random_agent_success
 from scope_jax.evaluation.games import (
     adapt_path,
     as_task,
@@ -24,6 +25,8 @@ from scope_jax.evaluation.games import (
     load_games,
     replay_in_text_envs,
 )
+from scope_jax.evaluation.reports import plan_lengths, set_report
+from scope_jax.pipeline.budget import acting
 from scope_jax.pipeline.graph import Stage, StageOutput, json_default
 from scope_jax.pipeline.setup import agent_params, rollout_models, rollout_width
 from scope_jax.pipeline.starts import split_tasks
@@ -43,7 +46,7 @@ def _write_jsonl(path: str, rows: list[dict]) -> None:
 
 def run(ctx, inputs, budget) -> StageOutput:
     agent = agent_params(
-        inputs["autoencoder"], inputs["ewm"], inputs["latents"],
+        inputs["autoencoder"], inputs["ewm"]["params"], inputs["latents"],
         employee=inputs["employee_cem"], manager=inputs["manager_cem"],
     )  # fmt: skip
     tokenizer, world, book = default_tokenizer(), default_world(), default_book()
@@ -65,7 +68,8 @@ def run(ctx, inputs, budget) -> StageOutput:
     for set_name, (task, meta) in sets.items():
         summary, trace = evaluate_games(models, agent, world, tokenizer.tables, task, key,
                                         budget.subgoal_budget, budget.rollout_steps,
-                                        decomposition=budget.decomposition)  # fmt: skip
+                                        decomposition=budget.decomposition,
+                                        **acting(budget))  # fmt: skip
         rows = game_rows(trace, meta)
         _write_jsonl(os.path.join(folder, f"{set_name}_games.jsonl"), rows)
         n = len(rows)
@@ -78,6 +82,13 @@ def run(ctx, inputs, budget) -> StageOutput:
             summary["both_succeed"] = float((adapt & ours).mean())
             summary["only_ours"] = float((ours & ~adapt).mean())
             summary["only_adapt"] = float((adapt & ~ours).mean())
+        # Where the agent wins and loses, beside the random agent at the same budget.
+        lengths = plan_lengths(world, task)
+        summary["report"] = set_report(trace, lengths)
+        summary["random_agent"] = random_agent_success(
+            models, world, tokenizer.tables, task, key, budget.subgoal_budget,
+            budget.rollout_steps, lengths,
+        )  # fmt: skip
         metrics["sets"][set_name] = summary
     return StageOutput(None, metrics)
 

@@ -1,24 +1,29 @@
 """Stage `ewm`: the employee world model's validity classifier.
 
-Trained on a subset of the train split's recorded transitions plus one random action per
-recorded state (labelled by the strict symbolic step); metrics against the strict step on
-held-out recorded transitions and held-out random actions.  Outputs: the EWM's parameters.
+Trained on a subset of the train split's recorded transitions, by default plus one random
+action per recorded state (labelled by the strict symbolic step); metrics against the
+strict step on held-out recorded transitions and held-out random actions.  Outputs: the
+EWM's parameters and its acceptance threshold (`EWMBudget`: the random actions, the
+invalid-class weight and the threshold's calibration are options).
 The EWM reads (commands, two states, action) and never a subgoal, so its result does not
 depend on the decomposition and variants of one dataset share it (`run.link_shared`).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
+import os
 import time
 
 import numpy as np
 
 from scope_jax import keys
-from scope_jax.models.ewm import EWMInputs
+from scope_jax.models.ewm import EWMInputs, calibrate_threshold
 from scope_jax.pipeline import metrics as M
 from scope_jax.pipeline.batches import Gather, command_rows, rate, select, subset
 from scope_jax.pipeline.budget import HELDOUT
-from scope_jax.pipeline.graph import Stage, StageOutput
+from scope_jax.pipeline.graph import RESULT, Stage, StageOutput
 from scope_jax.pipeline.setup import restore_params
 from scope_jax.text.tokenizer import default_tokenizer
 from scope_jax.training import fit, make_training
@@ -47,20 +52,39 @@ def ewm_data(cache: dict, split: str, which: str, max_commands: int) -> dict:
     }
 
 
-def ewm_predict(ewm, params, data: dict, batch: int = 256) -> np.ndarray:
+def ewm_logits(ewm, params, data: dict, batch: int = 256) -> np.ndarray:
+    """The EWM's validity logits of every example of `data`."""
     n = len(data["valid"])
     out = []
     for start in range(0, n, batch):
         rows = {k: np.asarray(v[start : start + batch]) for k, v in data.items() if k != "valid"}
-        out.append(np.asarray(ewm.logit(params, EWMInputs.from_batch(rows))) >= 0)
-    return np.concatenate(out) if out else np.zeros(0, bool)
+        out.append(np.asarray(ewm.logit(params, EWMInputs.from_batch(rows))))
+    return np.concatenate(out) if out else np.zeros(0, np.float32)
+
+
+def ewm_predict(ewm, params, data: dict, batch: int = 256) -> np.ndarray:
+    return ewm_logits(ewm, params, data, batch) >= 0
+
+
+def _config(ctx, budget, train_valid=None):
+    """The EWM's model config with the budget's invalid-class weight."""
+    weight = budget.ewm.invalid_weight
+    if weight == "balanced":
+        if train_valid is None:  # loading: the weight does not change the parameters' shapes
+            return ctx.config.ewm
+        n_invalid = max(int((~train_valid).sum()), 1)
+        weight = float(train_valid.sum()) / n_invalid
+    return dataclasses.replace(ctx.config.ewm, invalid_weight=float(weight))
 
 
 def _training(ctx, budget, latents):
-    train = ewm_data(latents, "train", "both", ctx.config.ewm.max_commands)
+    which = "both" if budget.ewm.random_actions else "recorded"
+    train = ewm_data(latents, "train", which, ctx.config.ewm.max_commands)
     index = subset(len(train["valid"]), budget.ewm.examples, ctx.seed_for(NAME))
-    steps = max(len(index) // ctx.config.ewm.batch_size, 1)
-    return make_training(ctx.config.ewm, steps), select(train, index)
+    train = select(train, index)
+    config = _config(ctx, budget, np.asarray(train["valid"]))
+    steps = max(len(index) // config.batch_size, 1)
+    return make_training(config, steps), train
 
 
 def run(ctx, inputs, budget) -> StageOutput:
@@ -84,27 +108,42 @@ def run(ctx, inputs, budget) -> StageOutput:
     )  # fmt: skip
     train_s = time.perf_counter() - t0
     t0 = time.perf_counter()
+    logits = {kind: ewm_logits(training.model, state.params, d) for kind, d in held.items()}
     metrics = {
-        f"heldout_{kind}": M.validity_metrics(
-            ewm_predict(training.model, state.params, d), d["valid"]
-        )  # fmt: skip
+        f"heldout_{kind}": M.validity_metrics(logits[kind] >= 0, d["valid"])
         for kind, d in held.items()
     }
+    threshold = 0.0
+    if budget.ewm.calibrate:
+        # Calibrated on the held-out demonstrations' own transitions: the distribution the
+        # paper's EWM is trained on; the figures below it are on the same rows, so the
+        # employee's milestone (its own actions) is the unbiased check.
+        recorded = np.asarray(held["recorded"]["valid"])
+        threshold = calibrate_threshold(logits["recorded"], recorded, budget.ewm.max_false_reject)
+        metrics["calibrated"] = {
+            f"heldout_{kind}": M.validity_metrics(logits[kind] > threshold, d["valid"])
+            for kind, d in held.items()
+        }
     metrics |= {
+        "threshold": threshold,
+        "invalid_weight": training.config.invalid_weight,
         "train_examples": int(len(train["valid"])),
         "train_invalid_share": float(1 - train["valid"].mean()),
         "epochs": budget.ewm.epochs,
         "last_epoch": history[-1] if history else None,
-        "train_examples_per_s": rate(history, config.ewm.batch_size, train_s),
+        "train_examples_per_s": rate(history, training.config.batch_size, train_s),
         "seconds": {"train": train_s, "eval": time.perf_counter() - t0},
     }
-    return StageOutput(state.params, metrics)
+    return StageOutput({"params": state.params, "threshold": threshold}, metrics)
 
 
 def load(ctx, inputs, budget):
     training, _ = _training(ctx, budget, inputs["latents"])
-    return restore_params(ctx.folder(NAME), training, default_tokenizer().vocab,
-                          ctx.seed_for(NAME))  # fmt: skip
+    params = restore_params(ctx.folder(NAME), training, default_tokenizer().vocab,
+                            ctx.seed_for(NAME))  # fmt: skip
+    with open(os.path.join(ctx.folder(NAME), RESULT)) as fp:
+        threshold = float(json.load(fp)["metrics"].get("threshold", 0.0))
+    return {"params": params, "threshold": threshold}
 
 
 STAGE = Stage(NAME, needs=("latents",), part="ewm", reads=("eval_examples",), run=run, load=load,

@@ -15,7 +15,12 @@ from scope_jax.agents.rollout import held
 from scope_jax.data.subgoals import shown_to_true
 from scope_jax.pipeline.cem_loop import CEMRun, restore_cem
 from scope_jax.pipeline.graph import Stage, StageOutput
-from scope_jax.pipeline.setup import agent_params, rollout_models, rollout_width
+from scope_jax.pipeline.setup import (
+    agent_params,
+    rollout_models,
+    rollout_width,
+    with_ewm_threshold,
+)
 from scope_jax.pipeline.starts import heldout_games, hierarchical_success, phi0_starts, split_tasks
 from scope_jax.text.tokenizer import default_tokenizer
 from scope_jax.world.compiled import default_world
@@ -23,10 +28,12 @@ from scope_jax.world.compiled import default_world
 NAME = "manager_cem"
 
 
-def cem_config(budget) -> cem.CEMConfig:
-    """The manager's CEM options, with the run's employee step limit and subgoal budget."""
-    return dataclasses.replace(budget.manager_cem.cem, max_steps=budget.rollout_steps,
-                               subgoal_budget=budget.subgoal_budget)  # fmt: skip
+def cem_config(budget, inputs) -> cem.CEMConfig:
+    """The manager's CEM options, with the run's employee step limit and subgoal budget,
+    and the EWM's threshold where it is calibrated."""
+    config = dataclasses.replace(budget.manager_cem.cem, max_steps=budget.rollout_steps,
+                                 subgoal_budget=budget.subgoal_budget)  # fmt: skip
+    return with_ewm_threshold(config, budget, inputs["ewm"])
 
 
 def train_starts(ctx, world, budget) -> cem.TaskStarts:
@@ -47,7 +54,7 @@ def _setup(ctx, inputs, budget):
     models = rollout_models(ctx.config, rollout_width(ctx.config, train_tasks.commands,
                                                       held_tasks.commands))  # fmt: skip
     init, iteration = cem.make_iteration(
-        models, world, default_tokenizer().tables, cem_config(budget), "manager",
+        models, world, default_tokenizer().tables, cem_config(budget, inputs), "manager",
         mesh=parallel.current_mesh(),
         shown_to_true=shown_to_true(budget.decomposition, world.n_items),
     )  # fmt: skip
@@ -57,7 +64,7 @@ def _setup(ctx, inputs, budget):
 def run(ctx, inputs, budget) -> StageOutput:
     models, train_tasks, held_tasks, start_state, iteration = _setup(ctx, inputs, budget)
     tables, world = default_tokenizer().tables, default_world()
-    agent = agent_params(inputs["autoencoder"], inputs["ewm"], inputs["latents"],
+    agent = agent_params(inputs["autoencoder"], inputs["ewm"]["params"], inputs["latents"],
                          employee=inputs["employee_cem"], manager=inputs["manager"])  # fmt: skip
     eval_key = ctx.key_for(NAME, keys.MEASURE)
 
@@ -66,7 +73,7 @@ def run(ctx, inputs, budget) -> StageOutput:
 
     loop = CEMRun(NAME, "manager", ctx.folder(NAME), budget.manager_cem.iterations,
                   ctx.seed_for(NAME), ctx.key_for(NAME, keys.CEM_ITERATIONS), ctx.config.manager,
-                  cem_config(budget), budget, ctx.progress)  # fmt: skip
+                  cem_config(budget, inputs), budget, ctx.progress)  # fmt: skip
     state, metrics = loop.train(iteration, start_state, agent, train_tasks, measure, "success",
                                 "mwm")  # fmt: skip
     metrics["train_tasks"] = int(train_tasks.goal.shape[0])

@@ -107,16 +107,17 @@ def replay_to(world: World, task: Task, actions: Action, stop, steps: int):
 
 
 def employee_env_rollouts(models, params, tables, world: World, prev, state, seen, true, key,
-                          greedy: bool, max_steps: int = 8, retry: bool = True):  # fmt: skip
+                          greedy: bool, max_steps: int = 8, retry: bool = True,
+                          sampled_retry: bool = False):  # fmt: skip
     """The employee's episodes ([B] batch) in the true env (non-strict, as the reference).
     The parameters are an argument of the jitted program, so calls with other parameters
     of the same shapes (before / after a training stage) compile once."""
-    run = _env_rollouts(models, tables, world, greedy, max_steps, retry)
+    run = _env_rollouts(models, tables, world, greedy, max_steps, retry, sampled_retry)
     return run(params, jax.random.split(key, seen.shape[0]), prev, state, seen, true)
 
 
 @cached_by_identity
-def _env_rollouts(models, tables, world, greedy, max_steps, retry):
+def _env_rollouts(models, tables, world, greedy, max_steps, retry, sampled_retry):
     transition = rollout.env_transition(world)
 
     def batch(params, keys, prev, state, seen, true):
@@ -124,7 +125,16 @@ def _env_rollouts(models, tables, world, greedy, max_steps, retry):
 
         def one(key, prev, state, seen, true):
             return rollout.employee_rollout(
-                key, employee, transition, state, prev, seen, true, max_steps, retry
+                key,
+                employee,
+                transition,
+                state,
+                prev,
+                seen,
+                true,
+                max_steps,
+                retry,
+                sampled_retry=sampled_retry,
             )
 
         return jax.vmap(one)(keys, prev, state, seen, true)

@@ -59,6 +59,14 @@ def rollout_width(config: ModelsConfig, *command_arrays) -> int:
     return command_width(n, config.employee.max_commands)
 
 
+def with_ewm_threshold(cem_config, budget, ewm_outputs):
+    """A CEM config whose world model accepts at the EWM stage's calibrated threshold
+    (when `budget.ewm.calibrate`; otherwise the config's own)."""
+    if not budget.ewm.calibrate:
+        return cem_config
+    return dataclasses.replace(cem_config, ewm_threshold=float(ewm_outputs["threshold"]))
+
+
 def restore_params(folder: str, training, vocabulary, seed: int):
     """The parameters of a finished training stage's last checkpoint."""
     target = jax.eval_shape(training.init, init_key(seed))

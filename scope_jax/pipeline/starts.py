@@ -21,7 +21,7 @@ from scope_jax.evaluation.games import agent_evaluate, as_task
 from scope_jax.evaluation.hierarchical import summarize
 from scope_jax.pipeline import metrics as M
 from scope_jax.pipeline.batches import subset
-from scope_jax.pipeline.budget import DECOMPOSITION, HELDOUT, Budget
+from scope_jax.pipeline.budget import DECOMPOSITION, HELDOUT, Budget, acting
 
 
 def phi0_starts(dataset: Dataset, world, n: int, seed: int, split_name: str = HELDOUT,
@@ -66,7 +66,7 @@ def employee_starts(starts_tuple) -> cem.Starts:
 
 
 def employee_subgoal_success(models, agent, tables, world, starts: cem.Starts, key,
-                             max_steps: int) -> dict:  # fmt: skip
+                             max_steps: int, sampled_retry: bool = False) -> dict:  # fmt: skip
     """Greedy employee episodes from `starts` in the true env: subgoal success & co."""
 
     def state_of(counts, goal, commands):
@@ -77,7 +77,8 @@ def employee_subgoal_success(models, agent, tables, world, starts: cem.Starts, k
     prev = make(starts.prev_counts, starts.goal, starts.commands)
     state = make(starts.counts, starts.goal, starts.commands)
     trace = M.employee_env_rollouts(models, agent, tables, world, prev, state, starts.seen,
-                                    starts.true, key, greedy=True, max_steps=max_steps)  # fmt: skip
+                                    starts.true, key, greedy=True, max_steps=max_steps,
+                                    sampled_retry=sampled_retry)  # fmt: skip
     steps = np.asarray(trace.steps)
     return {
         "starts": int(steps.shape[0]),
@@ -118,5 +119,5 @@ def split_tasks(dataset, split: str, world, n: int | None = None, seed: int = 0)
 def hierarchical_success(models, agent, world, tables, tasks: cem.TaskStarts, key, budget):
     """Greedy manager and employee in the true env on `tasks`: the paper's metrics."""
     evaluate = agent_evaluate(models, world, tables, budget.subgoal_budget, budget.rollout_steps,
-                              budget.decomposition)  # fmt: skip
+                              budget.decomposition, **acting(budget))  # fmt: skip
     return summarize(evaluate(agent, key, as_task(tasks)))

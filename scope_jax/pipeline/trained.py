@@ -13,7 +13,7 @@ from scope_jax import keys
 from scope_jax.agents import policies
 from scope_jax.errors import ConfigError
 from scope_jax.evaluation.games import evaluate_games, game_rows, load_games
-from scope_jax.pipeline.budget import Budget
+from scope_jax.pipeline.budget import Budget, acting
 from scope_jax.pipeline.graph import RESULT
 from scope_jax.pipeline.run import RUN_FILE, read_run, run_budget
 from scope_jax.pipeline.setup import agent_params, pipeline_config, rollout_models, rollout_width
@@ -43,7 +43,7 @@ def trained_agent(config, dataset, out: str, seed: int, budget: Budget) -> polic
                          progress=False)  # fmt: skip
     outputs = {name: r.outputs for name, r in results.items()}
     return agent_params(
-        outputs["autoencoder"], outputs["ewm"], outputs["latents"],
+        outputs["autoencoder"], outputs["ewm"]["params"], outputs["latents"],
         employee=outputs["employee_cem"], manager=outputs["manager_cem"],
     )  # fmt: skip
 
@@ -102,7 +102,7 @@ def evaluate_file(run: TrainedRun, path: str, key_seed: int = 0):
     b = run.budget
     summary, trace = evaluate_games(models, run.agent, world, tokenizer.tables, task, key,
                                     b.subgoal_budget, b.rollout_steps,
-                                    decomposition=b.decomposition)  # fmt: skip
+                                    decomposition=b.decomposition, **acting(b))  # fmt: skip
     rows = game_rows(trace, meta)
     if all("adapt_gpt35_success" in m for m in meta):
         summary["adapt_gpt35_success"] = float(np.mean([m["adapt_gpt35_success"] for m in meta]))
