@@ -1,12 +1,17 @@
-"""Every random key and seed of the pipeline, derived from (run seed, stage, purpose).
+"""Every random key and seed of the pipeline, derived by name from (run seed, stage, purpose).
 
     seed_for(seed, "ewm", TRAIN)          -> int: the EWM's data order, init and dropout
     key_for(seed, "evaluation", MEASURE)  -> key: the evaluation's rollouts
 
-Callers name what a key is for; none computes an offset.
+The integer is the first 31 bits of a BLAKE2b hash of "seed/stage/purpose", so a key
+depends only on those three names: adding, removing or reordering stages changes no other
+stage's randomness, and two purposes of one stage never share a key.  Callers name what a
+key is for; none computes an offset.
 """
 
 from __future__ import annotations
+
+import hashlib
 
 import jax
 
@@ -17,27 +22,14 @@ HELDOUT = "heldout"  # which held-out rows / starts / games a figure is measured
 CEM_ITERATIONS = "cem_iterations"  # the base key of CEM iteration i (fold_in(base, i))
 RANDOM_ACTIONS = "random_actions"  # the latent cache's one random action per Φ row
 
-# The order of the stage list before keys were named: the numbering this module still
-# reproduces, so that the move to named stages changed no figure.
-_ORDER = ("autoencoder", "latents", "ewm", "employee", "employee_cem", "manager",
-          "manager_cem", "evaluation")  # fmt: skip
-
 
 def seed_for(seed: int, stage: str, purpose: str) -> int:
-    """An integer seed (for `training.fit` and `jax.random.key`)."""
-    if purpose == TRAIN:
-        return int(seed) * len(_ORDER) + _ORDER.index(stage)
-    if purpose == HELDOUT:
-        return int(seed)
-    raise ValueError(f"no integer seed for purpose {purpose!r}")
+    """An integer seed in [0, 2**31) (for `training.fit` and `jax.random.key`)."""
+    text = f"{int(seed)}/{stage}/{purpose}".encode()
+    digest = hashlib.blake2b(text, digest_size=8).digest()
+    return int.from_bytes(digest, "little") & 0x7FFFFFFF
 
 
 def key_for(seed: int, stage: str, purpose: str) -> jax.Array:
     """A PRNG key."""
-    if purpose == MEASURE:
-        return jax.random.fold_in(jax.random.key(int(seed)), 100 + _ORDER.index(stage))
-    if purpose == RANDOM_ACTIONS:
-        return jax.random.fold_in(jax.random.key(int(seed)), _ORDER.index(stage))
-    if purpose == CEM_ITERATIONS:
-        return jax.random.fold_in(jax.random.key(seed_for(seed, stage, TRAIN)), 7919)
     return jax.random.key(seed_for(seed, stage, purpose))

@@ -160,7 +160,7 @@ def test_a_reached_subgoal_is_kept_by_the_reverting_mwm(world, tokenizer, stick)
 
 @pytest.fixture(scope="module")
 def small(tokenizer, world):
-    models, agent, starts, task_starts = small_setup(tokenizer, world, "tiny", 2)
+    models, agent, starts, task_starts = small_setup(tokenizer, world, "smoke", 2)
     return models, agent, starts, task_starts, tokenizer.tables
 
 
