@@ -1,0 +1,327 @@
+"""TextCraft behind the gymnax interface, so that JAX RL libraries (rejax, PureJaxRL,
+Stoix) train on it as on any gymnax environment.
+
+It wraps the pure game: `scope_jax.env.core.reset` / `step` do every transition and the
+tasks come from `scope_jax.env.tasks`; this module adds only the discrete action set,
+the observation vector and the task pool a reset draws from.
+
+Actions are `Discrete(M + G)`:
+
+* `a < M`: craft the recipe of command slot `a` as the command writes it, its inputs in
+  the recipe's order and counts. A tag input ("planks") is written as one held member of
+  the tag, the way the reference accepts it: a member held in at least the slot's count
+  (the most held such member, then the lowest item index), else the most held member (the
+  craft then fails for missing items, whichever member is named);
+* `M <= a < M + G`: get action `a - M`: `get N x` for the task's j-th gettable item named
+  in its commands (first appearance, command slot order), N = how many of x the planner's
+  recipe choice needs for one goal from an empty inventory (so that every plan the planner
+  finds is this many actions, tested on every goal);
+* an empty slot (and any out-of-range index) is `inventory`: a valid action that changes
+  nothing. `info["action_mask"]` (and the observation's tail with `mask_in_obs`) is True
+  exactly for the actions that would succeed now: filled craft slots whose inputs are
+  held, and filled get slots.
+
+Resets draw a task uniformly from `params.pool` (`make_params`: the reference's
+`reset(seed=s)` tasks for a range of seeds, or a task file), so a reset is a gather and
+gymnax's auto-reset, which computes a reset every step, stays cheap.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from gymnax.environments import environment, spaces
+
+from scope_jax.env import core
+from scope_jax.env.types import Action, ActionKind, Outcome, Task
+from scope_jax.gymnax.types import EnvParams, EnvState, ObsLayout, TaskPool
+from scope_jax.planning.planner import NODE_BASE, expand, prepare_plan
+from scope_jax.world.compiled import MAX_INPUTS, SLOT_EMPTY, SLOT_ITEM, SLOT_TAG, World
+
+
+def _tag_members(world: World) -> np.ndarray:
+    """[T, P] item indices of each tag's members, ascending, -1 padded."""
+    item_tag = np.asarray(world.item_tag)
+    n_tags = int(item_tag.max()) + 1 if (item_tag >= 0).any() else 1
+    rows = [np.flatnonzero(item_tag == t) for t in range(n_tags)]
+    out = np.full((n_tags, max(1, max(len(r) for r in rows))), -1, np.int32)
+    for t, r in enumerate(rows):
+        out[t, : len(r)] = r
+    return out
+
+
+def get_slot_bound(world: World) -> int:
+    """An upper bound on the gettable items a sampled task's commands name: the goal's
+    tree commands' items plus the largest numbers of new ones that `MAX_DISTRACTORS`
+    distractors of its pool can add."""
+    from scope_jax.world.compiled import MAX_DISTRACTORS
+
+    kind = np.asarray(world.recipe_input_kind)
+    index = np.asarray(world.recipe_input_index)
+    gettable = np.asarray(world.gettable)
+    recipe = np.asarray(world.command_recipe)
+    named = [
+        {int(x) for x, k in zip(index[r], kind[r], strict=True) if k == SLOT_ITEM and gettable[x]}
+        for r in recipe
+    ]
+    tree, pool = np.asarray(world.goal_tree), np.asarray(world.goal_pool)
+    bound = 0
+    for g in range(tree.shape[0]):
+        base = set().union(*(named[c] for c in np.flatnonzero(tree[g])))
+        extra = sorted((len(named[c] - base) for c in np.flatnonzero(pool[g])), reverse=True)
+        bound = max(bound, len(base) + sum(extra[:MAX_DISTRACTORS]))
+    return bound
+
+
+def get_table(world: World, task: Task, n_get: int):
+    """The task's get actions: ([G] items, [G] counts, number of named gettable items).
+
+    Items: the gettable items the commands name as inputs, in first appearance order.
+    Counts: the total the planner's chosen recipes need of the item for one goal from the
+    empty inventory (the amount the planner's single `get` of it takes), 1 for an item
+    the plan does not use, 0 in empty slots."""
+    n_items = world.n_items
+    m = task.commands.shape[0]
+    valid = (jnp.arange(m) < task.n_commands) & (task.commands >= 0)
+    recipe = world.command_recipe[jnp.maximum(task.commands, 0)]
+    kind, index = world.recipe_input_kind[recipe], world.recipe_input_index[recipe]
+    named = valid[:, None] & (kind == SLOT_ITEM) & world.gettable[jnp.maximum(index, 0)]
+    candidate = jnp.where(named, index, -1).reshape(-1)
+    position = jnp.arange(candidate.shape[0], dtype=jnp.int32)
+    first = jnp.full(n_items + 1, candidate.shape[0], jnp.int32)
+    first = first.at[jnp.where(candidate >= 0, candidate, n_items)].min(position)
+    keep = (candidate >= 0) & (first[jnp.maximum(candidate, 0)] == position)
+    (at,) = jnp.nonzero(keep, size=n_get, fill_value=-1)
+    items = jnp.where(at >= 0, candidate[jnp.maximum(at, 0)], -1).astype(jnp.int32)
+
+    plan = prepare_plan(world, task)
+    deficit = expand(plan, core.reset(world, task)).deficit
+    base = plan.kind == NODE_BASE
+    need = (
+        jnp.zeros(n_items + 1, jnp.int32)
+        .at[jnp.where(base, plan.item, n_items)]
+        .add(jnp.where(base, deficit, 0))
+    )
+    counts = jnp.where(items >= 0, jnp.maximum(need[jnp.maximum(items, 0)], 1), 0)
+    return items, counts.astype(jnp.int32), keep.sum().astype(jnp.int32)
+
+
+class TextCraft(environment.Environment):
+    """TextCraft as a gymnax `Environment` (see the module doc for actions and resets,
+    `scope_jax.gymnax.types` for the observation layout).
+
+    `mask_in_obs` (static) appends the action mask to the observation, for policies that
+    read it there (a masked PPO reads its logits' mask from the observation's tail)."""
+
+    def __init__(self, world: World | None = None, n_get: int | None = None,
+                 mask_in_obs: bool = False):  # fmt: skip
+        from scope_jax.world.compiled import default_world
+
+        super().__init__()
+        self.world = default_world() if world is None else world
+        self.n_slots = self.world.max_commands
+        self.n_get = get_slot_bound(self.world) if n_get is None else int(n_get)
+        self.mask_in_obs = bool(mask_in_obs)
+        self.members = jnp.asarray(_tag_members(self.world))
+        self.layout = ObsLayout(self.world.n_items, self.n_slots, self.n_get, self.num_actions,
+                                self.mask_in_obs)  # fmt: skip
+
+    # ------------------------------------------------------------------ gymnax API
+    @property
+    def name(self) -> str:
+        return "TextCraft-v0"
+
+    @property
+    def num_actions(self) -> int:
+        return self.n_slots + self.n_get
+
+    @property
+    def default_params(self) -> EnvParams:
+        return make_params(self)
+
+    def action_space(self, params: EnvParams | None = None) -> spaces.Discrete:
+        return spaces.Discrete(self.num_actions)
+
+    def observation_space(self, params: EnvParams | None = None) -> spaces.Box:
+        return spaces.Box(-1.0, float(2**31 - 1), (self.layout.size,), jnp.float32)
+
+    @functools.partial(jax.jit, static_argnames=("self",))
+    def step(self, key, state, action, params=None):
+        """gymnax's step (transition, then auto-reset on `done`), with the action mask of
+        the state it returns (after an auto-reset: the new episode's) in `info`."""
+        obs, state, reward, done, info = super().step(key, state, action, params)
+        return obs, state, reward, done, info | {"action_mask": self.action_mask(state)}
+
+    def reset_env(self, key, params: EnvParams):
+        pool = params.pool
+        pick = jax.random.randint(key, (), 0, pool.get_item.shape[0])
+        task = jax.tree.map(lambda x: x[pick], pool.task)
+        state = EnvState(
+            core=core.reset(self.world, task),
+            get_item=pool.get_item[pick],
+            get_count=pool.get_count[pick],
+            time=jnp.int32(0),
+        )
+        return self.get_obs(state), state
+
+    def step_env(self, key, state: EnvState, action, params: EnvParams):
+        new_core, result = core.step(self.world, state.core, self.decode(state, action))
+        crafted = result.outcome == Outcome.CRAFTED
+        reward = result.reward + params.craft_bonus * (crafted & ~result.terminated)
+        state = state.replace(core=new_core, time=state.time + 1)
+        done = result.terminated | (state.time >= params.max_steps_in_episode)
+        info = {"outcome": result.outcome, "solved": result.terminated,
+                "discount": self.discount(state, params)}  # fmt: skip
+        return jax.lax.stop_gradient(self.get_obs(state)), state, reward, done, info
+
+    def is_terminal(self, state: EnvState, params: EnvParams):
+        return state.core.done | (state.time >= params.max_steps_in_episode)
+
+    def get_obs(self, state: EnvState, params=None, key=None):
+        s, task = state.core, state.core.task
+        filled = (jnp.arange(self.n_slots) < task.n_commands) & (task.commands >= 0)
+        parts = [
+            s.counts,
+            jax.nn.one_hot(task.goal, self.world.n_items),
+            task.commands,
+            filled,
+            state.get_item,
+            state.get_count,
+        ]
+        if self.mask_in_obs:
+            parts.append(self.action_mask(state))
+        return jnp.concatenate([jnp.asarray(p, jnp.float32) for p in parts])
+
+    # ------------------------------------------------------------------ actions
+    def decode(self, state: EnvState, action) -> Action:
+        """The structured action a discrete action stands for in `state`."""
+        world, task = self.world, state.core.task
+        a = jnp.asarray(action, jnp.int32)
+        is_craft = (a >= 0) & (a < self.n_slots)
+        m = jnp.clip(a, 0, self.n_slots - 1)
+        j = jnp.clip(a - self.n_slots, 0, self.n_get - 1)
+        command = task.commands[m]
+        craft_ok = is_craft & (m < task.n_commands) & (command >= 0)
+        get_ok = (a >= self.n_slots) & (a < self.num_actions) & (state.get_item[j] >= 0)
+
+        recipe = world.command_recipe[jnp.maximum(command, 0)]
+        kind = world.recipe_input_kind[recipe]
+        index = world.recipe_input_index[recipe]
+        count = world.recipe_input_count[recipe]
+        members = self.members[jnp.where(kind == SLOT_TAG, index, 0)]  # [K, P]
+        held = self._held(state.core, members)
+        enough = held >= count[:, None]
+        pick = jnp.where(
+            jnp.any(enough, axis=1),
+            jnp.argmax(jnp.where(enough, held, -1), axis=1),
+            jnp.argmax(held, axis=1),
+        )
+        member = jnp.take_along_axis(members, pick[:, None], axis=1)[:, 0]
+        inputs = jnp.select([kind == SLOT_ITEM, kind == SLOT_TAG], [index, member], -1)
+        n_inputs = jnp.sum(kind != SLOT_EMPTY).astype(jnp.int32)
+
+        kind_out = jnp.select([craft_ok, get_ok], [ActionKind.CRAFT, ActionKind.GET],
+                              ActionKind.INVENTORY)  # fmt: skip
+        none = jnp.full(MAX_INPUTS, -1, jnp.int32)
+        return Action(
+            kind=kind_out.astype(jnp.int32),
+            item=jnp.select([craft_ok, get_ok], [world.recipe_output[recipe],
+                                                 state.get_item[j]], -1).astype(jnp.int32),
+            count=jnp.select([craft_ok, get_ok], [world.recipe_output_count[recipe],
+                                                  state.get_count[j]], 0).astype(jnp.int32),
+            inputs=jnp.where(craft_ok, inputs, none).astype(jnp.int32),
+            input_counts=jnp.where(craft_ok, count, 0).astype(jnp.int32),
+            n_inputs=jnp.where(craft_ok, n_inputs, 0),
+            bad_input=jnp.int32(-1),
+        )  # fmt: skip
+
+    def action_mask(self, state: EnvState) -> jnp.ndarray:
+        """[K] bool: the actions that succeed from `state` (see the module doc)."""
+        world, s = self.world, state.core
+        task = s.task
+        filled = (jnp.arange(self.n_slots) < task.n_commands) & (task.commands >= 0)
+        recipe = world.command_recipe[jnp.maximum(task.commands, 0)]
+        kind = world.recipe_input_kind[recipe]  # [M, K]
+        index = jnp.maximum(world.recipe_input_index[recipe], 0)
+        count = world.recipe_input_count[recipe]
+        held = jnp.where(s.present, s.counts, -1)
+        # A tag slot is satisfiable iff its most held member covers the count.
+        tag_best = jax.ops.segment_max(
+            held, jnp.where(world.item_tag >= 0, world.item_tag, self.members.shape[0]),
+            num_segments=self.members.shape[0] + 1,
+        )  # fmt: skip
+        have = jnp.select(
+            [kind == SLOT_ITEM, kind == SLOT_TAG],
+            [held[index] >= count, tag_best[jnp.minimum(index, self.members.shape[0])] >= count],
+            True,
+        )
+        craft = filled & jnp.all(have, axis=1)
+        return jnp.concatenate([craft, state.get_item >= 0])
+
+    @staticmethod
+    def _held(s, items):
+        """Counts of `items` (any shape, -1 = none) as the craft check reads them: -1 for
+        an item that is not held at all."""
+        safe = jnp.maximum(items, 0)
+        return jnp.where((items >= 0) & s.present[safe], s.counts[safe], -1)
+
+    # ------------------------------------------------------------------ views
+    def token_view(self, state: EnvState, length: int = 64) -> dict:
+        """The JAX renderer's tokens of the state, for text policies: `inventory` [length],
+        `goal` [length], `commands` [M, length] (empty slots all PAD)."""
+        from scope_jax.text import render
+        from scope_jax.text.tokenizer import PAD, default_tokenizer
+
+        tables = default_tokenizer().tables
+        task = state.core.task
+        commands = jax.vmap(lambda c: render.render_command(tables, jnp.maximum(c, 0), length))(
+            task.commands
+        )
+        filled = (jnp.arange(self.n_slots) < task.n_commands) & (task.commands >= 0)
+        return {
+            "inventory": render.render_counts(tables, state.core.counts, length),
+            "goal": render.render_goal(tables, task.goal, length),
+            "commands": jnp.where(filled[:, None], commands, PAD),
+        }
+
+
+def pool_from_tasks(env: TextCraft, tasks: Task) -> TaskPool:
+    """A pool of batched `tasks` with their get actions; raises `ConfigError` naming the
+    first task whose commands name more gettable items than the env has get slots."""
+    from scope_jax.errors import ConfigError
+
+    items, counts, n_named = jax.jit(
+        jax.vmap(lambda t: get_table(env.world, t, env.n_get))
+    )(tasks)  # fmt: skip
+    n_named = np.asarray(n_named)
+    if (n_named > env.n_get).any():
+        bad = int(np.argmax(n_named > env.n_get))
+        raise ConfigError(f"task {bad}: its commands name {int(n_named[bad])} gettable items, "
+                          f"more than the env's {env.n_get} get slots")  # fmt: skip
+    return TaskPool(task=tasks, get_item=items, get_count=counts)
+
+
+def reference_tasks(world: World, seeds) -> Task:
+    """The tasks the reference's `reset(seed=s)` gives, for each of `seeds`."""
+    from scope_jax.env.tasks import goal_index_for_seed, sample_task
+
+    def one(seed):
+        return sample_task(jax.random.key(seed), world, goal_index_for_seed(world, seed))
+
+    return jax.jit(jax.vmap(one))(jnp.asarray(seeds, jnp.int32))
+
+
+def make_params(env: TextCraft, tasks: Task | None = None, n_tasks: int = 4096,
+                first_seed: int = 0, max_steps: int = 80,
+                craft_bonus: float = 0.0) -> EnvParams:  # fmt: skip
+    """Env params whose resets draw from `tasks` (batched `Task`, e.g. a loaded task
+    file's `stack`), or by default from the reference's tasks for seeds
+    `first_seed .. first_seed + n_tasks - 1` (each goal equally often, distractors drawn as
+    the reference draws them)."""
+    if tasks is None:
+        tasks = reference_tasks(env.world, np.arange(first_seed, first_seed + n_tasks))
+    return EnvParams(pool=pool_from_tasks(env, tasks), max_steps_in_episode=int(max_steps),
+                     craft_bonus=float(craft_bonus))  # fmt: skip

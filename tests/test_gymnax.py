@@ -1,0 +1,213 @@
+"""The gymnax view of TextCraft: the same game as `core.step`, every planner plan
+expressible in its discrete actions, auto-reset, spaces, the action mask, no retrace."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from scope_jax.env import core
+from scope_jax.env.types import Outcome
+from scope_jax.gymnax import TextCraft, make, make_params
+from scope_jax.planning.planner import action_to_text, plan_action, prepare_plan
+from scope_jax.world.compiled import default_book
+
+STEPS = 40  # the planner solves every goal in at most 27 steps
+
+
+@pytest.fixture(scope="module")
+def env_all():
+    """The env, and params over the reference's tasks for seeds 0..396 (every goal once)."""
+    env = TextCraft()
+    return env, make_params(env, n_tasks=env.world.n_goals)
+
+
+def _task_state(env, params, i):
+    pool = params.pool
+    task = jax.tree.map(lambda x: x[i], pool.task)
+    from scope_jax.gymnax.types import EnvState
+
+    return EnvState(core=core.reset(env.world, task), get_item=pool.get_item[i],
+                    get_count=pool.get_count[i], time=jnp.int32(0))  # fmt: skip
+
+
+def _same(a, b):
+    pairs = zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True)
+    return jnp.all(jnp.stack([jnp.all(x == y) for x, y in pairs]))
+
+
+@pytest.fixture(scope="module")
+def planner_streams(env_all):
+    """For every goal: the planner's rollout, each action matched to the discrete action
+    that decodes to exactly it, stepped both ways."""
+    env, params = env_all
+    world, k = env.world, env.num_actions
+
+    def episode(i):
+        start = _task_state(env, params, i)
+        plan = prepare_plan(world, start.core.task)
+
+        def body(carry, _):
+            gym, ref = carry
+            wanted = plan_action(world, plan, ref)
+            decoded = jax.vmap(lambda a: env.decode(gym, a))(jnp.arange(k))
+            match = jax.vmap(lambda d: _same(d, wanted))(decoded)
+            index = jnp.argmax(match)
+            active = ~ref.done
+            ref_next, result = core.step(world, ref, wanted)
+            _, gym_next, reward, _, _ = env.step_env(jax.random.key(0), gym, index, params)
+            same = _same(gym_next.core, ref_next) & (reward == result.reward)
+
+            def keep(new, old):
+                return jax.tree.map(lambda a, b: jnp.where(active, a, b), new, old)
+
+            return (keep(gym_next, gym), keep(ref_next, ref)), (active, jnp.any(match), same, index)
+
+        (gym, ref), out = jax.lax.scan(body, (start, start.core), None, length=STEPS)
+        return ref.done, out
+
+    solved, (active, found, same, index) = jax.jit(jax.vmap(episode))(
+        jnp.arange(env.world.n_goals)
+    )  # fmt: skip
+    return tuple(np.asarray(x) for x in (solved, active, found, same, index))
+
+
+def test_every_planner_plan_is_expressible_on_every_goal(planner_streams):
+    solved, active, found, same, _ = planner_streams
+    assert solved.all(), np.flatnonzero(~solved)
+    missing = active & ~found
+    assert not missing.any(), f"goals whose planner action has no discrete action: " \
+                              f"{sorted(set(np.nonzero(missing)[0].tolist()))}"  # fmt: skip
+
+
+def test_planner_stream_transitions_equal_core_step(planner_streams):
+    _, active, _, same, _ = planner_streams
+    assert (same | ~active).all()
+
+
+def test_random_streams_equal_core_step_and_mask_says_success(env_all):
+    """Random actions through gymnax's `step` (with auto-reset): each transition is
+    `core.step` of the decoded action, a reset follows `done`, and the mask held before
+    the step says exactly whether the step succeeded (got or crafted)."""
+    env, params = env_all
+    world = env.world
+
+    def body(carry, key):
+        state, mask = carry
+        k_act, k_step = jax.random.split(key)
+        action = jax.random.randint(k_act, (), 0, env.num_actions)
+        ref, result = core.step(world, state.core, env.decode(state, action))
+        obs, new, reward, done, info = env.step(k_step, state, action, params)
+        stepped = state.replace(core=ref, time=state.time + 1)
+        _, reset_state = env.reset_env(jax.random.split(k_step)[1], params)
+        expected = jax.tree.map(lambda r, s: jnp.where(done, r, s), reset_state, stepped)
+        ok = _same(new, expected) & (reward == result.reward) & (info["outcome"] == result.outcome)
+        succeeded = (result.outcome == Outcome.GOT) | (result.outcome == Outcome.CRAFTED)
+        mask_ok = mask[action] == succeeded
+        obs_ok = jnp.all(obs == env.get_obs(new))
+        return (new, info["action_mask"]), (ok, mask_ok, obs_ok, done, result.outcome)
+
+    def run(key):
+        k0, k1 = jax.random.split(key)
+        _, state = env.reset(k0, params)
+        _, out = jax.lax.scan(body, (state, env.action_mask(state)), jax.random.split(k1, 120))
+        return out
+
+    ok, mask_ok, obs_ok, done, outcome = (
+        np.asarray(x) for x in jax.jit(jax.vmap(run))(jax.random.split(jax.random.key(1), 64))
+    )  # fmt: skip
+    assert ok.all() and obs_ok.all()
+    assert mask_ok.all()
+    assert done.any()  # time limits at least: resets were exercised
+    assert (outcome == Outcome.CRAFTED).any() and (outcome == Outcome.MISSING_ITEMS).any()
+
+
+def test_planner_episode_replayed_as_text_has_the_same_outcome(env_all, planner_streams):
+    """The discrete actions of planner episodes, written out as action strings, played
+    through `TextCraftEnv`: same rewards, the goal crafted at the same step, same
+    final inventory."""
+    from scope_jax import TextCraftEnv
+    from scope_jax.env.tasks import task_commands, task_goal_name
+
+    env, params = env_all
+    book = default_book()
+    _, active, _, _, index = planner_streams
+    text_env = TextCraftEnv()
+    step = jax.jit(lambda s, a: env.step_env(jax.random.key(0), s, a, params))
+    for i in (0, 150, 396):  # a shallow, a middle and a deep goal
+        state = _task_state(env, params, i)
+        task = state.core.task
+        text_env.reset(options={"goal": task_goal_name(book, task),
+                                "commands": task_commands(book, task)})  # fmt: skip
+        for t in np.flatnonzero(active[i]):
+            text = action_to_text(book, env.decode(state, int(index[i, t])))
+            _, reward, terminated, _, _ = text_env.step(text)
+            _, state, gym_reward, _, info = step(state, int(index[i, t]))
+            assert reward == float(gym_reward) and terminated == bool(info["solved"]), (i, t)
+        assert terminated
+        counts = np.zeros(env.world.n_items, np.int64)
+        for item, amount in text_env.inventory.items():
+            counts[book.items.index(item)] = amount
+        assert (counts == np.asarray(state.core.counts)).all()
+
+
+def test_spaces_sample_valid_shapes(env_all):
+    env, params = env_all
+    keys = jax.random.split(jax.random.key(2), 32)
+    actions = jax.vmap(env.action_space(params).sample)(keys)
+    assert actions.shape == (32,) and (actions >= 0).all() and (actions < env.num_actions).all()
+    obs, _ = jax.vmap(env.reset, in_axes=(0, None))(keys, params)
+    space = env.observation_space(params)
+    assert obs.shape == (32, *space.shape) and space.sample(keys[0]).shape == space.shape
+    assert bool(jax.vmap(space.contains)(obs).all())
+
+
+def test_observation_fields_follow_the_layout(env_all):
+    env, params = env_all
+    obs, state = env.reset(jax.random.key(3), params)
+    f = {name: np.asarray(obs[s]) for name, s in env.layout.slices().items()}
+    task = state.core.task
+    assert f["goal"].argmax() == int(task.goal) and f["goal"].sum() == 1
+    assert (f["commands"] == np.asarray(task.commands)).all()
+    assert f["filled"].sum() == int(task.n_commands)
+    assert (f["get_item"] == np.asarray(state.get_item)).all() and not f["counts"].any()
+    masked = TextCraft(mask_in_obs=True)
+    obs_m, state_m = masked.reset(jax.random.key(3), params)
+    tail = np.asarray(obs_m[masked.layout.slices()["mask"]])
+    assert (tail == np.asarray(masked.action_mask(state_m))).all()
+
+
+def test_no_retrace_under_jit(env_all):
+    env, params = env_all
+    traces = {"step": 0}
+
+    def step(key, state, action):
+        traces["step"] += 1
+        return env.step(key, state, action, params)
+
+    jitted = jax.jit(step)
+    _, state = env.reset(jax.random.key(4), params)
+    for a in range(5):
+        _, state, _, _, _ = jitted(jax.random.key(a), state, jnp.int32(a))
+    assert traces["step"] == 1
+
+
+def test_make_names_the_bad_id():
+    from scope_jax.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="TextCraft-v9"):
+        make("TextCraft-v9")
+
+
+def test_token_view_renders_the_goal(env_all):
+    from scope_jax.text import render
+    from scope_jax.text.tokenizer import default_tokenizer
+
+    env, params = env_all
+    _, state = env.reset(jax.random.key(5), params)
+    view = env.token_view(state, 32)
+    expected = render.render_goal(default_tokenizer().tables, state.core.task.goal, 32)
+    assert (np.asarray(view["goal"]) == np.asarray(expected)).all()
+    assert view["commands"].shape == (env.n_slots, 32) and not np.asarray(view["inventory"]).any()
