@@ -9,7 +9,9 @@ Rows, each on the generated test split and on ADaPT's 200 games:
     autoencoder and EWM (`experiments/common.py`);
   * SCOPE without manager RL: the hand run's employee (after its CEM), guided by the
     hand-engineered subgoal sequence of a validation trajectory with the game's goal;
-  * the planner (the ceiling) and a random agent (the floor), same games and budgets.
+  * the planner (the ceiling) and a random agent (the floor), same games and budgets;
+  * flat PPO with and without the action mask, read from experiments/ppo_flat.py's
+    result file when it is there (`ppo_flat_<preset>.json`).
 Mean +- std over the seeds that finished (n is given per row).  Output:
 experiments/results/table1_<preset>.{json,md}.
 """
@@ -35,7 +37,10 @@ ROWS = (  # (key, label, paper success)
     ("flat", "non-hierarchical", 0.28),
     ("oracle", "oracle: the planner (ceiling)", None),
     ("random", "random agent (floor)", None),
+    ("ppo", "flat PPO (rejax), no action mask", None),
+    ("ppo-masked", "flat PPO (rejax), with the action mask", None),
 )
+PPO_VARIANTS = {"ppo": "plain", "ppo-masked": "masked"}  # row -> experiments/ppo_flat.py's
 TRAINED = ("llm", "hand", "flat")
 ADAPT_ROWS = (("ADaPT GPT-3.5", 0.52), ("ADaPT GPT-4o", 0.58), ("ADaPT Mistral Small 3", 0.58),
               ("ADaPT GPT-4o mini", 0.43))  # fmt: skip
@@ -92,6 +97,17 @@ def baseline_rows(root: str, preset: str, seed: int) -> dict:
     with open(path, "w") as fp:
         json.dump(rows, fp, indent=2, sort_keys=True)
     return rows
+
+
+def ppo_rows(results: str, preset: str, seed: int) -> dict:
+    """{row: {set: summary}} of `experiments/ppo_flat.py`'s result for one seed, if any."""
+    path = os.path.join(results, f"ppo_flat_{preset}.json")
+    if not os.path.exists(path):
+        return {}
+    with open(path) as fp:
+        variants = json.load(fp)["variants"]
+    return {row: variants[v]["per_seed"][str(seed)] for row, v in PPO_VARIANTS.items()
+            if str(seed) in variants.get(v, {}).get("per_seed", {})}  # fmt: skip
 
 
 def seed_rows(root: str, preset: str, seed: int, train: bool, progress: bool) -> dict | None:
@@ -216,7 +232,7 @@ def main(argv=None) -> int:
         if rows is None:
             print(f"seed {seed}: runs not finished, left out", file=sys.stderr)
             continue
-        per_seed[seed] = rows
+        per_seed[seed] = rows | ppo_rows(args.results, args.preset, seed)
     if not per_seed:
         print("no seed has finished runs: nothing to tabulate", file=sys.stderr)
         return 1

@@ -177,3 +177,18 @@ def test_fig4_draws_each_variant_over_its_seeds_and_nothing_without_runs(tmp_pat
     assert mean == pytest.approx([0.3, 0.4]) and std == pytest.approx([0.0, 0.05])
     assert path == str(results / "fig4_manager_rl_smoke.png")
     assert np.ptp(plt.imread(path)) > 0
+
+
+def test_table1_reads_the_ppo_rows_of_ppo_flat(tmp_path):
+    root, results = tmp_path / "runs", tmp_path / "results"
+    _write_seed(root, 0)
+    os.makedirs(results)
+    variants = {v: {"per_seed": {"0": _sets(t, a)}} for v, (t, a) in
+                (("plain", (0.01, 0.02)), ("masked", (0.11, 0.12)))}  # fmt: skip
+    (results / "ppo_flat_smoke.json").write_text(json.dumps({"variants": variants}))
+    argv = ["--preset", "smoke", "--seeds", "0", "--no-train", "--root", str(root),
+            "--results", str(results), "--quiet"]  # fmt: skip
+    assert table1.main(argv) == 0
+    table = (results / "table1_smoke.md").read_text()
+    assert "| flat PPO (rejax), no action mask | 0.010 (n=1) | 0.020 (n=1) | - |" in table
+    assert "| flat PPO (rejax), with the action mask | 0.110 (n=1) | 0.120 (n=1) | - |" in table

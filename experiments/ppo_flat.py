@@ -1,0 +1,352 @@
+"""Flat PPO on TextCraft: rejax's PPO on the gymnax env, the baseline a JAX RL user tries
+first, with and without the action mask.
+
+    python experiments/ppo_flat.py --preset cpu        # <= 30 min on 2 CPU cores
+
+Each variant is one program: `jax.vmap(PPO.train)` over three seeds. Training draws
+tasks from the reference's `reset(seed=s)` tasks for seeds 10_000.. (each goal equally
+often). Evaluation: the greedy policy (argmax of the, possibly masked, logits) for the
+same step budget as Table 1's planner and random rows (subgoal budget x employee steps =
+80 env steps), on the test split and on ADaPT's 200 games; success, mean env steps and
+invalid-action rate as in Table 1, and success split by the planner's plan length.
+
+The test split is the cpu pipeline run's (`<root>/cpu/seed<k>/llm/data`, k = 0) when that
+dataset exists; otherwise `--test-games` reference tasks for seeds 1_000_000.. (sampled
+the way the pipeline's generator samples its task instances; the JSON says which).
+
+The mask: rejax's PPO has no action-mask input, so the masked variant uses the env's
+`mask_in_obs` (the mask is the observation's tail) and a `DiscretePolicy` subclass that
+sets masked logits to -1e9, handed to PPO through a three-line `create_agent` override.
+
+Output: experiments/results/ppo_flat_<preset>.{json,md} and ppo_flat_<preset>.png (the
+learning curve: rejax's periodic evaluation, mean return = success rate of sampled
+actions on 128 training-pool episodes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import common  # noqa: E402
+
+PRESETS = {  # total_timesteps per seed and the PPO settings that differ from rejax's
+    "smoke": dict(
+        total_timesteps=8192,
+        num_envs=16,
+        num_steps=64,
+        eval_freq=4096,
+        num_epochs=2,
+        num_minibatches=4,
+    ),
+    "cpu": dict(
+        total_timesteps=524_288,
+        num_envs=64,
+        num_steps=64,
+        eval_freq=65_536,
+        num_epochs=4,
+        num_minibatches=8,
+    ),
+}
+SEEDS = (0, 1, 2)
+BUDGET = 80  # Table 1's step budget: subgoal_budget (10) x rollout_steps (8)
+PLAN_BINS = ((1, 4), (5, 8), (9, 16), (17, BUDGET))  # planner steps, inclusive
+VARIANTS = ("plain", "masked")
+
+
+def masked_ppo():
+    """rejax's PPO whose policy cannot pick an action the observation's tail masks."""
+    import distrax
+    import jax.numpy as jnp
+    from rejax import PPO
+    from rejax.networks import DiscretePolicy
+
+    class MaskedPolicy(DiscretePolicy):
+        def _action_dist(self, obs):
+            logits = self.action_logits(self.features(obs))
+            mask = obs[..., -self.action_dim :] > 0.5
+            return distrax.Categorical(logits=jnp.where(mask, logits, -1e9))
+
+    class MaskedPPO(PPO):
+        @classmethod
+        def create_agent(cls, config, env, env_params):
+            agent = super().create_agent(config, env, env_params)
+            a = agent["actor"]
+            agent["actor"] = MaskedPolicy(a.action_dim, a.hidden_layer_sizes, a.activation)
+            return agent
+
+    return MaskedPPO
+
+
+def greedy_rollouts(env, algo, actor_params, pool, budget: int):
+    """Greedy episodes of one policy on every task of `pool`: (solved, steps, invalid)."""
+    import jax
+    import jax.numpy as jnp
+
+    from scope_jax.env import core
+    from scope_jax.gymnax import EnvState
+
+    def logits(obs):
+        return algo.actor.apply(actor_params, obs[None], method=lambda m, o: m._action_dist(o))
+
+    def episode(task, get_item, get_count):
+        state = EnvState(core.reset(env.world, task), get_item, get_count, jnp.int32(0))
+
+        def body(carry, _):
+            state, steps, invalid = carry
+            live = ~state.core.done
+            action = jnp.argmax(logits(env.get_obs(state)).logits[0])
+            new, result = core.step(env.world, state.core, env.decode(state, action))
+            state = state.replace(
+                core=jax.tree.map(lambda a, b: jnp.where(live, a, b), new, state.core)
+            )
+            return (state, steps + live, invalid + (live & ~result.valid)), None
+
+        (state, steps, invalid), _ = jax.lax.scan(
+            body, (state, jnp.int32(0), jnp.int32(0)), None, length=budget
+        )
+        return state.core.done, steps, invalid
+
+    return jax.vmap(episode)(pool.task, pool.get_item, pool.get_count)
+
+
+def summary(solved, steps, invalid, plan_length) -> dict:
+    solved, steps, invalid = (np.asarray(x) for x in (solved, steps, invalid))
+    split = {}
+    for lo, hi in PLAN_BINS:
+        keep = (plan_length >= lo) & (plan_length <= hi)
+        split[f"{lo}-{hi}"] = {
+            "games": int(keep.sum()),
+            "success": float(solved[keep].mean()) if keep.any() else None,
+        }
+    return {
+        "games": int(solved.size),
+        "success": float(solved.mean()),
+        "mean_env_steps": float(steps.mean()),
+        "invalid_action_rate": float(invalid.sum() / max(steps.sum(), 1)),
+        "by_plan_length": split,
+    }
+
+
+def eval_sets(env, root: str, test_games: int):
+    """{name: (pool, planner plan lengths)} and where the test split came from."""
+    import jax
+
+    from scope_jax.evaluation.baselines import planner_success  # noqa: F401 (same budget)
+    from scope_jax.gymnax import pool_from_tasks, reference_tasks
+    from scope_jax.pipeline.final_eval import adapt_path, load_games
+    from scope_jax.planning.planner import rollout_plan
+    from scope_jax.world.compiled import default_book
+
+    world, book = env.world, default_book()
+    data = os.path.join(common.run_folder(root, "cpu", 0, common.BASE_VARIANT), "data")
+    if os.path.exists(os.path.join(data, "manifest.json")):
+        from scope_jax.data.dataset import load_dataset
+        from scope_jax.pipeline import rl
+        from scope_jax.pipeline.final_eval import as_task
+
+        test = as_task(rl.split_tasks(load_dataset(data), "test", world, test_games, 0))
+        source = f"the cpu pipeline run's test split ({data}, seed 0, {test_games} games)"
+    else:
+        test = reference_tasks(world, np.arange(1_000_000, 1_000_000 + test_games))
+        last = 1_000_000 + test_games - 1
+        source = f"reference tasks for seeds 1000000..{last} (no dataset at {data})"
+    sets = {"test": test}
+    adapt = adapt_path("default")
+    if adapt is not None:
+        sets["adapt"] = load_games(adapt, book, world)[0]
+    plans = jax.jit(jax.vmap(lambda t: rollout_plan(world, t, BUDGET).length))
+    out = {name: (pool_from_tasks(env, t), np.asarray(plans(t))) for name, t in sets.items()}
+    return out, source
+
+
+def git_state() -> dict:
+    def run(*args):
+        return subprocess.run(
+            ["git", *args], capture_output=True, text=True, cwd=common.HERE
+        ).stdout.strip()
+
+    return {"commit": run("rev-parse", "HEAD"), "dirty": bool(run("status", "--porcelain"))}
+
+
+def train_variant(variant: str, settings: dict, params):
+    """rejax's PPO on one variant, `jax.vmap`ped over SEEDS in one compiled program."""
+    import jax
+    from rejax import PPO
+
+    from scope_jax.gymnax import TextCraft
+
+    env = TextCraft(mask_in_obs=variant == "masked")
+    algo = (masked_ppo() if variant == "masked" else PPO).create(
+        env=env, env_params=params, **settings
+    )
+    keys = jax.vmap(jax.random.key)(np.asarray(SEEDS))
+    began = time.perf_counter()
+    train = jax.jit(jax.vmap(algo.train)).lower(keys).compile()
+    compile_s = time.perf_counter() - began
+    began = time.perf_counter()
+    ts, (lengths, returns) = jax.block_until_ready(train(keys))
+    train_s = time.perf_counter() - began
+    steps = len(SEEDS) * settings["total_timesteps"]
+    curve = {
+        "env_steps": [i * settings["eval_freq"] for i in range(returns.shape[1])],
+        "mean_return": np.asarray(returns.mean(-1)).tolist(),
+        "mean_length": np.asarray(lengths.mean(-1)).tolist(),
+    }
+    timing = {
+        "compile_s": compile_s,
+        "train_s": train_s,
+        "env_steps": steps,
+        "env_steps_per_s": steps / train_s,
+    }
+    return env, algo, ts, curve, timing
+
+
+def plot(curves: dict, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for variant, curve in curves.items():
+        x = np.asarray(curve["env_steps"])
+        y = np.asarray(curve["mean_return"])  # [seeds, evals]
+        for row in y:
+            ax.plot(x, row, color="C0" if variant == "plain" else "C1", alpha=0.35, lw=1)
+        ax.plot(
+            x,
+            y.mean(0),
+            color="C0" if variant == "plain" else "C1",
+            lw=2,
+            label=f"PPO, {'with' if variant == 'masked' else 'without'} action mask",
+        )
+    ax.set_xlabel("env steps per seed")
+    ax.set_ylabel("success (training tasks, sampled actions)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def markdown(data: dict, meta: dict) -> str:
+    lines = [
+        f"# Flat PPO (rejax) on TextCraft, `{data['preset']}` preset, seeds "
+        f"{', '.join(map(str, SEEDS))}",
+        "",
+        "| setting | test split | ADaPT 200 | env steps/s (training) |",
+        "|---|---|---|---|",
+    ]
+    for variant in VARIANTS:
+        row = data["variants"][variant]
+        cells = []
+        for name in ("test", "adapt"):
+            values = [s[name]["success"] for s in row["per_seed"].values() if name in s]
+            cells.append(f"{np.mean(values):.3f} ± {np.std(values):.3f}" if values else "-")
+        label = f"PPO {'with' if variant == 'masked' else 'without'} action mask"
+        lines.append(
+            f"| {label} | {cells[0]} | {cells[1]} | {row['timing']['env_steps_per_s']:,.0f} |"
+        )
+    lines += [
+        "",
+        "Success by the planner's plan length (mean over seeds; games per bin):",
+        "",
+        "| setting | set | " + " | ".join(f"{lo}-{hi} steps" for lo, hi in PLAN_BINS) + " |",
+        "|---|---|" + "---|" * len(PLAN_BINS),
+    ]
+    for variant in VARIANTS:
+        for name in ("test", "adapt"):
+            seeds = [s[name] for s in data["variants"][variant]["per_seed"].values() if name in s]
+            if not seeds:
+                continue
+            cells = []
+            for lo, hi in PLAN_BINS:
+                b = f"{lo}-{hi}"
+                games = seeds[0]["by_plan_length"][b]["games"]
+                vals = [s["by_plan_length"][b]["success"] for s in seeds]
+                cells.append("-" if games == 0 else f"{np.mean(vals):.3f} ({games})")
+            lines.append(f"| {variant} | {name} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        f"Test split: {data['test_source']}. Settings: {data['settings']}; "
+        f"step budget {BUDGET}; training tasks: reference seeds {data['train_seeds']}.",
+        f"Git {data['git']['commit'][:10]} ({'dirty' if data['git']['dirty'] else 'clean'}), "
+        f"{data['date']}.",
+        "",
+        common.provenance_line(meta),
+    ]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--preset", default="cpu", choices=tuple(PRESETS))
+    parser.add_argument("--root", default=common.DEFAULT_ROOT, help="where pipeline runs live")
+    parser.add_argument("--test-games", type=int, default=1000)
+    parser.add_argument("--train-tasks", type=int, default=4096)
+    parser.add_argument("--results", default=common.RESULTS)
+    args = parser.parse_args(argv)
+    began, started = time.perf_counter(), common.now()
+    import jax
+
+    from scope_jax.gymnax import TextCraft, make_params
+
+    settings = PRESETS[args.preset]
+    first_seed = 10_000
+    # The task pool (and its get actions) does not depend on the variant: built once.
+    params = make_params(
+        TextCraft(), n_tasks=args.train_tasks, first_seed=first_seed, max_steps=BUDGET
+    )
+    variants, curves, sets, source = {}, {}, None, ""
+    for variant in VARIANTS:
+        env, algo, ts, curve, timing = train_variant(variant, settings, params)
+        if sets is None:
+            sets, source = eval_sets(env, args.root, args.test_games)
+        per_seed = {str(seed): {} for seed in SEEDS}
+        # The pools are arguments, not constants: XLA would constant-fold them.
+        run = jax.jit(
+            jax.vmap(
+                functools.partial(greedy_rollouts, env, algo, budget=BUDGET), in_axes=(0, None)
+            )
+        )
+        for name, (pool, lengths) in sets.items():
+            out = [np.asarray(x) for x in run(ts.actor_ts.params, pool)]
+            for s, seed in enumerate(SEEDS):
+                per_seed[str(seed)][name] = summary(*(x[s] for x in out), lengths)
+        variants[variant] = {"per_seed": per_seed, "timing": timing}
+        curves[variant] = curve
+        print(
+            f"{variant}: {timing['env_steps_per_s']:,.0f} env steps/s, "
+            f"{timing['train_s']:.0f} s training",
+            file=sys.stderr,
+        )
+    meta = common.provenance(argv, started, began)
+    data = {
+        "preset": args.preset,
+        "seeds": list(SEEDS),
+        "settings": settings,
+        "budget": BUDGET,
+        "train_seeds": f"{first_seed}..{first_seed + args.train_tasks - 1}",
+        "test_source": source,
+        "variants": variants,
+        "curves": curves,
+        "git": git_state(),
+        "date": started,
+        **meta,
+    }
+    os.makedirs(args.results, exist_ok=True)
+    plot(curves, os.path.join(args.results, f"ppo_flat_{args.preset}.png"))
+    common.write_results(f"ppo_flat_{args.preset}", data, markdown(data, meta), args.results)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
