@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 
 from scope_jax.env import core
-from scope_jax.env.types import Outcome
+from scope_jax.env.types import ActionKind, Outcome
 from scope_jax.gymnax import TextCraft, make, make_params
 from scope_jax.planning.planner import action_to_text, plan_action, prepare_plan
 from scope_jax.world.compiled import default_book
 
-STEPS = 40  # the planner solves every goal in at most 27 steps
+STEPS = 32  # the planner solves every goal in at most 27 steps
 
 
 @pytest.fixture(scope="module")
@@ -41,9 +41,10 @@ def _same(a, b):
 @pytest.fixture(scope="module")
 def planner_streams(env_all):
     """For every goal: the planner's rollout, each action matched to the discrete action
-    that decodes to exactly it, stepped both ways."""
+    that should stand for it (the craft's command slot, the get's item slot), checked to
+    decode to exactly the planner's action, and stepped both ways."""
     env, params = env_all
-    world, k = env.world, env.num_actions
+    world = env.world
 
     def episode(i):
         start = _task_state(env, params, i)
@@ -52,25 +53,25 @@ def planner_streams(env_all):
         def body(carry, _):
             gym, ref = carry
             wanted = plan_action(world, plan, ref)
-            decoded = jax.vmap(lambda a: env.decode(gym, a))(jnp.arange(k))
-            match = jax.vmap(lambda d: _same(d, wanted))(decoded)
-            index = jnp.argmax(match)
-            active = ~ref.done
             ref_next, result = core.step(world, ref, wanted)
+            command = world.recipe_command[jnp.maximum(result.recipe, 0)]
+            slot = jnp.argmax(gym.core.task.commands == command)
+            get = env.n_slots + jnp.argmax(gym.get_item == wanted.item)
+            index = jnp.where(wanted.kind == ActionKind.CRAFT, slot, get)
+            found = _same(env.decode(gym, index), wanted)
+            active = ~ref.done
             _, gym_next, reward, _, _ = env.step_env(jax.random.key(0), gym, index, params)
             same = _same(gym_next.core, ref_next) & (reward == result.reward)
 
             def keep(new, old):
                 return jax.tree.map(lambda a, b: jnp.where(active, a, b), new, old)
 
-            return (keep(gym_next, gym), keep(ref_next, ref)), (active, jnp.any(match), same, index)
+            return (keep(gym_next, gym), keep(ref_next, ref)), (active, found, same, index)
 
         (gym, ref), out = jax.lax.scan(body, (start, start.core), None, length=STEPS)
         return ref.done, out
 
-    solved, (active, found, same, index) = jax.jit(jax.vmap(episode))(
-        jnp.arange(env.world.n_goals)
-    )  # fmt: skip
+    solved, (active, found, same, index) = jax.jit(jax.vmap(episode))(jnp.arange(env.world.n_goals))
     return tuple(np.asarray(x) for x in (solved, active, found, same, index))
 
 
