@@ -212,3 +212,28 @@ def test_token_view_renders_the_goal(env_all):
     expected = render.render_goal(default_tokenizer().tables, state.core.task.goal, 32)
     assert (np.asarray(view["goal"]) == np.asarray(expected)).all()
     assert view["commands"].shape == (env.n_slots, 32) and not np.asarray(view["inventory"]).any()
+
+
+def test_throughput_benchmark_runs_and_reports_the_ratio(tmp_path, capsys):
+    import json
+    import os
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    sys.path.insert(0, root)
+    try:
+        from benchmarks import gymnax_throughput
+    finally:
+        sys.path.remove(root)
+    with pytest.raises(SystemExit):
+        gymnax_throughput.parse_args(["--steps", "0"])
+    assert "--steps" in capsys.readouterr().err
+    out = tmp_path / "g.json"
+    gymnax_throughput.main(["--batch-sizes", "4", "--steps", "3", "--repeats", "1",
+                            "--min-time", "0", "--tasks", "16", "--output", str(out)])  # fmt: skip
+    row = json.loads(out.read_text())["forms"]["4"]
+    for form in ("core", "decode_core", "gymnax"):
+        assert row[form]["steps_per_s"] == pytest.approx(3 * 4 / row[form]["best_s"])
+    assert row["ratio_gymnax_to_core"] == pytest.approx(
+        row["gymnax"]["steps_per_s"] / row["core"]["steps_per_s"]
+    )

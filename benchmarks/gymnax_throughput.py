@@ -1,0 +1,188 @@
+"""The gymnax interface's cost: steps/s through `TextCraft.step` against `core.step` on
+the same action streams and batch sizes.
+
+Forms, each `jit(lax.scan(vmap(...)))` over T steps of a batch of B envs:
+
+* `core`: `core.step` on structured actions (the discrete stream decoded beforehand, as
+  benchmarks/env_throughput.py's "structured" form: no decoding in the timed loop);
+* `decode_core`: the wrapper's own work per step: `TextCraft.decode` + `core.step`;
+* `gymnax`: the whole gymnax `step`: decode, `core.step`, reward and done, the
+  observation vector, gymnax's auto-reset (a reset computed every step and selected where
+  done) and `info["action_mask"]`. The scan carries the observation and the mask, as a
+  training loop that reads them does (otherwise XLA would drop them).
+
+Actions: uniformly random over the `Discrete(K)` space (episodes end at the 80-step limit,
+so auto-resets happen). Timing: compiled ahead of time, best of `--repeats` calls (at
+least `--min-time` s); steps/s = T * B / seconds. The ratio gymnax / core is the figure
+to quote; the issue's target is a wrapper cost <= 10% (ratio >= 0.9) at B >= 1024.
+
+    python benchmarks/gymnax_throughput.py
+    python benchmarks/gymnax_throughput.py --quick --output /tmp/g.json   # smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import jax
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from benchmarks.common import finish, run_header  # noqa: E402
+from scope_jax.env import core  # noqa: E402
+from scope_jax.gymnax import TextCraft, make_params  # noqa: E402
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument(
+        "--batch-sizes", type=lambda s: [int(x) for x in s.split(",")], default=[64, 1024, 4096]
+    )
+    parser.add_argument("--steps", type=int, default=200, help="scan length T")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--tasks", type=int, default=4096, help="the reset pool's size")
+    parser.add_argument("--min-time", type=float, default=1.0)
+    parser.add_argument("--quick", action="store_true", help="B 64,1024, T 40, 1 repeat")
+    parser.add_argument("--output", default=os.path.join(HERE, "results", "gymnax_throughput.json"))
+    args = parser.parse_args(argv)
+    for name, value in (("--steps", args.steps), ("--repeats", args.repeats)):
+        if value < 1:
+            parser.error(f"{name} must be >= 1, got {value}")
+    if any(b < 1 for b in args.batch_sizes):
+        parser.error(f"--batch-sizes must all be >= 1, got {args.batch_sizes}")
+    if args.quick:
+        args.batch_sizes, args.steps, args.repeats, args.min_time = [64, 1024], 40, 1, 0.0
+    return args
+
+
+def timed(fn, *args, repeats: int, min_time: float) -> dict:
+    began = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - began
+    times, total = [], 0.0
+    while len(times) < repeats or (total < min_time and total < 20):
+        began = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        times.append(time.perf_counter() - began)
+        total += times[-1]
+    return {
+        "compile_s": compile_s,
+        "best_s": min(times),
+        "median_s": float(np.median(times)),
+        "calls": len(times),
+    }
+
+
+def forms(env: TextCraft, params):
+    world = env.world
+    step_core = jax.vmap(lambda s, a: core.step(world, s, a)[0])
+
+    def run_core(state, actions):  # actions: structured, [T, B]
+        final, _ = jax.lax.scan(lambda s, a: (step_core(s, a), None), state.core, actions)
+        return final.counts.sum()
+
+    def run_decode_core(state, actions):  # [T, B] ints
+        def body(s, a):
+            return jax.vmap(
+                lambda s, a: s.replace(
+                    core=core.step(world, s.core, env.decode(s, a))[0], time=s.time + 1
+                )
+            )(s, a), None
+
+        final, _ = jax.lax.scan(body, state, actions)
+        return final.core.counts.sum()
+
+    def run_gymnax(state, obs, mask, keys, actions):
+        def body(carry, xs):
+            s, _, _ = carry
+            k, a = xs
+            o, s, r, d, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(k, s, a, params)
+            return (s, o, info["action_mask"]), r.sum() + d.sum()
+
+        (final, o, m), out = jax.lax.scan(body, (state, obs, mask), (keys, actions))
+        return final.core.counts.sum() + o.sum() + m.sum() + out.sum()
+
+    return run_core, run_decode_core, run_gymnax
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    began = time.perf_counter()
+    result = run_header("gymnax_throughput") | {"steps": args.steps, "tasks": args.tasks}
+    env = TextCraft()
+    params = make_params(env, n_tasks=args.tasks)
+    run_core, run_decode_core, run_gymnax = forms(env, params)
+    rows = {}
+    for batch in args.batch_sizes:
+        key = jax.random.key(batch)
+        k_reset, k_act, k_step = jax.random.split(key, 3)
+        obs, state = jax.vmap(env.reset, in_axes=(0, None))(
+            jax.random.split(k_reset, batch), params
+        )
+        mask = jax.vmap(env.action_mask)(state)
+        actions = jax.random.randint(k_act, (args.steps, batch), 0, env.num_actions)
+        keys = jax.random.split(k_step, args.steps * batch).reshape(args.steps, batch)
+        # The structured stream: what the discrete actions decode to along the gymnax run.
+        structured = jax.jit(
+            lambda s, acts: jax.lax.scan(
+                lambda s, a: (
+                    jax.vmap(
+                        lambda s, a: s.replace(
+                            core=core.step(env.world, s.core, env.decode(s, a))[0]
+                        )
+                    )(s, a),
+                    jax.vmap(env.decode)(s, a),
+                ),
+                s,
+                acts,
+            )[1]
+        )(state, actions)
+        row = {
+            "core": timed(
+                run_core, state, structured, repeats=args.repeats, min_time=args.min_time
+            ),
+            "decode_core": timed(
+                run_decode_core, state, actions, repeats=args.repeats, min_time=args.min_time
+            ),
+            "gymnax": timed(
+                run_gymnax,
+                state,
+                obs,
+                mask,
+                keys,
+                actions,
+                repeats=args.repeats,
+                min_time=args.min_time,
+            ),
+        }
+        for form in row.values():
+            form["steps_per_s"] = args.steps * batch / form["best_s"]
+        row["ratio_gymnax_to_core"] = row["gymnax"]["steps_per_s"] / row["core"]["steps_per_s"]
+        row["ratio_decode_core_to_core"] = (
+            row["decode_core"]["steps_per_s"] / row["core"]["steps_per_s"]
+        )
+        rows[str(batch)] = row
+        print(
+            f"B={batch:6d}  core {row['core']['steps_per_s']:12,.0f}  decode+core "
+            f"{row['decode_core']['steps_per_s']:12,.0f}  gymnax "
+            f"{row['gymnax']['steps_per_s']:12,.0f} steps/s  gymnax/core "
+            f"{row['ratio_gymnax_to_core']:.3f}"
+        )
+    result["forms"] = rows
+    big = [r["ratio_gymnax_to_core"] for b, r in rows.items() if int(b) >= 1024]
+    result["target"] = {
+        "wrapper_cost_at_most": 0.10,
+        "batches": [b for b in rows if int(b) >= 1024],
+        "met": bool(big) and min(big) >= 0.9,
+    }
+    return finish(result, began, args.output)
+
+
+if __name__ == "__main__":
+    main()
