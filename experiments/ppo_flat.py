@@ -141,19 +141,21 @@ def eval_sets(env, root: str, test_games: int):
     import jax
 
     from scope_jax.evaluation.baselines import planner_success  # noqa: F401 (same budget)
+    from scope_jax.evaluation.games import adapt_path, load_games
     from scope_jax.gymnax import pool_from_tasks, reference_tasks
-    from scope_jax.pipeline.final_eval import adapt_path, load_games
     from scope_jax.planning.planner import rollout_plan
     from scope_jax.world.compiled import default_book
 
     world, book = env.world, default_book()
     data = os.path.join(common.run_folder(root, "cpu", 0, common.BASE_VARIANT), "data")
     if os.path.exists(os.path.join(data, "manifest.json")):
-        from scope_jax.data.dataset import load_dataset
-        from scope_jax.pipeline import rl
-        from scope_jax.pipeline.final_eval import as_task
+        from scope_jax import keys
+        from scope_jax.data.storage import load_dataset
+        from scope_jax.evaluation.games import as_task
+        from scope_jax.pipeline.starts import split_tasks
 
-        test = as_task(rl.split_tasks(load_dataset(data), "test", world, test_games, 0))
+        seed = keys.seed_for(0, "evaluation", keys.HELDOUT)  # the evaluation stage's games
+        test = as_task(split_tasks(load_dataset(data), "test", world, test_games, seed))
         source = f"the cpu pipeline run's test split ({data}, seed 0, {test_games} games)"
     else:
         test = reference_tasks(world, np.arange(1_000_000, 1_000_000 + test_games))
