@@ -42,6 +42,33 @@ class DataSizes:
     demos: DemoConfig
 
 
+# The method as the paper describes it, the same in every preset (each is an option whose
+# default is the project's earlier reading; `docs/ARCHITECTURE.md` and the option's
+# docstring say what it does):
+#   * App. B's one retry per failed step, for a greedy agent too: the retry is sampled;
+#     the manager redraws a proposal that does not parse or is already held;
+#   * the MWM returns the start state when a subgoal is not reached;
+#   * the manager's CEM starts from Φ0 states, as the paper samples (s, g~, g, I) ∈ Φ0;
+#   * CEM fine-tunes on the imitation objective (the latent-match term included);
+#   * the EWM trains on the demonstrations' own transitions, its classes weighed to
+#     balance, its threshold calibrated on held-out ones (<= 2% valid actions rejected),
+#     and an accepted action the rules cannot apply counts as invalid (so it is retried).
+ACTING = {"sampled_retry": True, "resample_proposals": True}
+EWM_METHOD = {"random_actions": False, "invalid_weight": "balanced", "calibrate": True}
+EMPLOYEE_CEM_METHOD = {"sampled_retry": True, "imitation_loss": True,
+                       "ewm_valid_if_applied": True}  # fmt: skip
+MANAGER_CEM_METHOD = {**EMPLOYEE_CEM_METHOD, "resample_proposals": True,
+                      "revert_unreached": True}  # fmt: skip
+
+
+def employee_cem(**sizes) -> cem.CEMConfig:
+    return cem.employee_cem(**EMPLOYEE_CEM_METHOD, **sizes)
+
+
+def manager_cem(**sizes) -> cem.CEMConfig:
+    return cem.manager_cem(**MANAGER_CEM_METHOD, **sizes)
+
+
 @dataclasses.dataclass(frozen=True)
 class Preset:
     name: str
@@ -63,6 +90,7 @@ PRESETS: dict[str, Preset] = {
             ),  # fmt: skip
             "smoke",
             Budget(
+                **ACTING,
                 eval_examples=32,
                 eval_starts=8,
                 rollout_steps=3,
@@ -70,10 +98,10 @@ PRESETS: dict[str, Preset] = {
                 checkpoint_every=4,
                 cem_checkpoint_every=1,
                 autoencoder=AutoencoderBudget(epochs=1),
-                ewm=EWMBudget(examples=128),
+                ewm=EWMBudget(examples=128, **EWM_METHOD),
                 employee=EmployeeBudget(examples=128),
                 employee_cem=EmployeeCEMBudget(
-                    cem=cem.employee_cem(
+                    cem=employee_cem(
                         n_rollouts=8,
                         batch_size=16,
                         updates_per_rollout=2,
@@ -85,7 +113,7 @@ PRESETS: dict[str, Preset] = {
                 ),  # fmt: skip
                 manager=ManagerBudget(examples=64),
                 manager_cem=ManagerCEMBudget(
-                    cem=cem.manager_cem(
+                    cem=manager_cem(
                         n_rollouts=2,
                         batch_size=8,
                         updates_per_rollout=1,
@@ -105,18 +133,25 @@ PRESETS: dict[str, Preset] = {
             DataSizes(8_000, 1_000, 1_000, DemoConfig(n_trajectories=8192)),
             "quick",
             Budget(
+                **ACTING,
                 eval_examples=1_000,
                 eval_starts=256,
                 autoencoder=AutoencoderBudget(epochs=8),
-                ewm=EWMBudget(examples=16_000),
+                ewm=EWMBudget(examples=16_000, **EWM_METHOD),
                 employee=EmployeeBudget(examples=32_000, rollout_modes=()),
                 employee_cem=EmployeeCEMBudget(
-                    cem=cem.employee_cem(n_rollouts=64, batch_size=32),
+                    cem=employee_cem(n_rollouts=64, batch_size=32),
                     iterations=10,
                     starts=4096,
                 ),  # fmt: skip
                 manager=ManagerBudget(examples=8_000),
-                manager_cem=ManagerCEMBudget(iterations=5, tasks=2048, eval_games=64),
+                manager_cem=ManagerCEMBudget(
+                    cem=manager_cem(learning_rate=1e-3),
+                    iterations=10,
+                    tasks=2048,
+                    eval_games=64,
+                    starts="phi0",
+                ),
                 evaluation=EvaluationBudget(test_games=500),
             ),
         ),
@@ -126,15 +161,18 @@ PRESETS: dict[str, Preset] = {
             DataSizes(20_000, 1_000, 1_000, DemoConfig(n_trajectories=8192)),
             "cpu",
             Budget(
+                **ACTING,
                 autoencoder=AutoencoderBudget(epochs=10),
-                ewm=EWMBudget(examples=36_000),
+                ewm=EWMBudget(examples=36_000, **EWM_METHOD),
                 employee=EmployeeBudget(examples=60_000),
                 employee_cem=EmployeeCEMBudget(
-                    cem=cem.employee_cem(n_rollouts=64, batch_size=64),
+                    cem=employee_cem(n_rollouts=64, batch_size=64),
                     iterations=40,
                 ),  # fmt: skip
                 manager=ManagerBudget(examples=24_000),
-                manager_cem=ManagerCEMBudget(iterations=20),
+                manager_cem=ManagerCEMBudget(
+                    cem=manager_cem(learning_rate=1e-3), iterations=20, starts="phi0"
+                ),
             ),
         ),
         Preset(
@@ -143,12 +181,13 @@ PRESETS: dict[str, Preset] = {
             DataSizes(500_000, 1_000, 1_000, DemoConfig()),
             "paper",
             Budget(
+                **ACTING,
                 autoencoder=AutoencoderBudget(epochs=2000),
-                ewm=EWMBudget(examples=10**9, epochs=200),
+                ewm=EWMBudget(examples=10**9, epochs=200, **EWM_METHOD),
                 employee=EmployeeBudget(examples=10**9, epochs=20),
-                employee_cem=EmployeeCEMBudget(iterations=2000),
+                employee_cem=EmployeeCEMBudget(cem=employee_cem(), iterations=2000),
                 manager=ManagerBudget(examples=10**9, epochs=20),
-                manager_cem=ManagerCEMBudget(iterations=2000),
+                manager_cem=ManagerCEMBudget(cem=manager_cem(), iterations=2000, starts="phi0"),
             ),
         ),
     )
