@@ -6,21 +6,66 @@ from __future__ import annotations
 import argparse
 import sys
 
+from scope_jax import interrupts
 from scope_jax.errors import ConfigError
 
 DEFAULT_TASKS = "../shared/data/adapt_textcraft_test200.jsonl"
+
+
+def _task_file_problem(path: str, flag: str = "--tasks") -> str | None:
+    """Why `path` cannot be read as a task file (checked before any work), or None."""
+    import os
+
+    if os.path.isdir(path):
+        return f"{flag} {path} is a folder; give a JSONL task file"
+    if not os.path.exists(path):
+        return f"task file not found: {path}"
+    if not os.access(path, os.R_OK):
+        return f"{flag} {path} cannot be read (permission denied)"
+    return None
+
+
+def _out_folder_problem(path: str, flag: str = "--out", files: tuple[str, ...] = ()) -> str | None:
+    """Why results cannot be written into folder `path` (or the `files` in it), or None."""
+    import os
+
+    if os.path.exists(path) and not os.path.isdir(path):
+        return f"{flag} {path} is a file, not a folder; give a folder for the results"
+    parent = path if os.path.isdir(path) else os.path.dirname(os.path.abspath(path))
+    while not os.path.exists(parent):
+        parent = os.path.dirname(parent)
+    if not os.path.isdir(parent):
+        return f"{flag} {path}: {parent} is a file, so the folder cannot be made"
+    if not os.access(parent, os.W_OK | os.X_OK):
+        return f"{flag} {path}: {parent} is not writable"
+    for name in files:
+        if os.path.isdir(os.path.join(path, name)):
+            return f"{flag} {path}: {os.path.join(path, name)} is a folder; it would be a file"
+    return None
+
+
+def _error(message: str) -> int:
+    print(f"error: {message}", file=sys.stderr)
+    return 2
 
 
 def _play(args) -> int:
     from scope_jax.env.tasks import load_task_file
     from scope_jax.text.textenv import TextCraftEnv
 
+    if args.tasks and (problem := _task_file_problem(args.tasks)):
+        return _error(problem)
     env = TextCraftEnv(strict_commands=args.strict)
     if args.tasks:
         loaded = load_task_file(args.tasks, env.book, env.world.max_commands)
         for error in loaded.errors:
             print(f"warning: {error}", file=sys.stderr)
         match = [r for r in loaded.records if r.line == args.line]
+        if not loaded.records:
+            return _error(
+                f"no task could be loaded from {args.tasks}: "
+                + ("see the warnings above" if loaded.errors else "it holds no task lines")
+            )
         if not match:
             lines = ", ".join(str(r.line) for r in loaded.records[:10])
             print(
@@ -44,6 +89,9 @@ def _play(args) -> int:
         except EOFError:
             print()
             break
+        except KeyboardInterrupt:  # Ctrl-C at the prompt ends the game, as Ctrl-D does
+            print()
+            return 130
         action = line.strip("\n")
         if action.strip() in ("quit", "exit"):
             break
@@ -61,13 +109,12 @@ def _play(args) -> int:
 
 
 def _plan(args) -> int:
-    import os
 
     from scope_jax.evaluation.planner_eval import evaluate_planner, format_table, write_result
 
-    if not os.path.exists(args.tasks):
-        print(f"error: task file not found: {args.tasks}", file=sys.stderr)
-        return 2
+    problem = _task_file_problem(args.tasks) or _out_folder_problem(args.out)
+    if problem:
+        return _error(problem)
     result = evaluate_planner(args.tasks, max_steps=args.max_steps)
     for error in result["summary"]["load_errors"]:
         print(f"warning: {error}", file=sys.stderr)
@@ -144,27 +191,45 @@ def _run(args) -> int:
     from scope_jax.training.checkpoint import CheckpointMismatchError
 
     out = args.out or f"runs/{args.preset}-{args.subgoals}-seed{args.seed}"
+    if problem := _out_folder_problem(out):
+        return _error(problem)
     if args.coordinator is not None and (args.num_processes is None or args.process_id is None):
         print("error: --coordinator needs --num-processes and --process-id", file=sys.stderr)
         return 2
     try:
-        if args.coordinator is not None:
-            from scope_jax.parallel import initialize_distributed
+        with interrupts.handling():
+            if args.coordinator is not None:
+                from scope_jax.parallel import initialize_distributed
 
-            initialize_distributed(args.coordinator, args.num_processes, args.process_id)
-        result = run_pipeline(args.preset, out, args.seed, args.subgoals, resume=args.resume,
-                              progress=not args.quiet, devices=args.devices)  # fmt: skip
+                initialize_distributed(args.coordinator, args.num_processes, args.process_id)
+            result = run_pipeline(args.preset, out, args.seed, args.subgoals, resume=args.resume,
+                                  progress=not args.quiet, devices=args.devices)  # fmt: skip
     except (InterruptedStageError, StageMismatchError, CheckpointMismatchError,
             ConfigError) as error:  # fmt: skip
         print(f"error: {error}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"\ninterrupted: rerun with --resume --out {out} to continue", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as stop:
+        _settle()
+        interrupts.clear()
+        print(f"\ninterrupted ({str(stop) or 'SIGINT'}): rerun with --resume --out {out} "
+              "to continue", file=sys.stderr)  # fmt: skip
+        return interrupts.EXIT_STATUS
     print()
     print(result["table"])
     print(f"\nresults: {out}/results.json, {out}/results.md, {out}/timings.json")
     return 0
+
+
+def _settle() -> None:
+    """Wait for the computations JAX still has in flight: an interpreter that exits while
+    XLA threads run can crash in native code instead of exiting with the resume hint."""
+    try:
+        import jax
+
+        for array in jax.live_arrays():
+            array.block_until_ready()
+    except Exception:  # noqa: BLE001 -- best effort on the way out; the exit status stands
+        pass
 
 
 def _load_run(folder: str):
@@ -184,9 +249,12 @@ def _eval(args) -> int:
     from scope_jax.pipeline.final_eval import evaluate_file
     from scope_jax.pipeline.run import strip_timings
 
-    if not os.path.exists(args.tasks):
-        print(f"error: task file not found: {args.tasks}", file=sys.stderr)
-        return 2
+    out = args.out or os.path.join(args.checkpoint, "eval")
+    stem = os.path.splitext(os.path.basename(args.tasks))[0]
+    written = (f"{stem}_games.jsonl", f"{stem}_summary.json")
+    problem = _task_file_problem(args.tasks) or _out_folder_problem(out, files=written)
+    if problem:  # before the run is loaded and evaluated, so no work is thrown away
+        return _error(problem)
     run = _load_run(args.checkpoint)
     if run is None:
         return 2
@@ -197,9 +265,7 @@ def _eval(args) -> int:
         return 2
     for error in errors:
         print(f"warning: {error}", file=sys.stderr)
-    out = args.out or os.path.join(args.checkpoint, "eval")
     os.makedirs(out, exist_ok=True)
-    stem = os.path.splitext(os.path.basename(args.tasks))[0]
     with open(os.path.join(out, f"{stem}_games.jsonl"), "w") as fp:
         fp.writelines(json.dumps(r) + "\n" for r in rows)
     with open(os.path.join(out, f"{stem}_summary.json"), "w") as fp:
@@ -221,6 +287,8 @@ def _trace(args) -> int:
     from scope_jax.pipeline import stages as S
     from scope_jax.world.compiled import default_book
 
+    if args.tasks and (problem := _task_file_problem(args.tasks)):
+        return _error(problem)
     run = _load_run(args.checkpoint)
     if run is None:
         return 2
@@ -349,7 +417,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="continue a stage that was interrupted, from its checkpoints",
     )
     run.add_argument("--quiet", action="store_true", help="no progress bars")
-    run.add_argument("--devices", type=_positive_int, default=None,
+    run.add_argument("--devices", type=_at_least_one, default=None,
                      help="data parallel over the first N devices (batches and CEM rollouts "
                      "split, parameters replicated; default: one device, no mesh); on a "
                      "CPU, XLA_FLAGS=--xla_force_host_platform_device_count=N gives N")  # fmt: skip
@@ -399,7 +467,13 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 0
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:  # the other commands have nothing to resume
+        _settle()
+        interrupts.clear()
+        print(f"\ninterrupted: `scope-jax {args.command}` stopped", file=sys.stderr)
+        return interrupts.EXIT_STATUS
 
 
 if __name__ == "__main__":

@@ -41,7 +41,9 @@ def make_mesh(n_devices: int | None = None) -> Mesh:
     """A one-axis ("batch") mesh over the first `n_devices` devices (default: all)."""
     devices = jax.devices()
     n = len(devices) if n_devices is None else int(n_devices)
-    if not 1 <= n <= len(devices):
+    if n < 1:
+        raise ConfigError(f"--devices {n}: give at least 1 device (or leave --devices out)")
+    if n > len(devices):
         raise ConfigError(
             f"--devices {n}: this process sees {len(devices)} device(s) "
             f"({jax.default_backend()}); on a CPU, XLA_FLAGS="

@@ -50,7 +50,8 @@ def load_games(path: str, book, world) -> tuple[Task, list[dict], list[str]]:
     """Tasks of a JSONL file (`goal`, `commands`), their metadata and the loader's errors."""
     loaded = load_task_file(path, book, world.max_commands)
     if not loaded.records:
-        raise ConfigError(f"{path}: no task could be loaded:\n  " + "\n  ".join(loaded.errors))
+        reasons = loaded.errors or ["the file holds no task lines (it is empty or blank)"]
+        raise ConfigError(f"{path}: no task could be loaded:\n  " + "\n  ".join(reasons))
     meta = [{"line": r.line, "goal": r.goal, **r.meta} for r in loaded.records]
     return loaded.stack(book, world), meta, loaded.errors
 

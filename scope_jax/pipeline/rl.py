@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from scope_jax import parallel
+from scope_jax import interrupts, parallel
 from scope_jax.agents import cem, policies
 from scope_jax.agents.rollout import held
 from scope_jax.data.subgoals import shown_to_true
@@ -96,8 +96,14 @@ def run_cem(folder: str, iteration, state: cem.CEMState, agent, starts, iteratio
     history = _read_records(metrics_path)
     bar = tqdm(total=iterations, initial=int(state.iteration), disable=not progress, desc=desc)
     began = time.perf_counter()
+
+    def save_reached():  # on Ctrl-C / SIGTERM: keep the iterations since the last checkpoint
+        if int(state.iteration) % checkpoint_every:
+            save_checkpoint(directory, state, config=policy_config, vocabulary=vocabulary,
+                            extra=extra)  # fmt: skip
+
     try:
-        for i in range(int(state.iteration), iterations):
+        for i in interrupts.steps(range(int(state.iteration), iterations), save_reached):
             state, metrics = step(state, agent, jax.random.fold_in(base, i), starts)
             record = {"iteration": i + 1, **{k: _scalar(v) for k, v in metrics.items()}}
             record["elapsed_s"] = time.perf_counter() - began

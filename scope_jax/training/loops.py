@@ -7,6 +7,9 @@ a pure function of (seed, step) -- the epoch's permutation is
 `fold_in(key(seed), step)` (in separate domains) -- and the checkpoint holds the whole
 TrainState plus the running sums of the current epoch's metrics. The last partial batch of
 an epoch is dropped so every step has the same shapes (one compilation).
+
+Ctrl-C / SIGTERM (under `interrupts.handling`) stop the loop between two steps, never inside
+one: with a run folder the state reached is checkpointed first, so `--resume` loses nothing.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ import jax
 import numpy as np
 from tqdm.auto import tqdm
 
-from scope_jax import parallel
+from scope_jax import interrupts, parallel
 from scope_jax.training.checkpoint import (
     CheckpointMismatchError,
     latest_checkpoint_step,
@@ -159,6 +162,15 @@ def fit(
             checkpoint_dir, state, config=training.config, vocabulary=vocabulary, extra=extra
         )
 
+    def due(done: int) -> bool:  # the schedule writes a checkpoint after step `done`
+        every = checkpoint_every or 0
+        return done % steps_per_epoch == 0 or (every > 0 and done % every == 0)
+
+    def save_reached():  # on a stop request: keep the steps done since the last checkpoint
+        done = int(state.step)
+        if checkpoint_dir is not None and done > start and not due(done):
+            checkpoint(state)
+
     # Data parallel on a mesh (`parallel.use_mesh`): batches split over the devices, the
     # state replicated; XLA reduces the gradients.  No mesh: one device, the same code.
     mesh = parallel.current_mesh()
@@ -171,7 +183,7 @@ def fit(
     bar = tqdm(total=total_steps, initial=start, disable=not progress, desc=training.name)
     began = time.perf_counter()
     try:
-        for step in range(start, total_steps):
+        for step in interrupts.steps(range(start, total_steps), save_reached):
             epoch, index = divmod(step, steps_per_epoch)
             if epoch != batches_epoch:
                 batches, batches_epoch = epoch_batches(seed, epoch, n, batch_size), epoch
@@ -197,9 +209,7 @@ def fit(
                 if metrics_path is not None:
                     _append_jsonl(metrics_path, record)
                 sums, count = {}, 0
-            if checkpoint_dir is not None and (
-                done % steps_per_epoch == 0 or (checkpoint_every and done % checkpoint_every == 0)
-            ):
+            if checkpoint_dir is not None and due(done):
                 checkpoint(state)
             if on_step is not None:
                 on_step(done, metrics)
