@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 from collections.abc import Iterable, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from scope_jax.env.types import Task
+from scope_jax.env.types import COUNT_MAX, Task
 from scope_jax.errors import ConfigError
 from scope_jax.world.compiled import MAX_DISTRACTORS, World
 from scope_jax.world.recipes import RecipeBook, display_name
@@ -120,7 +121,13 @@ def task_problems(book: RecipeBook, goal: str, commands: Sequence[str]) -> list[
         problems.append(f"goal {goal!r} has no recipe")
     for c in commands:
         if c not in book.command_index:
-            problems.append(f"unknown command {c!r}")
+            bad = [
+                int(t) for t in re.findall(r"(?<![\w-])-?\d+", c) if not 0 <= int(t) <= COUNT_MAX
+            ]
+            if bad:  # no command of the world could hold it: say why, not just "unknown"
+                problems.append(f"bad count {bad[0]} in command {c!r} (counts are 0..{COUNT_MAX})")
+            else:
+                problems.append(f"unknown command {c!r}")
     return problems
 
 

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 from flax import struct
 
 COUNT_DTYPE = jnp.int32
+COUNT_MAX = 2**31 - 1  # the most of one item an inventory holds
 
 
 class ActionKind(enum.IntEnum):
@@ -30,6 +31,9 @@ class Outcome(enum.IntEnum):
     BAD_INPUT = 6  # "Wrong item format: text"
     UNPARSEABLE = 7  # "Could not execute action"
     NOT_IN_TASK = 8  # strict_commands only: the matched recipe is not a task command
+    # A count the reference's text cannot express (negative) or an int32 inventory cannot
+    # hold (the step would take a count past 2**31-1): refused, the state unchanged.
+    BAD_COUNT = 9
 
 
 SUCCESS_OUTCOMES = (Outcome.GOT, Outcome.CRAFTED, Outcome.INVENTORY)
@@ -87,6 +91,12 @@ class Action:
         if len(inputs) > width:
             raise ValueError(f"{len(inputs)} inputs do not fit width {width}")
         pad = width - len(inputs)
+        counts = {"count": [count], "input_counts": input_counts}
+        for name, values in counts.items():
+            for value in values:
+                if not -(2**31) <= int(value) <= COUNT_MAX:
+                    raise ValueError(f"{name} {value} does not fit int32 (counts above "
+                                     f"{COUNT_MAX} cannot be held)")  # fmt: skip
         return cls(
             kind=jnp.int32(kind),
             item=jnp.int32(item),

@@ -12,6 +12,10 @@ Deliberate deviations (each tested):
 * counts live in int32: a `get` that would take an item past 2**31-1 is refused with
   a message instead of growing a Python int;
 * `reset(seed=None)` (a TypeError in the reference) takes seeds 0, 1, 2, ... in turn.
+
+`reset(seed=s)` takes what the reference takes (any Python int >= 0, bools included, as
+gymnasium's seeding does) and refuses the rest with the reference's `gymnasium.error.Error`
+and message: negative ints, floats, strings, NumPy scalars.
 """
 
 from __future__ import annotations
@@ -43,6 +47,39 @@ def _parse_and_step(world, tables, state, tokens, values, strict_commands):
 @jax.jit
 def _sample(world, seed):
     return tasks.sample_task(jax.random.key(seed), world, tasks.goal_index_for_seed(world, seed))
+
+
+@jax.jit
+def _sample_with(world, key, goal_index):
+    return tasks.sample_task(key, world, goal_index)
+
+
+def _check_seed(seed) -> int:
+    """The reference's rule (gymnasium's `np_random`), with its exception and message."""
+    if isinstance(seed, int) and seed >= 0:
+        return int(seed)
+    from gymnasium.error import Error
+
+    if not isinstance(seed, int):
+        raise Error(f"Seed must be a python integer, actual type: {type(seed)}")
+    raise Error(f"Seed must be greater or equal to zero, actual value: {seed}")
+
+
+def _task_for_seed(world, seed: int):
+    """The task of `reset(seed)`: for seeds that fit int32 the key is `key(seed)` (as it
+    always was); larger seeds, which the reference also takes, fold their 31-bit words
+    into a key (the goal is still `goals[seed % n_goals]`, the reference's choice)."""
+    if seed <= INT32_MAX:
+        return _sample(world, jnp.int32(seed))
+    words = []
+    while seed >> (31 * len(words)):
+        words.append((seed >> (31 * len(words))) & INT32_MAX)
+    # A derivation apart from the small seeds' key(seed), so they are not repeated.
+    key = jax.random.key(len(words))
+    key = jax.random.fold_in(key, INT32_MAX)
+    for word in words:
+        key = jax.random.fold_in(key, word)
+    return _sample_with(world, key, jnp.int32(seed % world.n_goals))
 
 
 class TextCraftEnv:
@@ -87,7 +124,7 @@ class TextCraftEnv:
         else:
             if seed is None:
                 seed, self._next_seed = self._next_seed, self._next_seed + 1
-            task = _sample(self.world, jnp.int32(seed))
+            task = _task_for_seed(self.world, _check_seed(seed))
         self.state = core.reset(self.world, task)
         self.task = task
         self.goal = self.book.items[int(task.goal)]
@@ -159,6 +196,8 @@ class TextCraftEnv:
             )
         if outcome == Outcome.BAD_INPUT:
             return f"Wrong item format: {lexed.entries[int(parsed.bad_input)]}"
+        if outcome == Outcome.BAD_COUNT:  # a craft's product past int32 (gets: above)
+            return f"Could not execute {action}: a count is negative or above {INT32_MAX}"
         if outcome == Outcome.NOT_IN_TASK:
             return f"Could not craft {output_id}: its recipe is not among the crafting commands"
         return f"Could not execute {action}"
