@@ -61,13 +61,10 @@ def _play(args) -> int:
         for error in loaded.errors:
             print(f"warning: {error}", file=sys.stderr)
         match = [r for r in loaded.records if r.line == args.line]
-        if not loaded.records:
-            return _error(
-                f"no task could be loaded from {args.tasks}: "
-                + ("see the warnings above" if loaded.errors else "it holds no task lines")
-            )
+        if not loaded.records and not loaded.errors:
+            return _error(f"no task could be loaded from {args.tasks}: it holds no task lines")
         if not match:
-            lines = ", ".join(str(r.line) for r in loaded.records[:10])
+            lines = ", ".join(str(r.line) for r in loaded.records[:10]) or "none"
             print(
                 f"error: no loadable task on line {args.line} of {args.tasks} "
                 f"(loadable lines start: {lines})",
@@ -91,7 +88,7 @@ def _play(args) -> int:
             break
         except KeyboardInterrupt:  # Ctrl-C at the prompt ends the game, as Ctrl-D does
             print()
-            return 130
+            return interrupts.EXIT_STATUS
         action = line.strip("\n")
         if action.strip() in ("quit", "exit"):
             break
@@ -109,7 +106,6 @@ def _play(args) -> int:
 
 
 def _plan(args) -> int:
-
     from scope_jax.evaluation.planner_eval import evaluate_planner, format_table, write_result
 
     problem = _task_file_problem(args.tasks) or _out_folder_problem(args.out)
@@ -476,5 +472,20 @@ def main(argv: list[str] | None = None) -> int:
         return interrupts.EXIT_STATUS
 
 
+def entry() -> None:
+    """The `scope-jax` console command: `main`, then exit with its status.  After an
+    interrupt the process ends at once, streams flushed (`os._exit`): every checkpoint is
+    whole by then, and tearing the interpreter down while XLA's and orbax's threads are
+    still alive has crashed it (SIGSEGV right after the resume hint)."""
+    code = main()
+    if code == interrupts.EXIT_STATUS:
+        import os
+
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

@@ -64,6 +64,17 @@ def adapt_path():
     return path
 
 
+@pytest.fixture(scope="session")
+def smoke_run(tmp_path_factory):
+    """A finished `scope-jax run --preset smoke` folder, built once per session for every
+    module that reads one (tests copy it before changing anything in it)."""
+    from scope_jax.cli import main
+
+    out = str(tmp_path_factory.mktemp("run") / "smoke")
+    assert main(["run", "--preset", "smoke", "--out", out, "--quiet"]) == 0
+    return out
+
+
 # The 4-device check of tests/test_parallel.py runs in its own process (the device count
 # is fixed when JAX starts) and is mostly XLA compilation on one core: started as soon as
 # collection selects it, it runs beside the rest of the suite on the other core instead

@@ -191,3 +191,37 @@ def test_an_interrupted_cem_run_resumes_bit_for_bit(setup, tmp_path, tokenizer):
         rl.run_cem(str(tmp_path / "b"), iteration, init(agent.employee), agent, starts, 4, 0,
                    models.employee.config, tokenizer.vocab, 1, {"test": 2}, "t",
                    progress=False)  # fmt: skip
+
+
+def test_a_stop_request_ends_cem_between_iterations_and_resumes_bit_for_bit(setup, tmp_path,
+                                                                           tokenizer):  # fmt: skip
+    """Ctrl-C's flag (`interrupts.request`) after iteration 1 of 3, checkpoints every 2: the
+    loop checkpoints iteration 1 (not on the schedule) and stops; resumed, it ends as the
+    uninterrupted run does."""
+    from scope_jax import interrupts
+    from scope_jax.pipeline import rl
+    from scope_jax.training.checkpoint import checkpoint_steps
+
+    models, agent, starts, _, tables, world = setup
+    config = dataclasses.replace(SMALL, keep_failed=1.0)
+    init, iteration = cem.make_iteration(models, world, tables, config, "employee")
+
+    def run(folder, hook=None):
+        return rl.run_cem(str(folder), iteration, init(agent.employee), agent, starts, 3, 0,
+                          models.employee.config, tokenizer.vocab, 2, {"test": 1}, "test",
+                          progress=False, on_iteration=hook)  # fmt: skip
+
+    def stop_after_1(i, state):
+        if i == 1:
+            interrupts.request()
+
+    straight, history = run(tmp_path / "a")
+    try:
+        with pytest.raises(interrupts.Interrupted):
+            run(tmp_path / "b", stop_after_1)
+    finally:
+        interrupts.clear()
+    assert checkpoint_steps(tmp_path / "b" / "checkpoints") == [1]
+    resumed, resumed_history = run(tmp_path / "b")
+    assert _equal(straight, resumed)
+    assert [r["loss"] for r in resumed_history] == [r["loss"] for r in history]

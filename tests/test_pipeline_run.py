@@ -14,10 +14,8 @@ from scope_jax.pipeline import stages as S
 
 
 @pytest.fixture(scope="module")
-def finished(tmp_path_factory):
-    out = str(tmp_path_factory.mktemp("run") / "smoke")
-    assert main(["run", "--preset", "smoke", "--out", out, "--quiet"]) == 0
-    return out
+def finished(smoke_run):
+    return smoke_run  # one smoke run per session, shared with tests/test_bad_input.py
 
 
 def _read(path):
