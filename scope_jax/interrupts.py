@@ -34,7 +34,6 @@ class Interrupted(KeyboardInterrupt):
 
 
 _lock = threading.RLock()
-_installed = 0  # nesting depth of `handling()`
 _listening = 0  # nesting depth of `listening()`
 _critical = 0  # nesting depth of `critical()`
 _requested: str | None = None  # the signal that asked to stop, until `clear()`
@@ -65,13 +64,10 @@ def _handler(signum, _frame) -> None:
 def handling():
     """Route SIGINT and SIGTERM through the state machine for the duration (main thread
     only; elsewhere, a no-op).  Restores the previous handlers on exit."""
-    global _installed
     if threading.current_thread() is not threading.main_thread():
         yield
         return
     previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    with _lock:
-        _installed += 1
     for s in previous:
         signal.signal(s, _handler)
     try:
@@ -79,8 +75,6 @@ def handling():
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
-        with _lock:
-            _installed -= 1
 
 
 @contextlib.contextmanager
