@@ -44,6 +44,17 @@ def test_every_stage_finishes_and_the_run_writes_its_results(finished, capsys):
     assert "ultimate success, generated test split" in table and "0.56" in table
     before = results["stages"]["employee_cem"]["heldout_true_env_before"]
     assert 0.0 <= before["subgoal_success"] <= 1.0
+    manager = results["stages"]["manager_cem"]["heldout_true_env_before"]
+    assert 0.0 <= manager["mwm_success"] <= 1.0
+    assert manager["mwm_minus_true_env"] == manager["mwm_success"] - manager["success"]
+    # Beside every set: the random agent at the same budget, and the split by plan length.
+    assert 0.0 <= evaluation["random_agent"]["success"] <= 1.0
+    by_length = evaluation["report"]["success_by_plan_length"]
+    assert sum(cell["games"] for cell in by_length.values()) == 8
+    assert evaluation["report"]["invalid"]["attempts"] >= 0
+    # What made the run: the preset in full and the code's version.
+    assert results["preset"]["name"] == "smoke" and results["preset"]["budget"]["sampled_retry"]
+    assert set(results["provenance"]) >= {"commit", "dirty", "packages", "python"}
 
 
 def test_rerun_skips_every_stage_and_gives_the_same_results(finished):

@@ -319,15 +319,17 @@ def _ewm(models, agent, world, tables, config: CEMConfig):
 
 
 def manager_episode(models, world, tables, config: CEMConfig, agent, key, start: TaskStarts,
-                    shown_to_true=None):  # fmt: skip
+                    shown_to_true=None, greedy_manager: bool = False):  # fmt: skip
     """One manager episode in the MWM: each subgoal is an employee episode in the EWM,
-    from the start's inventory (`TaskStarts.counts`; empty when it has none)."""
+    from the start's inventory (`TaskStarts.counts`; empty when it has none).  The manager
+    samples its proposals as CEM's rollouts do; `greedy_manager` decodes them greedily, as
+    the true-env evaluation does (to compare the MWM with the world)."""
     counts = jnp.zeros(world.n_items, jnp.int32) if start.counts is None else start.counts
     state = task_state(world, start.goal, start.commands, counts)
     prev = None
     if start.prev_counts is not None:
         prev = task_state(world, start.goal, start.commands, start.prev_counts)
-    propose = exploring_manager(policies.manager_fn(models, agent, tables,
+    propose = exploring_manager(policies.manager_fn(models, agent, tables, greedy=greedy_manager,
                                                     shown_to_true=shown_to_true),
                                 world, tables, config.exploration, models.length,
                                 shown_to_true)  # fmt: skip

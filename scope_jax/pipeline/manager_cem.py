@@ -21,7 +21,13 @@ from scope_jax.pipeline.setup import (
     rollout_width,
     with_ewm_threshold,
 )
-from scope_jax.pipeline.starts import heldout_games, hierarchical_success, phi0_starts, split_tasks
+from scope_jax.pipeline.starts import (
+    heldout_games,
+    hierarchical_success,
+    mwm_success,
+    phi0_starts,
+    split_tasks,
+)
 from scope_jax.text.tokenizer import default_tokenizer
 from scope_jax.world.compiled import default_world
 
@@ -68,8 +74,15 @@ def run(ctx, inputs, budget) -> StageOutput:
                          employee=inputs["employee_cem"], manager=inputs["manager"])  # fmt: skip
     eval_key = ctx.key_for(NAME, keys.MEASURE)
 
+    mapping = shown_to_true(budget.decomposition, world.n_items)
+
     def measure(agent):
-        return hierarchical_success(models, agent, world, tables, held_tasks, eval_key, budget)
+        true_env = hierarchical_success(models, agent, world, tables, held_tasks, eval_key,
+                                        budget)  # fmt: skip
+        # The same games in the MWM: how far the world model's verdict is from the world's.
+        mwm = mwm_success(models, agent, world, tables, cem_config(budget, inputs), held_tasks,
+                          eval_key, mapping)  # fmt: skip
+        return true_env | {"mwm_success": mwm, "mwm_minus_true_env": mwm - true_env["success"]}
 
     loop = CEMRun(NAME, "manager", ctx.folder(NAME), budget.manager_cem.iterations,
                   ctx.seed_for(NAME), ctx.key_for(NAME, keys.CEM_ITERATIONS), ctx.config.manager,

@@ -5,6 +5,8 @@ and for the experiments, so figures compare).
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -114,6 +116,22 @@ def split_tasks(dataset, split: str, world, n: int | None = None, seed: int = 0)
     total = int(tasks.goal.shape[0])
     index = np.arange(total) if n is None else subset(total, n, seed)
     return cem.TaskStarts(goal=tasks.goal[index], commands=tasks.commands[index])
+
+
+def mwm_success(models, agent, world, tables, config: cem.CEMConfig, tasks: cem.TaskStarts,
+                key, shown_to_true=None) -> float:
+    """Ultimate success of the greedy manager (no exploration) on `tasks` in the MWM, the
+    world model the manager's CEM learns in: beside the true env's, how far the MWM's
+    verdict is from the world's."""
+    config = dataclasses.replace(config, exploration=0.0)
+
+    def one(key, start):
+        return cem.manager_episode(models, world, tables, config, agent, key, start,
+                                   shown_to_true, greedy_manager=True)  # fmt: skip
+
+    keys = jax.random.split(key, tasks.goal.shape[0])
+    trace = jax.jit(jax.vmap(one))(keys, tasks)
+    return float(np.asarray(trace.success).mean())
 
 
 def hierarchical_success(models, agent, world, tables, tasks: cem.TaskStarts, key, budget):
