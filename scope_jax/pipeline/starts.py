@@ -118,8 +118,16 @@ def split_tasks(dataset, split: str, world, n: int | None = None, seed: int = 0)
     return cem.TaskStarts(goal=tasks.goal[index], commands=tasks.commands[index])
 
 
-def mwm_success(models, agent, world, tables, config: cem.CEMConfig, tasks: cem.TaskStarts,
-                key, shown_to_true=None) -> float:
+def mwm_success(
+    models,
+    agent,
+    world,
+    tables,
+    config: cem.CEMConfig,
+    tasks: cem.TaskStarts,
+    key,
+    shown_to_true=None,
+) -> float:
     """Ultimate success of the greedy manager (no exploration) on `tasks` in the MWM, the
     world model the manager's CEM learns in: beside the true env's, how far the MWM's
     verdict is from the world's."""
