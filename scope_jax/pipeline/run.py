@@ -164,6 +164,7 @@ def run_pipeline(preset: str = "quick", out: str = "runs/quick", seed: int = 0,
     if subgoals not in dataset_subgoals:
         raise ConfigError(f"dataset_subgoals {dataset_subgoals} must include {subgoals!r}")
     mesh = None if devices is None else parallel.make_mesh(devices)  # fail before any work
+    made_by = provenance()  # the code as it is when the run starts
     os.makedirs(out, exist_ok=True)
     identity = run_identity(preset, seed, subgoals)
     if share_from is not None:
@@ -217,7 +218,7 @@ def run_pipeline(preset: str = "quick", out: str = "runs/quick", seed: int = 0,
     summary["dataset"] = {"sizes": dataset.manifest.get("sizes")}
     # The preset in full and the code that ran (the same on a rerun of the same commit).
     summary["preset"] = preset_dict(spec)
-    summary["provenance"] = provenance()
+    summary["provenance"] = made_by
     _write_json(os.path.join(out, RESULTS_FILE), summary)
     _write_json(os.path.join(out, TIMINGS_FILE), timings)
     table = results_table(summary, timings)
