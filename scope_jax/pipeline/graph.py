@@ -146,12 +146,19 @@ def dataset_identity(dataset) -> dict:
 
 
 def identity(stages: Sequence[Stage], stage: Stage, ctx: Context, budget: Budget) -> dict:
+    by_name = {s.name: s for s in stages}
     return {
         "stage": stage.name,
         "seed": int(ctx.seed),
         "preset": ctx.config.preset,
         "config": config_to_dict(getattr(ctx.config, stage.model)),
         "autoencoder": config_to_dict(ctx.config.autoencoder),
+        # The models of every stage it needs: a change to the EWM's config invalidates the
+        # CEM stages that roll out in it.
+        "upstream_models": {
+            n: config_to_dict(getattr(ctx.config, by_name[n].model))
+            for n in ancestors(stages, stage.name)
+        },
         "budget": budget_identity(stages, stage.name, budget),
         "dataset": dataset_identity(ctx.dataset),
     }
