@@ -233,6 +233,9 @@ def run_graph(
                                               True, outputs)  # fmt: skip
             continue
         os.makedirs(folder, exist_ok=True)
+        stale = os.path.join(folder, RESULT + ".partial")  # a result cut by a killed run
+        if os.path.exists(stale):
+            os.remove(stale)
         produced = stage.run(ctx, inputs, budget)
         wall = time.perf_counter() - began
         write_result(folder, found_identity, produced.metrics, wall)
