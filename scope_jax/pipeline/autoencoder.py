@@ -16,7 +16,7 @@ from scope_jax.data import corpus
 from scope_jax.pipeline import metrics as M
 from scope_jax.pipeline.batches import batched, fit_to, length_stats, rate
 from scope_jax.pipeline.graph import Stage, StageOutput
-from scope_jax.pipeline.setup import restore_params
+from scope_jax.pipeline.setup import load_trained
 from scope_jax.text.tokenizer import default_tokenizer
 from scope_jax.training import fit, make_training
 
@@ -78,9 +78,7 @@ def run(ctx, inputs, budget) -> StageOutput:
 
 def load(ctx, inputs, budget):
     del inputs
-    training = make_training(_config(ctx, budget))
-    return restore_params(ctx.folder(NAME), training, default_tokenizer().vocab,
-                          ctx.seed_for(NAME))  # fmt: skip
+    return load_trained(ctx, NAME, _config(ctx, budget))
 
 
 STAGE = Stage(NAME, needs=(), part="autoencoder", reads=("eval_examples",), run=run, load=load,

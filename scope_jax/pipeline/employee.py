@@ -29,7 +29,7 @@ from scope_jax.pipeline import metrics as M
 from scope_jax.pipeline.batches import Gather, command_rows, rate, select, subset
 from scope_jax.pipeline.budget import HELDOUT, Budget
 from scope_jax.pipeline.graph import Stage, StageOutput
-from scope_jax.pipeline.setup import restore_params, rollout_models
+from scope_jax.pipeline.setup import load_trained, rollout_models
 from scope_jax.pipeline.starts import phi0_starts
 from scope_jax.text.parse import parse_action
 from scope_jax.text.tokenizer import default_tokenizer
@@ -177,9 +177,7 @@ def run(ctx, inputs, budget) -> StageOutput:
 
 def load(ctx, inputs, budget):
     del inputs, budget
-    training = make_training(ctx.config.employee)
-    return restore_params(ctx.folder(NAME), training, default_tokenizer().vocab,
-                          ctx.seed_for(NAME))  # fmt: skip
+    return load_trained(ctx, NAME, ctx.config.employee)
 
 
 STAGE = Stage(NAME, needs=("autoencoder", "latents", "ewm"), part="employee",

@@ -17,7 +17,7 @@ from scope_jax.models.policy import init_decoder_from_autoencoder
 from scope_jax.pipeline.batches import Gather, command_rows, rate, select, subset
 from scope_jax.pipeline.budget import HELDOUT
 from scope_jax.pipeline.graph import Stage, StageOutput
-from scope_jax.pipeline.setup import restore_params
+from scope_jax.pipeline.setup import load_trained
 from scope_jax.text.tokenizer import default_tokenizer
 from scope_jax.training import fit, make_training
 from scope_jax.training.loops import evaluate, init_key
@@ -93,9 +93,7 @@ def run(ctx, inputs, budget) -> StageOutput:
 
 def load(ctx, inputs, budget):
     del inputs, budget
-    training = make_training(ctx.config.manager)
-    return restore_params(ctx.folder(NAME), training, default_tokenizer().vocab,
-                          ctx.seed_for(NAME))  # fmt: skip
+    return load_trained(ctx, NAME, ctx.config.manager)
 
 
 STAGE = Stage(NAME, needs=("autoencoder", "latents"), part="manager", reads=("eval_examples",),

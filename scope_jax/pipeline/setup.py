@@ -77,6 +77,17 @@ def restore_params(folder: str, training, vocabulary, seed: int):
     return state.params
 
 
+def load_trained(ctx, stage: str, model_config, steps: int | None = None):
+    """The parameters of the finished training stage `stage` of `ctx`'s run folder (its
+    model config `model_config`; `steps`: the schedule length it trained with)."""
+    from scope_jax.text.tokenizer import default_tokenizer
+    from scope_jax.training import make_training
+
+    training = make_training(model_config) if steps is None else make_training(model_config, steps)
+    return restore_params(ctx.folder(stage), training, default_tokenizer().vocab,
+                          ctx.seed_for(stage))  # fmt: skip
+
+
 def agent_params(autoencoder, ewm, latents, employee=None, manager=None) -> policies.AgentParams:
     """The agent's parameters from the stages' outputs (the latent cache gives the command
     latents)."""
