@@ -201,6 +201,33 @@ def test_eval_of_a_run_missing_a_stage_result_says_how_to_finish_it(run_copy, in
     assert _snapshot(run_copy) == before
 
 
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        ({"preset": "quick"}, "run.json does not describe the run in"),
+        ({"seed": 5}, "seed: run.json implies 5, the trained stages have 0"),
+        ({"preset": "gigantic"}, "unknown preset 'gigantic'"),
+    ],
+)
+@pytest.mark.parametrize("command", ["eval", "trace"])
+def test_an_edited_run_json_is_named_as_the_cause(run_copy, inputs, capsys, edit, message,
+                                                  command):  # fmt: skip
+    """The trained stages are intact: the advice is to restore run.json, never to delete."""
+    path = os.path.join(run_copy, "run.json")
+    with open(path) as fp:
+        identity = json.load(fp)
+    with open(path, "w") as fp:
+        json.dump({**identity, **edit}, fp)
+    before = _snapshot(run_copy)
+    argv = [command, "--checkpoint", run_copy]
+    argv += ["--tasks", str(inputs / "good.jsonl")] if command == "eval" else []
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert message in err and "run.json" in err and "delete" not in err
+    assert "Traceback" not in err
+    assert _snapshot(run_copy) == before
+
+
 def test_eval_out_a_file_inside_a_finished_run_changes_nothing(run_copy, inputs, capsys):
     out = os.path.join(run_copy, "results.json")  # a finished file given as --out
     before = _snapshot(run_copy)
