@@ -55,10 +55,8 @@ class DataSizes:
 #     and an accepted action the rules cannot apply counts as invalid (so it is retried).
 ACTING = {"sampled_retry": True, "resample_proposals": True}
 EWM_METHOD = {"random_actions": False, "invalid_weight": "balanced", "calibrate": True}
-EMPLOYEE_CEM_METHOD = {"sampled_retry": True, "imitation_loss": True,
-                       "ewm_valid_if_applied": True}  # fmt: skip
-MANAGER_CEM_METHOD = {**EMPLOYEE_CEM_METHOD, "resample_proposals": True,
-                      "revert_unreached": True}  # fmt: skip
+EMPLOYEE_CEM_METHOD = {"sampled_retry": True, "imitation_loss": True, "ewm_valid_if_applied": True}
+MANAGER_CEM_METHOD = {**EMPLOYEE_CEM_METHOD, "resample_proposals": True, "revert_unreached": True}
 
 
 def employee_cem(**sizes) -> cem.CEMConfig:
@@ -87,7 +85,7 @@ PRESETS: dict[str, Preset] = {
             # One planner capacity group compiles in a third of the time.
             DataSizes(
                 64, 16, 16, DemoConfig(n_trajectories=256, lanes=64, capacities=(PLAN_NODES,))
-            ),  # fmt: skip
+            ),
             "smoke",
             Budget(
                 **ACTING,
@@ -110,7 +108,7 @@ PRESETS: dict[str, Preset] = {
                     ),
                     iterations=2,
                     starts=64,
-                ),  # fmt: skip
+                ),
                 manager=ManagerBudget(examples=64),
                 manager_cem=ManagerCEMBudget(
                     cem=manager_cem(
@@ -123,7 +121,7 @@ PRESETS: dict[str, Preset] = {
                     iterations=2,
                     tasks=16,
                     eval_games=4,
-                ),  # fmt: skip
+                ),
                 evaluation=EvaluationBudget(test_games=8, adapt_file=None),
             ),
         ),
@@ -143,7 +141,7 @@ PRESETS: dict[str, Preset] = {
                     cem=employee_cem(n_rollouts=64, batch_size=32),
                     iterations=10,
                     starts=4096,
-                ),  # fmt: skip
+                ),
                 manager=ManagerBudget(examples=8_000),
                 manager_cem=ManagerCEMBudget(
                     cem=manager_cem(learning_rate=1e-3),
@@ -168,7 +166,7 @@ PRESETS: dict[str, Preset] = {
                 employee_cem=EmployeeCEMBudget(
                     cem=employee_cem(n_rollouts=64, batch_size=64),
                     iterations=40,
-                ),  # fmt: skip
+                ),
                 manager=ManagerBudget(examples=24_000),
                 manager_cem=ManagerCEMBudget(
                     cem=manager_cem(learning_rate=1e-3), iterations=20, starts="phi0"

@@ -16,8 +16,9 @@ _REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def _git(*args: str) -> str | None:
     try:
-        out = subprocess.run(["git", *args], cwd=_REPO, capture_output=True, text=True,
-                             timeout=10, check=True)  # fmt: skip
+        out = subprocess.run(
+            ["git", *args], cwd=_REPO, capture_output=True, text=True, timeout=10, check=True
+        )
     except (OSError, subprocess.SubprocessError):
         return None
     return out.stdout.strip()
@@ -45,5 +46,4 @@ def package_versions() -> dict:
 def provenance() -> dict:
     """The code version, package versions and Python version (no time: results files that
     must be identical run to run can hold it)."""
-    return {**code_version(), "packages": package_versions(),
-            "python": platform.python_version()}  # fmt: skip
+    return {**code_version(), "packages": package_versions(), "python": platform.python_version()}

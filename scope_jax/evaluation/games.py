@@ -30,8 +30,11 @@ from scope_jax.memo import cached_by_identity
 
 ADAPT_FILE = os.path.join(
     os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
-    "..", "shared", "data", "adapt_textcraft_test200.jsonl",
-)  # fmt: skip
+    "..",
+    "shared",
+    "data",
+    "adapt_textcraft_test200.jsonl",
+)
 REPLAY_SAMPLE = 8  # games per set replayed through the text envs
 
 
@@ -58,9 +61,16 @@ def as_task(starts: cem.TaskStarts) -> Task:
 
 
 @cached_by_identity
-def agent_evaluate(models, world, tables, subgoal_budget: int, employee_steps: int,
-                   decomposition: str = "llm", sampled_retry: bool = False,
-                   resample_proposals: bool = False):  # fmt: skip
+def agent_evaluate(
+    models,
+    world,
+    tables,
+    subgoal_budget: int,
+    employee_steps: int,
+    decomposition: str = "llm",
+    sampled_retry: bool = False,
+    resample_proposals: bool = False,
+):
     """Jitted `evaluate(agent, key, task) -> ManagerTrace`: greedy manager and employee in
     the true env. The agent's parameters are an argument, so evaluating other parameters
     of the same shapes (before / after a stage) reuses the compiled program.  Under a
@@ -70,23 +80,37 @@ def agent_evaluate(models, world, tables, subgoal_budget: int, employee_steps: i
 
     def evaluate(agent, key, task):
         run = make_evaluate(
-            world, policies.manager_fn(models, agent, tables, greedy=True,
-                                       shown_to_true=mapping),
-            policies.employee_fn(models, agent, tables, greedy=True), subgoal_budget,
-            employee_steps, sampled_retry=sampled_retry, resample_proposals=resample_proposals,
-        )  # fmt: skip
+            world,
+            policies.manager_fn(models, agent, tables, greedy=True, shown_to_true=mapping),
+            policies.employee_fn(models, agent, tables, greedy=True),
+            subgoal_budget,
+            employee_steps,
+            sampled_retry=sampled_retry,
+            resample_proposals=resample_proposals,
+        )
         return run(key, task)
 
     return jax.jit(evaluate)
 
 
-def evaluate_games(models, agent, world, tables, task: Task, key, subgoal_budget: int,
-                   employee_steps: int, single_games: int = 4,
-                   decomposition: str = "llm", **acting):  # fmt: skip
+def evaluate_games(
+    models,
+    agent,
+    world,
+    tables,
+    task: Task,
+    key,
+    subgoal_budget: int,
+    employee_steps: int,
+    single_games: int = 4,
+    decomposition: str = "llm",
+    **acting,
+):
     """(summary with timings, trace) of the agent on a batch of games: compiled ahead of
     time (its own figure), then one timed batched run and a few timed single games."""
-    evaluate = agent_evaluate(models, world, tables, subgoal_budget, employee_steps,
-                              decomposition, **acting)  # fmt: skip
+    evaluate = agent_evaluate(
+        models, world, tables, subgoal_budget, employee_steps, decomposition, **acting
+    )
     n = int(task.goal.shape[0])
     t0 = time.perf_counter()
     compiled = evaluate.lower(agent, key, task).compile()
@@ -133,11 +157,13 @@ def game_actions(trace, tokenizer, game: int) -> list[list[dict]]:
     for s in range(int(np.asarray(trace.active)[game].sum())):
         steps = []
         for t in np.nonzero(np.asarray(trace.employee_active)[game, s])[0]:
-            steps.append({
-                "action": tokenizer.decode(np.asarray(trace.employee_tokens)[game, s, t]),
-                "valid": bool(np.asarray(trace.employee_valid)[game, s, t]),
-                "after_a_failed_attempt": bool(np.asarray(trace.employee_retried)[game, s, t]),
-            })  # fmt: skip
+            steps.append(
+                {
+                    "action": tokenizer.decode(np.asarray(trace.employee_tokens)[game, s, t]),
+                    "valid": bool(np.asarray(trace.employee_valid)[game, s, t]),
+                    "after_a_failed_attempt": bool(np.asarray(trace.employee_retried)[game, s, t]),
+                }
+            )
         out.append(steps)
     return out
 
@@ -165,14 +191,24 @@ def replay_in_text_envs(trace, task: Task, games, tokenizer, book) -> dict:
                     obs_b, _, term_b, _, _ = reference.step(step["action"])
                 ours_done, reference_done = ours_done or term_a, reference_done or term_b
                 if obs_a != obs_b:
-                    mismatches.append({"game": int(g), "action": step["action"],
-                                       "ours": obs_a, "reference": obs_b})  # fmt: skip
+                    mismatches.append(
+                        {
+                            "game": int(g),
+                            "action": step["action"],
+                            "ours": obs_a,
+                            "reference": obs_b,
+                        }
+                    )
         jax_success = bool(np.asarray(trace.success)[g])
         if not (ours_done == reference_done == jax_success):
-            mismatches.append({"game": int(g), "jax": jax_success, "ours": ours_done,
-                               "reference": reference_done})  # fmt: skip
-    return {"games": [int(g) for g in games], "mismatches": mismatches,
-            "same_outcome": not mismatches}  # fmt: skip
+            mismatches.append(
+                {"game": int(g), "jax": jax_success, "ours": ours_done, "reference": reference_done}
+            )
+    return {
+        "games": [int(g) for g in games],
+        "mismatches": mismatches,
+        "same_outcome": not mismatches,
+    }
 
 
 def format_trace(trace, task: Task, game: int, tokenizer, book) -> str:
@@ -203,7 +239,10 @@ def format_trace(trace, task: Task, game: int, tokenizer, book) -> str:
             lines.append(f"    Employee: {step['action']}{retry}")
             lines.append(f"      -> {observation}")
     success = bool(np.asarray(trace.success)[game])
-    lines += ["", f"Outcome: {'goal crafted' if success else 'goal not crafted'} in "
-                  f"{int(np.asarray(trace.steps)[game])} env steps, "
-                  f"{int(np.asarray(trace.subgoals)[game])} subgoals."]  # fmt: skip
+    lines += [
+        "",
+        f"Outcome: {'goal crafted' if success else 'goal not crafted'} in "
+        f"{int(np.asarray(trace.steps)[game])} env steps, "
+        f"{int(np.asarray(trace.subgoals)[game])} subgoals.",
+    ]
     return "\n".join(lines)

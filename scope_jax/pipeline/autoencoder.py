@@ -44,11 +44,16 @@ def run(ctx, inputs, budget) -> StageOutput:
     corpus_s = time.perf_counter() - began
     t0 = time.perf_counter()
     state, history = fit(
-        training, {"tokens": train}, epochs=part.epochs, seed=ctx.seed_for(NAME),
-        run_dir=ctx.folder(NAME), vocabulary=tokenizer.vocab,
+        training,
+        {"tokens": train},
+        epochs=part.epochs,
+        seed=ctx.seed_for(NAME),
+        run_dir=ctx.folder(NAME),
+        vocabulary=tokenizer.vocab,
         checkpoint_every=budget.checkpoint_every,
-        eval_data={"tokens": heldout[: budget.eval_examples]}, progress=ctx.progress,
-    )  # fmt: skip
+        eval_data={"tokens": heldout[: budget.eval_examples]},
+        progress=ctx.progress,
+    )
     train_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     model = training.model
@@ -81,5 +86,13 @@ def load(ctx, inputs, budget):
     return load_trained(ctx, NAME, _config(ctx, budget))
 
 
-STAGE = Stage(NAME, needs=(), part="autoencoder", reads=("eval_examples",), run=run, load=load,
-              model="autoencoder", about=__doc__.splitlines()[0])  # fmt: skip
+STAGE = Stage(
+    NAME,
+    needs=(),
+    part="autoencoder",
+    reads=("eval_examples",),
+    run=run,
+    load=load,
+    model="autoencoder",
+    about=__doc__.splitlines()[0],
+)

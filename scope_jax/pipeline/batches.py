@@ -69,8 +69,10 @@ class Commands:
 
 
 def command_rows(table, ids, max_commands):
-    return {"commands": Commands(table, ids, max_commands),
-            "command_mask": Commands(table, ids, max_commands, mask=True)}  # fmt: skip
+    return {
+        "commands": Commands(table, ids, max_commands),
+        "command_mask": Commands(table, ids, max_commands, mask=True),
+    }
 
 
 def subset(n: int, size: int, seed: int) -> np.ndarray:

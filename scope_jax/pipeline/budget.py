@@ -51,8 +51,10 @@ class EWMBudget:
             self.invalid_weight == "balanced"
             or (isinstance(self.invalid_weight, int | float) and self.invalid_weight > 0)
         ):
-            raise ValueError(f"ewm.invalid_weight must be a positive number or 'balanced', "
-                             f"got {self.invalid_weight!r}")  # fmt: skip
+            raise ValueError(
+                f"ewm.invalid_weight must be a positive number or 'balanced', "
+                f"got {self.invalid_weight!r}"
+            )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,8 +93,9 @@ class ManagerCEMBudget:
 
     def __post_init__(self):
         if self.starts not in MANAGER_STARTS:
-            raise ValueError(f"manager_cem.starts must be one of {MANAGER_STARTS}, "
-                             f"got {self.starts!r}")  # fmt: skip
+            raise ValueError(
+                f"manager_cem.starts must be one of {MANAGER_STARTS}, got {self.starts!r}"
+            )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,8 +143,7 @@ UNTRACKED_FIELDS = ("checkpoint_every", "cem_checkpoint_every")
 
 def acting(budget: Budget) -> dict:
     """How the agent acts in the true env (`agent_evaluate`'s keyword arguments)."""
-    return {"sampled_retry": budget.sampled_retry,
-            "resample_proposals": budget.resample_proposals}  # fmt: skip
+    return {"sampled_retry": budget.sampled_retry, "resample_proposals": budget.resample_proposals}
 
 
 def jsonable(value):

@@ -26,9 +26,22 @@ from scope_jax.training.checkpoint import CheckpointMismatchError, latest_checkp
 from scope_jax.training.loops import CHECKPOINT_DIR, METRICS_FILE
 
 
-def run_cem(folder: str, iteration, state: cem.CEMState, agent, starts, iterations: int,
-            base_key, policy_config, vocabulary, checkpoint_every: int, identity: dict,
-            desc: str, progress: bool = True, on_iteration=None):  # fmt: skip
+def run_cem(
+    folder: str,
+    iteration,
+    state: cem.CEMState,
+    agent,
+    starts,
+    iterations: int,
+    base_key,
+    policy_config,
+    vocabulary,
+    checkpoint_every: int,
+    identity: dict,
+    desc: str,
+    progress: bool = True,
+    on_iteration=None,
+):
     """`iterations` CEM iterations (iteration i with key `fold_in(base_key, i)`), resuming
     from `<folder>/checkpoints` if one is there; returns (state, per-iteration records)."""
     os.makedirs(folder, exist_ok=True)
@@ -36,8 +49,9 @@ def run_cem(folder: str, iteration, state: cem.CEMState, agent, starts, iteratio
     metrics_path = os.path.join(folder, METRICS_FILE)
     extra = {"cem": identity}
     if latest_checkpoint_step(directory) is not None:
-        restored, found = restore_checkpoint(directory, state, config=policy_config,
-                                             vocabulary=vocabulary)  # fmt: skip
+        restored, found = restore_checkpoint(
+            directory, state, config=policy_config, vocabulary=vocabulary
+        )
         if found.get("cem") != identity:
             raise CheckpointMismatchError(
                 f"the CEM checkpoint in {directory} was written by another run "
@@ -56,8 +70,9 @@ def run_cem(folder: str, iteration, state: cem.CEMState, agent, starts, iteratio
 
     def save_reached():  # on Ctrl-C / SIGTERM: keep the iterations since the last checkpoint
         if int(state.iteration) % checkpoint_every:
-            save_checkpoint(directory, state, config=policy_config, vocabulary=vocabulary,
-                            extra=extra)  # fmt: skip
+            save_checkpoint(
+                directory, state, config=policy_config, vocabulary=vocabulary, extra=extra
+            )
 
     try:
         for i in interrupts.steps(range(int(state.iteration), iterations), save_reached):
@@ -72,8 +87,9 @@ def run_cem(folder: str, iteration, state: cem.CEMState, agent, starts, iteratio
             bar.update(1)
             bar.set_postfix(success=f"{record['success']:.3f}", refresh=False)
             if (i + 1) % checkpoint_every == 0 or i + 1 == iterations:
-                save_checkpoint(directory, state, config=policy_config,
-                                vocabulary=vocabulary, extra=extra)  # fmt: skip
+                save_checkpoint(
+                    directory, state, config=policy_config, vocabulary=vocabulary, extra=extra
+                )
     finally:
         bar.close()
     return state, history
@@ -98,8 +114,9 @@ def _keep_records_upto(path: str, iteration: int) -> None:
 
 
 def restore_cem(folder: str, state: cem.CEMState, policy_config, vocabulary) -> cem.CEMState:
-    restored, _ = restore_checkpoint(os.path.join(folder, CHECKPOINT_DIR), state,
-                                     config=policy_config, vocabulary=vocabulary)  # fmt: skip
+    restored, _ = restore_checkpoint(
+        os.path.join(folder, CHECKPOINT_DIR), state, config=policy_config, vocabulary=vocabulary
+    )
     return restored
 
 
@@ -128,11 +145,20 @@ class CEMRun:
         eval_s = time.perf_counter() - t0
         t0 = time.perf_counter()
         state, history = run_cem(
-            self.folder, iteration, start_state, agent, starts, self.iterations, self.base_key,
-            self.policy_config, default_tokenizer().vocab, self.budget.cem_checkpoint_every,
-            cem_identity(self.cem_config, self.iterations, self.seed), self.name,
+            self.folder,
+            iteration,
+            start_state,
+            agent,
+            starts,
+            self.iterations,
+            self.base_key,
+            self.policy_config,
+            default_tokenizer().vocab,
+            self.budget.cem_checkpoint_every,
+            cem_identity(self.cem_config, self.iterations, self.seed),
+            self.name,
             self.progress,
-        )  # fmt: skip
+        )
         train_s = time.perf_counter() - t0
         t0 = time.perf_counter()
         after = measure(agent.replace(**{self.role: state.ema}))

@@ -45,7 +45,7 @@ def employee_data(cache: dict, split: str, max_commands: int, action_length: int
     return {
         **command_rows(
             cache["command_latents"], cache[f"{split}__commands"].astype(np.int32), max_commands
-        ),  # fmt: skip
+        ),
         "goal": Gather(latents, cache[f"{split}__subgoal_id"]),
         "state_prev": Gather(latents, cache[f"{split}__state_prev_id"]),
         "state": Gather(latents, cache[f"{split}__state_id"]),
@@ -56,9 +56,15 @@ def employee_data(cache: dict, split: str, max_commands: int, action_length: int
 
 
 def employee_milestones(
-    config: ModelsConfig, dataset: Dataset, employee_params, ae_params, ewm_params,
-    command_latents, budget: Budget, seed: int,
-) -> dict:  # fmt: skip
+    config: ModelsConfig,
+    dataset: Dataset,
+    employee_params,
+    ae_params,
+    ewm_params,
+    command_latents,
+    budget: Budget,
+    seed: int,
+) -> dict:
     """The rollout figures of the employee stage (see the module docstring)."""
     tables, world = default_tokenizer().tables, default_world()
     prev, state, seen, true, rows, replayed_ok = phi0_starts(
@@ -71,9 +77,12 @@ def employee_milestones(
     width = int(np.asarray(rows["commands"]).shape[1])
     models = rollout_models(config, width)
     params = policies.AgentParams(
-        autoencoder=ae_params, ewm=ewm_params, employee=employee_params, manager=None,
+        autoencoder=ae_params,
+        ewm=ewm_params,
+        employee=employee_params,
+        manager=None,
         command_latents=jnp.asarray(command_latents),
-    )  # fmt: skip
+    )
     key = keys.key_for(seed, NAME, keys.MEASURE)
     out = {"phi0_starts": int(seen.shape[0]), "phi0_replay_matches_dataset": replayed_ok}
     unknown = [m for m in budget.employee.rollout_modes if m not in ("greedy", "sampled")]
@@ -82,9 +91,19 @@ def employee_milestones(
     for mode in budget.employee.rollout_modes:
         greedy = mode == "greedy"
         trace = M.employee_env_rollouts(
-            models, params, tables, world, prev, state, seen, true, key, greedy=greedy,
-            max_steps=budget.rollout_steps, sampled_retry=budget.sampled_retry,
-        )  # fmt: skip
+            models,
+            params,
+            tables,
+            world,
+            prev,
+            state,
+            seen,
+            true,
+            key,
+            greedy=greedy,
+            max_steps=budget.rollout_steps,
+            sampled_retry=budget.sampled_retry,
+        )
         active = np.asarray(trace.active)
         steps = np.asarray(trace.steps)
         not_held = ~np.all(np.asarray(held(state)) >= np.asarray(true), -1)
@@ -120,9 +139,13 @@ def _ewm_on_views(models, params, tables, trace, active) -> np.ndarray:
 
     def one(view, tokens):
         inputs = policies.employee_inputs(models, params, tables, view)
-        ewm_inputs = EWMInputs(commands=inputs.commands, command_mask=inputs.command_mask,
-                               state_prev=inputs.state_prev, state=inputs.state,
-                               action=policies.encode_tokens(models, params, tokens))  # fmt: skip
+        ewm_inputs = EWMInputs(
+            commands=inputs.commands,
+            command_mask=inputs.command_mask,
+            state_prev=inputs.state_prev,
+            state=inputs.state,
+            action=policies.encode_tokens(models, params, tokens),
+        )
         parseable = parse_action(tables, tokens).kind
         ok = (parseable == ActionKind.GET) | (parseable == ActionKind.CRAFT)
         return (models.ewm.logit(params.ewm, ewm_inputs) > 0) & ok
@@ -151,27 +174,40 @@ def run(ctx, inputs, budget) -> StageOutput:
     batch_size = min(config.employee.batch_size, len(train["tokens"]))
     t0 = time.perf_counter()
     state, history = fit(
-        training, train, epochs=part.epochs, seed=stage_seed, state=start,
-        batch_size=batch_size, run_dir=ctx.folder(NAME), vocabulary=default_tokenizer().vocab,
+        training,
+        train,
+        epochs=part.epochs,
+        seed=stage_seed,
+        state=start,
+        batch_size=batch_size,
+        run_dir=ctx.folder(NAME),
+        vocabulary=default_tokenizer().vocab,
         checkpoint_every=budget.checkpoint_every,
         eval_data=select(heldout, np.arange(min(256, len(heldout["tokens"])))),
         progress=ctx.progress,
-    )  # fmt: skip
+    )
     train_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     metrics: dict = {"heldout_phi": evaluate(training, state.params, heldout)}
     eval_phi_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    metrics |= employee_milestones(config, ctx.dataset, state.params, ae_params, ewm_params,
-                                   cache["command_latents"], budget, ctx.seed)  # fmt: skip
+    metrics |= employee_milestones(
+        config,
+        ctx.dataset,
+        state.params,
+        ae_params,
+        ewm_params,
+        cache["command_latents"],
+        budget,
+        ctx.seed,
+    )
     metrics |= {
         "train_examples": int(len(train["tokens"])),
         "epochs": part.epochs,
         "last_epoch": history[-1] if history else None,
         "train_examples_per_s": rate(history, batch_size, train_s),
-        "seconds": {"train": train_s, "eval_phi": eval_phi_s,
-                    "rollouts": time.perf_counter() - t0},
-    }  # fmt: skip
+        "seconds": {"train": train_s, "eval_phi": eval_phi_s, "rollouts": time.perf_counter() - t0},
+    }
     return StageOutput(state.params, metrics)
 
 
@@ -180,6 +216,13 @@ def load(ctx, inputs, budget):
     return load_trained(ctx, NAME, ctx.config.employee)
 
 
-STAGE = Stage(NAME, needs=("autoencoder", "latents", "ewm"), part="employee",
-              reads=("eval_examples", "eval_starts", "rollout_steps"), run=run, load=load,
-              model="employee", about=__doc__.splitlines()[0])  # fmt: skip
+STAGE = Stage(
+    NAME,
+    needs=("autoencoder", "latents", "ewm"),
+    part="employee",
+    reads=("eval_examples", "eval_starts", "rollout_steps"),
+    run=run,
+    load=load,
+    model="employee",
+    about=__doc__.splitlines()[0],
+)

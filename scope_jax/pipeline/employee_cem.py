@@ -37,48 +37,89 @@ def cem_config(budget, inputs) -> cem.CEMConfig:
 
 def _setup(ctx, inputs, budget):
     world = default_world()
-    train_starts = employee_starts(phi0_starts(
-        ctx.dataset, world, budget.employee_cem.starts, ctx.seed_for(NAME), "train",
-        budget.decomposition, exclude_held=True,
-    ))  # fmt: skip
+    train_starts = employee_starts(
+        phi0_starts(
+            ctx.dataset,
+            world,
+            budget.employee_cem.starts,
+            ctx.seed_for(NAME),
+            "train",
+            budget.decomposition,
+            exclude_held=True,
+        )
+    )
     held_starts = heldout_employee_starts(ctx.dataset, world, ctx.seed, budget)
     width = rollout_width(ctx.config, train_starts.commands, held_starts.commands)
     models = rollout_models(ctx.config, width)
-    init, iteration = cem.make_iteration(models, world, default_tokenizer().tables,
-                                         cem_config(budget, inputs), "employee",
-                                         mesh=parallel.current_mesh())  # fmt: skip
+    init, iteration = cem.make_iteration(
+        models,
+        world,
+        default_tokenizer().tables,
+        cem_config(budget, inputs),
+        "employee",
+        mesh=parallel.current_mesh(),
+    )
     return models, train_starts, held_starts, init(inputs["employee"]), iteration
 
 
 def run(ctx, inputs, budget) -> StageOutput:
     models, train_starts, held_starts, start_state, iteration = _setup(ctx, inputs, budget)
     tables, world = default_tokenizer().tables, default_world()
-    agent = agent_params(inputs["autoencoder"], inputs["ewm"]["params"], inputs["latents"],
-                         employee=inputs["employee"])  # fmt: skip
+    agent = agent_params(
+        inputs["autoencoder"],
+        inputs["ewm"]["params"],
+        inputs["latents"],
+        employee=inputs["employee"],
+    )
     eval_key = ctx.key_for(NAME, keys.MEASURE)
 
     def measure(agent):
-        return employee_subgoal_success(models, agent, tables, world, held_starts, eval_key,
-                                        budget.rollout_steps, budget.sampled_retry)  # fmt: skip
+        return employee_subgoal_success(
+            models,
+            agent,
+            tables,
+            world,
+            held_starts,
+            eval_key,
+            budget.rollout_steps,
+            budget.sampled_retry,
+        )
 
     part = budget.employee_cem
-    loop = CEMRun(NAME, "employee", ctx.folder(NAME), part.iterations, ctx.seed_for(NAME),
-                  ctx.key_for(NAME, keys.CEM_ITERATIONS), ctx.config.employee,
-                  cem_config(budget, inputs), budget,
-                  ctx.progress)  # fmt: skip
-    state, metrics = loop.train(iteration, start_state, agent, train_starts, measure,
-                                "subgoal_success", "ewm")  # fmt: skip
+    loop = CEMRun(
+        NAME,
+        "employee",
+        ctx.folder(NAME),
+        part.iterations,
+        ctx.seed_for(NAME),
+        ctx.key_for(NAME, keys.CEM_ITERATIONS),
+        ctx.config.employee,
+        cem_config(budget, inputs),
+        budget,
+        ctx.progress,
+    )
+    state, metrics = loop.train(
+        iteration, start_state, agent, train_starts, measure, "subgoal_success", "ewm"
+    )
     metrics["train_starts"] = int(train_starts.goal.shape[0])
     return StageOutput(state.ema, metrics)
 
 
 def load(ctx, inputs, budget):
     start_state = _setup(ctx, inputs, budget)[3]
-    state = restore_cem(ctx.folder(NAME), start_state, ctx.config.employee,
-                        default_tokenizer().vocab)  # fmt: skip
+    state = restore_cem(
+        ctx.folder(NAME), start_state, ctx.config.employee, default_tokenizer().vocab
+    )
     return state.ema
 
 
-STAGE = Stage(NAME, needs=("autoencoder", "latents", "ewm", "employee"), part="employee_cem",
-              reads=("eval_starts", "rollout_steps"), run=run, load=load, model="employee",
-              about=__doc__.splitlines()[0])  # fmt: skip
+STAGE = Stage(
+    NAME,
+    needs=("autoencoder", "latents", "ewm", "employee"),
+    part="employee_cem",
+    reads=("eval_starts", "rollout_steps"),
+    run=run,
+    load=load,
+    model="employee",
+    about=__doc__.splitlines()[0],
+)

@@ -46,14 +46,18 @@ def _write_jsonl(path: str, rows: list[dict]) -> None:
 
 def run(ctx, inputs, budget) -> StageOutput:
     agent = agent_params(
-        inputs["autoencoder"], inputs["ewm"]["params"], inputs["latents"],
-        employee=inputs["employee_cem"], manager=inputs["manager_cem"],
-    )  # fmt: skip
+        inputs["autoencoder"],
+        inputs["ewm"]["params"],
+        inputs["latents"],
+        employee=inputs["employee_cem"],
+        manager=inputs["manager_cem"],
+    )
     tokenizer, world, book = default_tokenizer(), default_world(), default_book()
     folder = ctx.folder(NAME)
     sets: dict[str, tuple[Task, list[dict] | None]] = {}
-    test = split_tasks(ctx.dataset, "test", world, budget.evaluation.test_games,
-                       ctx.seed_for(NAME, keys.HELDOUT))  # fmt: skip
+    test = split_tasks(
+        ctx.dataset, "test", world, budget.evaluation.test_games, ctx.seed_for(NAME, keys.HELDOUT)
+    )
     sets["test"] = (as_task(test), None)
     load_errors = {}
     path = adapt_path(budget.evaluation.adapt_file)
@@ -66,10 +70,18 @@ def run(ctx, inputs, budget) -> StageOutput:
     key = ctx.key_for(NAME, keys.MEASURE)
     metrics: dict = {"sets": {}, "load_errors": load_errors}
     for set_name, (task, meta) in sets.items():
-        summary, trace = evaluate_games(models, agent, world, tokenizer.tables, task, key,
-                                        budget.subgoal_budget, budget.rollout_steps,
-                                        decomposition=budget.decomposition,
-                                        **acting(budget))  # fmt: skip
+        summary, trace = evaluate_games(
+            models,
+            agent,
+            world,
+            tokenizer.tables,
+            task,
+            key,
+            budget.subgoal_budget,
+            budget.rollout_steps,
+            decomposition=budget.decomposition,
+            **acting(budget),
+        )
         rows = game_rows(trace, meta)
         _write_jsonl(os.path.join(folder, f"{set_name}_games.jsonl"), rows)
         n = len(rows)
@@ -86,9 +98,15 @@ def run(ctx, inputs, budget) -> StageOutput:
         lengths = plan_lengths(world, task)
         summary["report"] = set_report(trace, lengths)
         summary["random_agent"] = random_agent_success(
-            models, world, tokenizer.tables, task, key, budget.subgoal_budget,
-            budget.rollout_steps, lengths,
-        )  # fmt: skip
+            models,
+            world,
+            tokenizer.tables,
+            task,
+            key,
+            budget.subgoal_budget,
+            budget.rollout_steps,
+            lengths,
+        )
         metrics["sets"][set_name] = summary
     return StageOutput(None, metrics)
 
@@ -97,6 +115,13 @@ def load(ctx, inputs, budget):
     del ctx, inputs, budget
 
 
-STAGE = Stage(NAME, needs=("autoencoder", "latents", "ewm", "employee_cem", "manager_cem"),
-              part="evaluation", reads=("subgoal_budget", "rollout_steps"), run=run, load=load,
-              model="employee", about=__doc__.splitlines()[0])  # fmt: skip
+STAGE = Stage(
+    NAME,
+    needs=("autoencoder", "latents", "ewm", "employee_cem", "manager_cem"),
+    part="evaluation",
+    reads=("subgoal_budget", "rollout_steps"),
+    run=run,
+    load=load,
+    model="employee",
+    about=__doc__.splitlines()[0],
+)

@@ -37,11 +37,21 @@ def ewm_data(cache: dict, split: str, which: str, max_commands: int) -> dict:
     latents = cache["latents"]
     parts = []
     for kind in ("recorded", "random") if which == "both" else (which,):
-        action = cache[f"{split}__action_id"] if kind == "recorded" else \
-            cache[f"{split}__random_action_id"]  # fmt: skip
+        action = (
+            cache[f"{split}__action_id"]
+            if kind == "recorded"
+            else cache[f"{split}__random_action_id"]
+        )
         valid = cache[f"{split}__valid"] if kind == "recorded" else cache[f"{split}__random_valid"]
-        parts.append((cache[f"{split}__state_prev_id"], cache[f"{split}__state_id"], action,
-                      cache[f"{split}__commands"], valid))  # fmt: skip
+        parts.append(
+            (
+                cache[f"{split}__state_prev_id"],
+                cache[f"{split}__state_id"],
+                action,
+                cache[f"{split}__commands"],
+                valid,
+            )
+        )
     sp, s, a, c, v = (np.concatenate(x) for x in zip(*parts, strict=True))
     return {
         **command_rows(cache["command_latents"], c.astype(np.int32), max_commands),
@@ -100,12 +110,16 @@ def run(ctx, inputs, budget) -> StageOutput:
     }
     t0 = time.perf_counter()
     state, history = fit(
-        training, train, epochs=budget.ewm.epochs, seed=ctx.seed_for(NAME),
-        run_dir=ctx.folder(NAME), vocabulary=tokenizer.vocab,
+        training,
+        train,
+        epochs=budget.ewm.epochs,
+        seed=ctx.seed_for(NAME),
+        run_dir=ctx.folder(NAME),
+        vocabulary=tokenizer.vocab,
         checkpoint_every=budget.checkpoint_every,
         eval_data=select(held["recorded"], np.arange(min(512, len(held["recorded"]["valid"])))),
         progress=ctx.progress,
-    )  # fmt: skip
+    )
     train_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     logits = {kind: ewm_logits(training.model, state.params, d) for kind, d in held.items()}
@@ -139,13 +153,22 @@ def run(ctx, inputs, budget) -> StageOutput:
 
 def load(ctx, inputs, budget):
     training, _ = _training(ctx, budget, inputs["latents"])
-    params = restore_params(ctx.folder(NAME), training, default_tokenizer().vocab,
-                            ctx.seed_for(NAME))  # fmt: skip
+    params = restore_params(
+        ctx.folder(NAME), training, default_tokenizer().vocab, ctx.seed_for(NAME)
+    )
     with open(os.path.join(ctx.folder(NAME), RESULT)) as fp:
         threshold = float(json.load(fp)["metrics"].get("threshold", 0.0))
     return {"params": params, "threshold": threshold}
 
 
-STAGE = Stage(NAME, needs=("latents",), part="ewm", reads=("eval_examples",), run=run, load=load,
-              model="ewm", independent_of=("decomposition",),
-              about=__doc__.splitlines()[0])  # fmt: skip
+STAGE = Stage(
+    NAME,
+    needs=("latents",),
+    part="ewm",
+    reads=("eval_examples",),
+    run=run,
+    load=load,
+    model="ewm",
+    independent_of=("decomposition",),
+    about=__doc__.splitlines()[0],
+)

@@ -141,8 +141,11 @@ def dataset_identity(dataset) -> dict:
     digest = hashlib.sha256(
         json.dumps({k: v.get("sha256") for k, v in files.items()}, sort_keys=True).encode()
     ).hexdigest()[:16]
-    return {"seed": dataset.manifest.get("seed"), "sizes": dataset.manifest.get("sizes"),
-            "files": digest}  # fmt: skip
+    return {
+        "seed": dataset.manifest.get("seed"),
+        "sizes": dataset.manifest.get("sizes"),
+        "files": digest,
+    }
 
 
 def identity(stages: Sequence[Stage], stage: Stage, ctx: Context, budget: Budget) -> dict:
@@ -193,8 +196,12 @@ def json_default(value):
 
 
 def write_result(folder: str, found_identity: dict, metrics: dict, wall_s: float) -> dict:
-    result = {"identity": found_identity, "metrics": metrics, "wall_s": wall_s,
-              "load_average": list(os.getloadavg())}  # fmt: skip
+    result = {
+        "identity": found_identity,
+        "metrics": metrics,
+        "wall_s": wall_s,
+        "load_average": list(os.getloadavg()),
+    }
     tmp = os.path.join(folder, RESULT + ".partial")
     with open(tmp, "w") as fp:
         json.dump(result, fp, indent=2, sort_keys=True, default=json_default)
@@ -204,9 +211,12 @@ def write_result(folder: str, found_identity: dict, metrics: dict, wall_s: float
 
 
 def run_graph(
-    stages: Sequence[Stage], ctx: Context, budget: Budget,
-    wanted: Sequence[str] | None = None, on_stage=None,
-) -> dict[str, StageResult]:  # fmt: skip
+    stages: Sequence[Stage],
+    ctx: Context,
+    budget: Budget,
+    wanted: Sequence[str] | None = None,
+    on_stage=None,
+) -> dict[str, StageResult]:
     """Run (or load, when finished) the `wanted` stages and every stage they need, in graph
     order; each stage's inputs are the outputs of its needs, computed or loaded once."""
     check_graph(stages)
@@ -229,8 +239,9 @@ def run_graph(
         done = finished(folder, found_identity)
         if done is not None:
             outputs = stage.load(ctx, inputs, budget)
-            results[stage.name] = StageResult(stage.name, done["metrics"], done["wall_s"],
-                                              True, outputs)  # fmt: skip
+            results[stage.name] = StageResult(
+                stage.name, done["metrics"], done["wall_s"], True, outputs
+            )
             continue
         os.makedirs(folder, exist_ok=True)
         stale = os.path.join(folder, RESULT + ".partial")  # a result cut by a killed run
@@ -239,6 +250,7 @@ def run_graph(
         produced = stage.run(ctx, inputs, budget)
         wall = time.perf_counter() - began
         write_result(folder, found_identity, produced.metrics, wall)
-        results[stage.name] = StageResult(stage.name, produced.metrics, wall, False,
-                                          produced.outputs)  # fmt: skip
+        results[stage.name] = StageResult(
+            stage.name, produced.metrics, wall, False, produced.outputs
+        )
     return {n: results[n] for n in names if n in results}

@@ -80,8 +80,10 @@ class _TextTable:
         every = np.concatenate(self.parts)
         self.texts, inverse = np.unique(every, axis=0, return_inverse=True)
         bounds = np.cumsum([0] + [p.shape[0] for p in self.parts])
-        self._inverse = [inverse.reshape(-1)[a:b].astype(np.int32)
-                         for a, b in zip(bounds[:-1], bounds[1:], strict=True)]  # fmt: skip
+        self._inverse = [
+            inverse.reshape(-1)[a:b].astype(np.int32)
+            for a, b in zip(bounds[:-1], bounds[1:], strict=True)
+        ]
 
     def ids(self, handle: int) -> np.ndarray:
         return self._inverse[handle]
@@ -103,26 +105,46 @@ def run(ctx, inputs, budget) -> StageOutput:
     key = ctx.key_for(NAME, keys.RANDOM_ACTIONS)
     for split in SPLITS:
         parts: dict[str, list] = {}
-        for rows in corpus.iter_batches(corpus.phi, ctx.dataset[split], budget.decomposition,
-                                        trajectories=1024, state_form="counts"):  # fmt: skip
+        for rows in corpus.iter_batches(
+            corpus.phi,
+            ctx.dataset[split],
+            budget.decomposition,
+            trajectories=1024,
+            state_form="counts",
+        ):
             n = rows["goal"].shape[0]
             # A row's random action depends only on (seed, split, trajectory, t).
             split_key = jax.random.fold_in(key, SPLIT_IDS[split])
             out_rows = batched_tree(
                 lambda *a, k=split_key: render(k, *a),
-                (rows["trajectory"], rows["t"], rows["state_prev"], rows["state"],
-                 rows["action"], rows["commands"].astype(np.int32), rows["goal"]),
-                n, 2048,
-            )  # fmt: skip
+                (
+                    rows["trajectory"],
+                    rows["t"],
+                    rows["state_prev"],
+                    rows["state"],
+                    rows["action"],
+                    rows["commands"].astype(np.int32),
+                    rows["goal"],
+                ),
+                n,
+                2048,
+            )
             prev_tok, state_tok, random_tok, recorded_strict, random_strict = out_rows
             for name, value in (
-                ("state_prev", prev_tok), ("state", state_tok), ("action", rows["action"]),
-                ("random_action", random_tok), ("subgoal", rows["subgoal"]),
-                ("commands", rows["commands"]), ("recorded_valid", rows["valid"]),
-                ("valid", recorded_strict), ("random_valid", random_strict),
-                ("injected", rows["injected"]), ("trajectory", rows["trajectory"]),
-                ("t", rows["t"]), ("goal", rows["goal"]),
-            ):  # fmt: skip
+                ("state_prev", prev_tok),
+                ("state", state_tok),
+                ("action", rows["action"]),
+                ("random_action", random_tok),
+                ("subgoal", rows["subgoal"]),
+                ("commands", rows["commands"]),
+                ("recorded_valid", rows["valid"]),
+                ("valid", recorded_strict),
+                ("random_valid", random_strict),
+                ("injected", rows["injected"]),
+                ("trajectory", rows["trajectory"]),
+                ("t", rows["t"]),
+                ("goal", rows["goal"]),
+            ):
                 parts.setdefault(name, []).append(np.asarray(value))
         merged = {k: np.concatenate(v) for k, v in parts.items()}
         order = np.lexsort((merged["t"], merged["trajectory"]))
@@ -178,5 +200,13 @@ def load(ctx, inputs, budget):
     return load_latents(ctx.out)
 
 
-STAGE = Stage(NAME, needs=("autoencoder",), part="latents", reads=("decomposition",), run=run,
-              load=load, model="autoencoder", about=__doc__.splitlines()[0])  # fmt: skip
+STAGE = Stage(
+    NAME,
+    needs=("autoencoder",),
+    part="latents",
+    reads=("decomposition",),
+    run=run,
+    load=load,
+    model="autoencoder",
+    about=__doc__.splitlines()[0],
+)

@@ -46,14 +46,17 @@ def manager_data(cache: dict, split: str, world, max_commands: int, length: int)
     latents = cache["latents"]
     subgoal = cache[f"{split}__subgoal_id"][rows]
     return {
-        **command_rows(cache["command_latents"],
-                          cache[f"{split}__commands"][rows].astype(np.int32), max_commands),
+        **command_rows(
+            cache["command_latents"],
+            cache[f"{split}__commands"][rows].astype(np.int32),
+            max_commands,
+        ),
         "goal": Gather(latents, goal_text_ids(cache, world, cache[f"{split}__goal"][rows])),
         "state_prev": Gather(latents, cache[f"{split}__state_prev_id"][rows]),
         "state": Gather(latents, cache[f"{split}__state_id"][rows]),
         "tokens": cache["texts"][subgoal, :length].astype(np.int32),
         "target_latent": Gather(latents, subgoal),
-    }  # fmt: skip
+    }
 
 
 def run(ctx, inputs, budget) -> StageOutput:
@@ -65,8 +68,10 @@ def run(ctx, inputs, budget) -> StageOutput:
     train = manager_data(cache, "train", world, c.max_commands, c.max_len)
     train = select(train, subset(len(train["tokens"]), part.examples, stage_seed))
     heldout = manager_data(cache, HELDOUT, world, c.max_commands, c.max_len)
-    heldout = select(heldout, subset(len(heldout["tokens"]), budget.eval_examples,
-                                     ctx.seed_for(NAME, keys.HELDOUT)))  # fmt: skip
+    heldout = select(
+        heldout,
+        subset(len(heldout["tokens"]), budget.eval_examples, ctx.seed_for(NAME, keys.HELDOUT)),
+    )
     fresh = training.model.init(init_key(stage_seed))
     start = training.state_from_params(
         init_decoder_from_autoencoder(fresh, ae, config.manager, config.autoencoder)
@@ -74,10 +79,17 @@ def run(ctx, inputs, budget) -> StageOutput:
     batch_size = min(c.batch_size, len(train["tokens"]))
     t0 = time.perf_counter()
     state, history = fit(
-        training, train, epochs=part.epochs, seed=stage_seed, state=start,
-        batch_size=batch_size, run_dir=ctx.folder(NAME), vocabulary=default_tokenizer().vocab,
-        checkpoint_every=budget.checkpoint_every, progress=ctx.progress,
-    )  # fmt: skip
+        training,
+        train,
+        epochs=part.epochs,
+        seed=stage_seed,
+        state=start,
+        batch_size=batch_size,
+        run_dir=ctx.folder(NAME),
+        vocabulary=default_tokenizer().vocab,
+        checkpoint_every=budget.checkpoint_every,
+        progress=ctx.progress,
+    )
     train_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     metrics = {
@@ -96,5 +108,13 @@ def load(ctx, inputs, budget):
     return load_trained(ctx, NAME, ctx.config.manager)
 
 
-STAGE = Stage(NAME, needs=("autoencoder", "latents"), part="manager", reads=("eval_examples",),
-              run=run, load=load, model="manager", about=__doc__.splitlines()[0])  # fmt: skip
+STAGE = Stage(
+    NAME,
+    needs=("autoencoder", "latents"),
+    part="manager",
+    reads=("eval_examples",),
+    run=run,
+    load=load,
+    model="manager",
+    about=__doc__.splitlines()[0],
+)

@@ -37,8 +37,9 @@ NAME = "manager_cem"
 def cem_config(budget, inputs) -> cem.CEMConfig:
     """The manager's CEM options, with the run's employee step limit and subgoal budget,
     and the EWM's threshold where it is calibrated."""
-    config = dataclasses.replace(budget.manager_cem.cem, max_steps=budget.rollout_steps,
-                                 subgoal_budget=budget.subgoal_budget)  # fmt: skip
+    config = dataclasses.replace(
+        budget.manager_cem.cem, max_steps=budget.rollout_steps, subgoal_budget=budget.subgoal_budget
+    )
     return with_ewm_threshold(config, budget, inputs["ewm"])
 
 
@@ -47,59 +48,92 @@ def train_starts(ctx, world, budget) -> cem.TaskStarts:
     part = budget.manager_cem
     if part.starts == "tasks":
         return split_tasks(ctx.dataset, "train", world, part.tasks, ctx.seed_for(NAME))
-    prev, state, *_ = phi0_starts(ctx.dataset, world, part.tasks, ctx.seed_for(NAME), "train",
-                                  budget.decomposition)  # fmt: skip
-    return cem.TaskStarts(goal=state.task.goal, commands=state.task.commands,
-                          counts=held(state), prev_counts=held(prev))  # fmt: skip
+    prev, state, *_ = phi0_starts(
+        ctx.dataset, world, part.tasks, ctx.seed_for(NAME), "train", budget.decomposition
+    )
+    return cem.TaskStarts(
+        goal=state.task.goal,
+        commands=state.task.commands,
+        counts=held(state),
+        prev_counts=held(prev),
+    )
 
 
 def _setup(ctx, inputs, budget):
     world = default_world()
     train_tasks = train_starts(ctx, world, budget)
     held_tasks = heldout_games(ctx.dataset, world, ctx.seed, budget)
-    models = rollout_models(ctx.config, rollout_width(ctx.config, train_tasks.commands,
-                                                      held_tasks.commands))  # fmt: skip
+    models = rollout_models(
+        ctx.config, rollout_width(ctx.config, train_tasks.commands, held_tasks.commands)
+    )
     init, iteration = cem.make_iteration(
-        models, world, default_tokenizer().tables, cem_config(budget, inputs), "manager",
+        models,
+        world,
+        default_tokenizer().tables,
+        cem_config(budget, inputs),
+        "manager",
         mesh=parallel.current_mesh(),
         shown_to_true=shown_to_true(budget.decomposition, world.n_items),
-    )  # fmt: skip
+    )
     return models, train_tasks, held_tasks, init(inputs["manager"]), iteration
 
 
 def run(ctx, inputs, budget) -> StageOutput:
     models, train_tasks, held_tasks, start_state, iteration = _setup(ctx, inputs, budget)
     tables, world = default_tokenizer().tables, default_world()
-    agent = agent_params(inputs["autoencoder"], inputs["ewm"]["params"], inputs["latents"],
-                         employee=inputs["employee_cem"], manager=inputs["manager"])  # fmt: skip
+    agent = agent_params(
+        inputs["autoencoder"],
+        inputs["ewm"]["params"],
+        inputs["latents"],
+        employee=inputs["employee_cem"],
+        manager=inputs["manager"],
+    )
     eval_key = ctx.key_for(NAME, keys.MEASURE)
 
     mapping = shown_to_true(budget.decomposition, world.n_items)
 
     def measure(agent):
-        true_env = hierarchical_success(models, agent, world, tables, held_tasks, eval_key,
-                                        budget)  # fmt: skip
+        true_env = hierarchical_success(models, agent, world, tables, held_tasks, eval_key, budget)
         # The same games in the MWM: how far the world model's verdict is from the world's.
-        mwm = mwm_success(models, agent, world, tables, cem_config(budget, inputs), held_tasks,
-                          eval_key, mapping)  # fmt: skip
+        mwm = mwm_success(
+            models, agent, world, tables, cem_config(budget, inputs), held_tasks, eval_key, mapping
+        )
         return true_env | {"mwm_success": mwm, "mwm_minus_true_env": mwm - true_env["success"]}
 
-    loop = CEMRun(NAME, "manager", ctx.folder(NAME), budget.manager_cem.iterations,
-                  ctx.seed_for(NAME), ctx.key_for(NAME, keys.CEM_ITERATIONS), ctx.config.manager,
-                  cem_config(budget, inputs), budget, ctx.progress)  # fmt: skip
-    state, metrics = loop.train(iteration, start_state, agent, train_tasks, measure, "success",
-                                "mwm")  # fmt: skip
+    loop = CEMRun(
+        NAME,
+        "manager",
+        ctx.folder(NAME),
+        budget.manager_cem.iterations,
+        ctx.seed_for(NAME),
+        ctx.key_for(NAME, keys.CEM_ITERATIONS),
+        ctx.config.manager,
+        cem_config(budget, inputs),
+        budget,
+        ctx.progress,
+    )
+    state, metrics = loop.train(
+        iteration, start_state, agent, train_tasks, measure, "success", "mwm"
+    )
     metrics["train_tasks"] = int(train_tasks.goal.shape[0])
     return StageOutput(state.ema, metrics)
 
 
 def load(ctx, inputs, budget):
     start_state = _setup(ctx, inputs, budget)[3]
-    state = restore_cem(ctx.folder(NAME), start_state, ctx.config.manager,
-                        default_tokenizer().vocab)  # fmt: skip
+    state = restore_cem(
+        ctx.folder(NAME), start_state, ctx.config.manager, default_tokenizer().vocab
+    )
     return state.ema
 
 
-STAGE = Stage(NAME, needs=("autoencoder", "latents", "ewm", "employee_cem", "manager"),
-              part="manager_cem", reads=("subgoal_budget", "rollout_steps"), run=run, load=load,
-              model="manager", about=__doc__.splitlines()[0])  # fmt: skip
+STAGE = Stage(
+    NAME,
+    needs=("autoencoder", "latents", "ewm", "employee_cem", "manager"),
+    part="manager_cem",
+    reads=("subgoal_budget", "rollout_steps"),
+    run=run,
+    load=load,
+    model="manager",
+    about=__doc__.splitlines()[0],
+)

@@ -106,9 +106,21 @@ def replay_to(world: World, task: Task, actions: Action, stop, steps: int):
     return jax.vmap(one)(task, actions, stop)
 
 
-def employee_env_rollouts(models, params, tables, world: World, prev, state, seen, true, key,
-                          greedy: bool, max_steps: int = 8, retry: bool = True,
-                          sampled_retry: bool = False):  # fmt: skip
+def employee_env_rollouts(
+    models,
+    params,
+    tables,
+    world: World,
+    prev,
+    state,
+    seen,
+    true,
+    key,
+    greedy: bool,
+    max_steps: int = 8,
+    retry: bool = True,
+    sampled_retry: bool = False,
+):
     """The employee's episodes ([B] batch) in the true env (non-strict, as the reference).
     The parameters are an argument of the jitted program, so calls with other parameters
     of the same shapes (before / after a training stage) compile once."""
@@ -167,8 +179,9 @@ def ewm_replay(models, params, tables, world: World, prev, state, trace) -> dict
         return diverged, valid
 
     run = jax.jit(jax.vmap(one))
-    diverged, valid = run(prev, state, trace.tokens, trace.active, trace.view.counts,
-                          rollout.held(trace.final_state))  # fmt: skip
+    diverged, valid = run(
+        prev, state, trace.tokens, trace.active, trace.view.counts, rollout.held(trace.final_state)
+    )
     return {"diverged": np.asarray(diverged), "ewm_valid": np.asarray(valid)}
 
 

@@ -49,7 +49,7 @@ def rollout_models(config: ModelsConfig, width: int) -> policies.Models:
             ewm=narrow(config.ewm),
             employee=narrow(config.employee),
             manager=narrow(config.manager),
-        )  # fmt: skip
+        )
     )
 
 
@@ -71,9 +71,11 @@ def restore_params(folder: str, training, vocabulary, seed: int):
     """The parameters of a finished training stage's last checkpoint."""
     target = jax.eval_shape(training.init, init_key(seed))
     state, _ = restore_checkpoint(
-        os.path.join(folder, CHECKPOINT_DIR), target, config=training.config,
+        os.path.join(folder, CHECKPOINT_DIR),
+        target,
+        config=training.config,
         vocabulary=vocabulary,
-    )  # fmt: skip
+    )
     return state.params
 
 
@@ -84,14 +86,18 @@ def load_trained(ctx, stage: str, model_config, steps: int | None = None):
     from scope_jax.training import make_training
 
     training = make_training(model_config) if steps is None else make_training(model_config, steps)
-    return restore_params(ctx.folder(stage), training, default_tokenizer().vocab,
-                          ctx.seed_for(stage))  # fmt: skip
+    return restore_params(
+        ctx.folder(stage), training, default_tokenizer().vocab, ctx.seed_for(stage)
+    )
 
 
 def agent_params(autoencoder, ewm, latents, employee=None, manager=None) -> policies.AgentParams:
     """The agent's parameters from the stages' outputs (the latent cache gives the command
     latents)."""
     return policies.AgentParams(
-        autoencoder=autoencoder, ewm=ewm, employee=employee, manager=manager,
+        autoencoder=autoencoder,
+        ewm=ewm,
+        employee=employee,
+        manager=manager,
         command_latents=jnp.asarray(latents["command_latents"]),
-    )  # fmt: skip
+    )

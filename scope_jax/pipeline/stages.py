@@ -41,9 +41,16 @@ STAGES = tuple(s.name for s in STAGE_GRAPH)
 IMITATION_STAGES = ("autoencoder", "latents", "ewm", "employee")
 
 
-def run_stages(config, dataset, out: str, seed: int, budget: Budget | None = None,
-               stages: Sequence[str] = IMITATION_STAGES, progress: bool = True,
-               on_stage=None) -> dict[str, StageResult]:  # fmt: skip
+def run_stages(
+    config,
+    dataset,
+    out: str,
+    seed: int,
+    budget: Budget | None = None,
+    stages: Sequence[str] = IMITATION_STAGES,
+    progress: bool = True,
+    on_stage=None,
+) -> dict[str, StageResult]:
     """Run (or load, when finished) each of `stages` and the stages they need; returns the
     results of every stage that ran or was loaded, in graph order."""
     budget = Budget() if budget is None else budget

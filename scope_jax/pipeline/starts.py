@@ -26,8 +26,15 @@ from scope_jax.pipeline.batches import subset
 from scope_jax.pipeline.budget import DECOMPOSITION, HELDOUT, Budget, acting
 
 
-def phi0_starts(dataset: Dataset, world, n: int, seed: int, split_name: str = HELDOUT,
-                 decomposition: str = DECOMPOSITION, exclude_held: bool = False):  # fmt: skip
+def phi0_starts(
+    dataset: Dataset,
+    world,
+    n: int,
+    seed: int,
+    split_name: str = HELDOUT,
+    decomposition: str = DECOMPOSITION,
+    exclude_held: bool = False,
+):
     """A seeded subset of a split's Φ0 starts: env states (prev, current) at each
     subtrajectory's start, replayed in the true env, with the shown / true subgoal. With
     `exclude_held`, starts that already hold their subgoal are left out."""
@@ -63,12 +70,26 @@ def phi0_starts(dataset: Dataset, world, n: int, seed: int, split_name: str = HE
 def employee_starts(starts_tuple) -> cem.Starts:
     """`phi0_starts`' output as the employee CEM's start table."""
     prev, state, seen, true, rows, _ = starts_tuple
-    return cem.Starts(prev_counts=held(prev), counts=held(state), seen=seen, true=true,
-                      goal=state.task.goal, commands=state.task.commands)  # fmt: skip
+    return cem.Starts(
+        prev_counts=held(prev),
+        counts=held(state),
+        seen=seen,
+        true=true,
+        goal=state.task.goal,
+        commands=state.task.commands,
+    )
 
 
-def employee_subgoal_success(models, agent, tables, world, starts: cem.Starts, key,
-                             max_steps: int, sampled_retry: bool = False) -> dict:  # fmt: skip
+def employee_subgoal_success(
+    models,
+    agent,
+    tables,
+    world,
+    starts: cem.Starts,
+    key,
+    max_steps: int,
+    sampled_retry: bool = False,
+) -> dict:
     """Greedy employee episodes from `starts` in the true env: subgoal success & co."""
 
     def state_of(counts, goal, commands):
@@ -78,9 +99,20 @@ def employee_subgoal_success(models, agent, tables, world, starts: cem.Starts, k
     make = jax.vmap(state_of)
     prev = make(starts.prev_counts, starts.goal, starts.commands)
     state = make(starts.counts, starts.goal, starts.commands)
-    trace = M.employee_env_rollouts(models, agent, tables, world, prev, state, starts.seen,
-                                    starts.true, key, greedy=True, max_steps=max_steps,
-                                    sampled_retry=sampled_retry)  # fmt: skip
+    trace = M.employee_env_rollouts(
+        models,
+        agent,
+        tables,
+        world,
+        prev,
+        state,
+        starts.seen,
+        starts.true,
+        key,
+        greedy=True,
+        max_steps=max_steps,
+        sampled_retry=sampled_retry,
+    )
     steps = np.asarray(trace.steps)
     return {
         "starts": int(steps.shape[0]),
@@ -93,10 +125,17 @@ def employee_subgoal_success(models, agent, tables, world, starts: cem.Starts, k
 def heldout_employee_starts(dataset, world, seed: int, budget: Budget) -> cem.Starts:
     """The held-out Phi0 starts the employee's subgoal success is measured on (those that
     do not hold their subgoal yet)."""
-    return employee_starts(phi0_starts(
-        dataset, world, budget.eval_starts, keys.seed_for(seed, "employee_cem", keys.HELDOUT),
-        HELDOUT, budget.decomposition, exclude_held=True,
-    ))  # fmt: skip
+    return employee_starts(
+        phi0_starts(
+            dataset,
+            world,
+            budget.eval_starts,
+            keys.seed_for(seed, "employee_cem", keys.HELDOUT),
+            HELDOUT,
+            budget.decomposition,
+            exclude_held=True,
+        )
+    )
 
 
 def heldout_games(dataset, world, seed: int, budget: Budget) -> cem.TaskStarts:
@@ -134,8 +173,9 @@ def mwm_success(
     config = dataclasses.replace(config, exploration=0.0)
 
     def one(key, start):
-        return cem.manager_episode(models, world, tables, config, agent, key, start,
-                                   shown_to_true, greedy_manager=True)  # fmt: skip
+        return cem.manager_episode(
+            models, world, tables, config, agent, key, start, shown_to_true, greedy_manager=True
+        )
 
     keys = jax.random.split(key, tasks.goal.shape[0])
     trace = jax.jit(jax.vmap(one))(keys, tasks)
@@ -144,6 +184,13 @@ def mwm_success(
 
 def hierarchical_success(models, agent, world, tables, tasks: cem.TaskStarts, key, budget):
     """Greedy manager and employee in the true env on `tasks`: the paper's metrics."""
-    evaluate = agent_evaluate(models, world, tables, budget.subgoal_budget, budget.rollout_steps,
-                              budget.decomposition, **acting(budget))  # fmt: skip
+    evaluate = agent_evaluate(
+        models,
+        world,
+        tables,
+        budget.subgoal_budget,
+        budget.rollout_steps,
+        budget.decomposition,
+        **acting(budget),
+    )
     return summarize(evaluate(agent, key, as_task(tasks)))

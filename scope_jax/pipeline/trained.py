@@ -39,13 +39,17 @@ class TrainedRun:
 
 def trained_agent(config, dataset, out: str, seed: int, budget: Budget) -> policies.AgentParams:
     """The agent of a finished pipeline folder: the stages up to the manager's CEM, loaded."""
-    results = run_stages(config, dataset, out, seed, budget, ("employee_cem", "manager_cem"),
-                         progress=False)  # fmt: skip
+    results = run_stages(
+        config, dataset, out, seed, budget, ("employee_cem", "manager_cem"), progress=False
+    )
     outputs = {name: r.outputs for name, r in results.items()}
     return agent_params(
-        outputs["autoencoder"], outputs["ewm"]["params"], outputs["latents"],
-        employee=outputs["employee_cem"], manager=outputs["manager_cem"],
-    )  # fmt: skip
+        outputs["autoencoder"],
+        outputs["ewm"]["params"],
+        outputs["latents"],
+        employee=outputs["employee_cem"],
+        manager=outputs["manager_cem"],
+    )
 
 
 def _check_run_file(folder: str, identity: dict) -> None:
@@ -64,10 +68,13 @@ def _check_run_file(folder: str, identity: dict) -> None:
     implied = {"preset": spec.models, "seed": int(identity["seed"])}
     differs = [(k, trained.get(k), v) for k, v in implied.items() if trained.get(k) != v]
     if differs:
-        said = "; ".join(f"{k}: run.json implies {v!r}, the trained stages have {t!r}"
-                         for k, t, v in differs)  # fmt: skip
-        raise ConfigError(f"{path} does not describe the run in {folder} ({said}); "
-                          "restore run.json, the trained stages are intact")  # fmt: skip
+        said = "; ".join(
+            f"{k}: run.json implies {v!r}, the trained stages have {t!r}" for k, t, v in differs
+        )
+        raise ConfigError(
+            f"{path} does not describe the run in {folder} ({said}); "
+            "restore run.json, the trained stages are intact"
+        )
 
 
 def load_run(folder: str) -> TrainedRun:
@@ -76,8 +83,9 @@ def load_run(folder: str) -> TrainedRun:
 
     identity = read_run(folder)
     if identity is None:
-        raise UnfinishedRunError(f"{folder} is not a run folder (no {RUN_FILE}); "
-                                 "make one with `scope-jax run --out DIR`")  # fmt: skip
+        raise UnfinishedRunError(
+            f"{folder} is not a run folder (no {RUN_FILE}); make one with `scope-jax run --out DIR`"
+        )
     missing = [s for s in STAGES[:-1] if not os.path.exists(os.path.join(folder, s, RESULT))]
     if missing:
         raise UnfinishedRunError(
@@ -100,9 +108,18 @@ def evaluate_file(run: TrainedRun, path: str, key_seed: int = 0):
     models = rollout_models(run.config, rollout_width(run.config, task.commands))
     key = keys.key_for(key_seed, "evaluation", keys.MEASURE)
     b = run.budget
-    summary, trace = evaluate_games(models, run.agent, world, tokenizer.tables, task, key,
-                                    b.subgoal_budget, b.rollout_steps,
-                                    decomposition=b.decomposition, **acting(b))  # fmt: skip
+    summary, trace = evaluate_games(
+        models,
+        run.agent,
+        world,
+        tokenizer.tables,
+        task,
+        key,
+        b.subgoal_budget,
+        b.rollout_steps,
+        decomposition=b.decomposition,
+        **acting(b),
+    )
     rows = game_rows(trace, meta)
     if all("adapt_gpt35_success" in m for m in meta):
         summary["adapt_gpt35_success"] = float(np.mean([m["adapt_gpt35_success"] for m in meta]))
@@ -111,6 +128,13 @@ def evaluate_file(run: TrainedRun, path: str, key_seed: int = 0):
 
 def stage_outputs(run: TrainedRun, name: str):
     """The outputs of one finished stage of `run` (e.g. the imitation employee)."""
-    results = run_stages(run.config, run.dataset, run.folder, run.identity["seed"], run.budget,
-                         (name,), progress=False)  # fmt: skip
+    results = run_stages(
+        run.config,
+        run.dataset,
+        run.folder,
+        run.identity["seed"],
+        run.budget,
+        (name,),
+        progress=False,
+    )
     return results[name].outputs
