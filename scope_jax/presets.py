@@ -81,7 +81,7 @@ PRESETS: dict[str, Preset] = {
     for p in (
         Preset(
             "smoke",
-            "every stage at toy sizes, seconds each (the test suite's end-to-end run)",
+            "every stage at toy sizes, in minutes on a CPU (the test suite's end-to-end run)",
             # One planner capacity group compiles in a third of the time.
             DataSizes(
                 64, 16, 16, DemoConfig(n_trajectories=256, lanes=64, capacities=(PLAN_NODES,))
