@@ -32,10 +32,14 @@ def machine_info() -> dict:
 
 
 def run_header(name: str) -> dict:
+    """What every benchmark's JSON opens with: what ran, when, where, on which code."""
+    from scope_jax.provenance import code_version
+
     return {
         "benchmark": name,
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "command": " ".join(["python", *sys.argv]),
+        **code_version(),  # commit, dirty
         "machine": machine_info(),
     }
 
