@@ -13,6 +13,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(__file__)), "exp
 
 import common  # noqa: E402
 import figures  # noqa: E402
+import manager_rl  # noqa: E402
 import subgoal_quality  # noqa: E402
 import table1  # noqa: E402
 
@@ -192,3 +193,46 @@ def test_table1_reads_the_ppo_rows_of_ppo_flat(tmp_path):
     table = (results / "table1_smoke.md").read_text()
     assert "| flat PPO (rejax), no action mask | 0.010 (n=1) | 0.020 (n=1) | - |" in table
     assert "| flat PPO (rejax), with the action mask | 0.110 (n=1) | 0.120 (n=1) | - |" in table
+
+
+def test_manager_rl_sign_test_counts_the_differing_games():
+    # Games 0-2 gained, game 3 lost, games 4-5 the same: 3 wins, 1 loss, of 4 that differ.
+    found = manager_rl.sign_test("000101", "111001")
+    assert (found["wins"], found["losses"]) == (3, 1)
+    assert found["p_two_sided"] == pytest.approx(2 * (1 + 4) / 16)  # P(X <= 1), X ~ B(4, .5)
+    assert manager_rl.sign_test("0101", "0101")["p_two_sided"] == 1.0
+    assert manager_rl.sign_test(None, "01") is None
+    with pytest.raises(ValueError, match="2 and 3 games"):
+        manager_rl.sign_test("01", "011")
+
+
+def test_manager_rl_variant_changes_only_its_fields():
+    from scope_jax.presets import get_preset
+
+    budget = get_preset("cpu").budget
+    longer = manager_rl.variant_budget(budget, "longer")
+    assert longer.manager_cem.iterations == 60
+    assert longer.manager_cem.cem.kept_failure_weight == 0.0
+    # Everything else, the manager CEM's other options included, is the preset's.
+    import dataclasses
+
+    back = dataclasses.replace(
+        longer.manager_cem,
+        iterations=budget.manager_cem.iterations,
+        cem=dataclasses.replace(longer.manager_cem.cem, kept_failure_weight=1.0),
+    )
+    assert dataclasses.replace(longer, manager_cem=back) == budget
+    assert manager_rl.variant_budget(budget, "preset") == budget
+
+
+def test_manager_rl_variant_folder_links_all_but_the_redone_stages(tmp_path):
+    base = tmp_path / "run"
+    for part in ("data", "autoencoder", "manager", "manager_cem", "evaluation"):
+        (base / part).mkdir(parents=True)
+    (base / "run.json").write_text(json.dumps({"preset": "smoke", "seed": 0}))
+    out = manager_rl.variant_folder(str(base), "kept0")
+    assert out.endswith("run-mrl-kept0")
+    assert os.path.islink(os.path.join(out, "manager")) and os.path.isdir(os.path.join(out, "data"))
+    assert not os.path.lexists(os.path.join(out, "manager_cem"))
+    assert not os.path.lexists(os.path.join(out, "evaluation"))
+    assert json.loads(open(os.path.join(out, "run.json")).read())["seed"] == 0

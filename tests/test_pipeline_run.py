@@ -47,6 +47,11 @@ def test_every_stage_finishes_and_the_run_writes_its_results(finished, capsys):
     manager = results["stages"]["manager_cem"]["heldout_true_env_before"]
     assert 0.0 <= manager["mwm_success"] <= 1.0
     assert manager["mwm_minus_true_env"] == manager["mwm_success"] - manager["success"]
+    # Per-game outcomes, for paired comparisons on the same games: one digit a game.
+    for solved, rate in ((manager["solved"], manager["success"]),
+                         (manager["mwm_solved"], manager["mwm_success"])):  # fmt: skip
+        assert len(solved) == manager["games"] and set(solved) <= {"0", "1"}
+        assert solved.count("1") / manager["games"] == rate
     # Beside every set: the random agent at the same budget, and the split by plan length.
     assert 0.0 <= evaluation["random_agent"]["success"] <= 1.0
     by_length = evaluation["report"]["success_by_plan_length"]

@@ -95,10 +95,14 @@ def run(ctx, inputs, budget) -> StageOutput:
     def measure(agent):
         true_env = hierarchical_success(models, agent, world, tables, held_tasks, eval_key, budget)
         # The same games in the MWM: how far the world model's verdict is from the world's.
-        mwm = mwm_success(
+        mwm, mwm_solved = mwm_success(
             models, agent, world, tables, cem_config(budget, inputs), held_tasks, eval_key, mapping
         )
-        return true_env | {"mwm_success": mwm, "mwm_minus_true_env": mwm - true_env["success"]}
+        return true_env | {
+            "mwm_success": mwm,
+            "mwm_solved": mwm_solved,
+            "mwm_minus_true_env": mwm - true_env["success"],
+        }
 
     loop = CEMRun(
         NAME,

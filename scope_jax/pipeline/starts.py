@@ -169,7 +169,7 @@ def mwm_success(
 ) -> float:
     """Ultimate success of the greedy manager (no exploration) on `tasks` in the MWM, the
     world model the manager's CEM learns in: beside the true env's, how far the MWM's
-    verdict is from the world's."""
+    verdict is from the world's.  Returns (success, per-game `solved_string`)."""
     config = dataclasses.replace(config, exploration=0.0)
 
     def one(key, start):
@@ -179,11 +179,18 @@ def mwm_success(
 
     keys = jax.random.split(key, tasks.goal.shape[0])
     trace = jax.jit(jax.vmap(one))(keys, tasks)
-    return float(np.asarray(trace.success).mean())
+    return float(np.asarray(trace.success).mean()), solved_string(trace.success)
+
+
+def solved_string(success) -> str:
+    """Per-game outcomes as a '0'/'1' string, game order kept: two agents measured on the
+    same games can then be compared game by game (a paired test), at 1 byte a game."""
+    return "".join("1" if s else "0" for s in np.asarray(success).reshape(-1))
 
 
 def hierarchical_success(models, agent, world, tables, tasks: cem.TaskStarts, key, budget):
-    """Greedy manager and employee in the true env on `tasks`: the paper's metrics."""
+    """Greedy manager and employee in the true env on `tasks`: the paper's metrics, and
+    which games were solved (`solved`, see `solved_string`)."""
     evaluate = agent_evaluate(
         models,
         world,
@@ -193,4 +200,5 @@ def hierarchical_success(models, agent, world, tables, tasks: cem.TaskStarts, ke
         budget.decomposition,
         **acting(budget),
     )
-    return summarize(evaluate(agent, key, as_task(tasks)))
+    trace = evaluate(agent, key, as_task(tasks))
+    return summarize(trace) | {"solved": solved_string(trace.success)}

@@ -1,0 +1,222 @@
+"""Manager RL variants on one finished run: the `manager_cem` stage redone with other
+options, everything upstream (data, autoencoder, EWM, employee, imitation manager) shared.
+
+    python experiments/manager_rl.py --run runs/cpu-llm-seed0 --variants kept0 longer
+
+Each variant is a run folder `<run>-mrl-<variant>` whose other stages are links to the
+base run's, so only `manager_cem` trains; its held-out figures (true env before and
+after, the same games in the MWM) are read from that stage's result.  The base run's own
+`manager_cem` is the `preset` row.  Same keys as the base run: a variant differs from it
+only by its options, so the rows are paired on the same held-out games.
+
+Writes `experiments/results/manager_rl_<preset>_seed<k>.{json,md}` and, per variant, the
+MWM success per iteration (`..._seed<k>.png`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import os
+import shlex
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+RESULTS = os.path.join(HERE, "results")
+
+# Each variant: (what it tests, changes to CEMConfig, changes to ManagerCEMBudget).
+VARIANTS = {
+    "preset": ("the preset as it is (reproduces the base run's stage, and adds per-game "
+               "outcomes when the base run has none)", {}, {}),
+    "kept0": ("kept failures weigh 0 (successes alone are learnt)",
+              {"kept_failure_weight": 0.0}, {}),
+    "kept0.25": ("a kept failure weighs a quarter of a success",
+                 {"kept_failure_weight": 0.25}, {}),
+    "longer": ("3x the iterations (60), kept failures at 0",
+               {"kept_failure_weight": 0.0}, {"iterations": 60}),
+    "wider": ("4x the rollouts per iteration (64) and batch (64), kept failures at 0",
+              {"kept_failure_weight": 0.0, "n_rollouts": 64, "batch_size": 64}, {}),
+    "tasks": ("starts from the empty inventories of train tasks, not Φ0 states",
+              {}, {"starts": "tasks"}),
+}  # fmt: skip
+
+
+def variant_budget(budget, variant: str):
+    _, cem_changes, stage_changes = VARIANTS[variant]
+    part = budget.manager_cem
+    part = dataclasses.replace(
+        part, cem=dataclasses.replace(part.cem, **cem_changes), **stage_changes
+    )
+    return dataclasses.replace(budget, manager_cem=part)
+
+
+def variant_folder(base: str, variant: str) -> str:
+    """`<base>-mrl-<variant>`: links to every stage of `base` but manager_cem and evaluation."""
+    from scope_jax.pipeline.run import RUN_FILE
+    from scope_jax.pipeline.stages import STAGES
+
+    out = f"{base.rstrip('/')}-mrl-{variant}"
+    os.makedirs(out, exist_ok=True)
+    for part in ("data", *STAGES):
+        if part in ("manager_cem", "evaluation"):
+            continue
+        target = os.path.join(out, part)
+        if not os.path.lexists(target):
+            os.symlink(os.path.relpath(os.path.join(base, part), out), target)
+    if not os.path.exists(os.path.join(out, RUN_FILE)):
+        with open(os.path.join(base, RUN_FILE)) as fp:
+            run = fp.read()
+        with open(os.path.join(out, RUN_FILE), "w") as fp:
+            fp.write(run)
+    return out
+
+
+def stage_figures(folder: str) -> dict:
+    """The held-out figures of a finished manager_cem stage, and its MWM curve."""
+    from scope_jax.training.loops import METRICS_FILE
+
+    with open(os.path.join(folder, "manager_cem", "result.json")) as fp:
+        result = json.load(fp)
+    m = result["metrics"]
+    before, after = m["heldout_true_env_before"], m["heldout_true_env_after"]
+    # Per-game outcomes (runs made before they were recorded have none).
+    solved = {
+        "before": before.get("solved"),
+        "after": after.get("solved"),
+        "mwm_before": before.get("mwm_solved"),
+        "mwm_after": after.get("mwm_solved"),
+    }
+    with open(os.path.join(folder, "manager_cem", METRICS_FILE)) as fp:
+        curve = [json.loads(line)["success"] for line in fp if line.strip()]
+    return {
+        "games": before["games"],
+        "true_env_before": before["success"],
+        "true_env_after": after["success"],
+        "gain": after["success"] - before["success"],
+        "mwm_before": before.get("mwm_success"),
+        "mwm_after": after.get("mwm_success"),
+        "subgoal_success_before": before["subgoal_success"],
+        "subgoal_success_after": after["subgoal_success"],
+        "iterations": m["iterations"],
+        "mwm_success_per_iteration": curve,
+        "wall_s": result["wall_s"],
+        "solved": solved,
+    }
+
+
+def sign_test(base: str | None, new: str | None) -> dict | None:
+    """Exact two-sided sign test (McNemar's exact form) on two '0'/'1' per-game strings of
+    the same games: the games `new` solves and `base` does not, and the reverse."""
+    from math import comb
+
+    if base is None or new is None:
+        return None
+    if len(base) != len(new):
+        raise ValueError(f"outcome strings of {len(base)} and {len(new)} games")
+    wins = sum(1 for a, b in zip(base, new, strict=True) if b == "1" and a == "0")
+    losses = sum(1 for a, b in zip(base, new, strict=True) if a == "1" and b == "0")
+    n = wins + losses
+    tail = sum(comb(n, k) for k in range(min(wins, losses) + 1)) / 2**n if n else 0.5
+    return {"wins": wins, "losses": losses, "p_two_sided": min(1.0, 2 * tail)}
+
+
+def table(rows: dict, base: str) -> str:
+    lines = [
+        f"Manager RL variants on `{base}` (only `manager_cem` redone; the same held-out games)",
+        "",
+        "| variant | what | iterations | held-out true env, before -> after (gain) "
+        "| sign test after vs before: won / lost, p | same games in the MWM, before -> after "
+        "| wall |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, r in rows.items():
+        mwm = (
+            f"{r['mwm_before']:.3f} -> {r['mwm_after']:.3f}"
+            if r.get("mwm_before") is not None
+            else "-"
+        )
+        test = r.get("sign_test_after_vs_before")
+        test = f"{test['wins']} / {test['losses']}, {test['p_two_sided']:.2g}" if test else "-"
+        lines.append(
+            f"| {name} | {r['about']} | {r['iterations']} | {r['true_env_before']:.3f} -> "
+            f"{r['true_env_after']:.3f} ({r['gain']:+.3f}) | {test} | {mwm} "
+            f"| {r['wall_s'] / 60:.1f} min |"
+        )
+    lines.append("")
+    lines.append(
+        f"{next(iter(rows.values()))['games']} held-out games each, from empty inventories, "
+        "greedy manager and employee; the sign test is exact and two-sided over the games "
+        "whose outcome differs."
+    )
+    return "\n".join(lines)
+
+
+def plot(rows: dict, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for name, r in rows.items():
+        curve = r["mwm_success_per_iteration"]
+        ax.plot(range(1, len(curve) + 1), curve, label=name, lw=1)
+        ax.scatter([0, len(curve)], [r["true_env_before"], r["true_env_after"]], s=12)
+    ax.set_xlabel("manager CEM iteration")
+    ax.set_ylabel("success (lines: MWM rollouts; dots: true env)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--run", required=True, help="a finished `scope-jax run` folder")
+    parser.add_argument("--variants", nargs="+", default=["kept0"], choices=sorted(VARIANTS))
+    parser.add_argument("--quiet", action="store_true")
+    args = parser.parse_args(argv)
+    from scope_jax.data.storage import load_dataset
+    from scope_jax.pipeline.run import read_run, run_budget
+    from scope_jax.pipeline.stages import run_stages
+    from scope_jax.presets import get_preset
+    from scope_jax.provenance import provenance
+
+    made_by, started = provenance(), datetime.datetime.now(datetime.UTC).isoformat("seconds")
+    run = read_run(args.run)
+    if run is None or not os.path.exists(os.path.join(args.run, "manager_cem", "result.json")):
+        parser.error(f"{args.run} holds no finished run (run.json and manager_cem/result.json)")
+    spec = get_preset(run["preset"])
+    budget = run_budget(run["preset"], run["subgoals"])
+    dataset = load_dataset(os.path.join(args.run, "data"))
+    rows = {"base": {"about": "the base run's own stage", **stage_figures(args.run)}}
+    for variant in args.variants:
+        out = variant_folder(args.run, variant)
+        began = time.perf_counter()
+        run_stages(spec.models, dataset, out, run["seed"], variant_budget(budget, variant),
+                   ("manager_cem",), progress=not args.quiet)  # fmt: skip
+        rows[variant] = {"about": VARIANTS[variant][0], **stage_figures(out),
+                         "this_call_s": time.perf_counter() - began}  # fmt: skip
+        solved = rows[variant]["solved"]
+        rows[variant]["sign_test_after_vs_before"] = sign_test(solved["before"], solved["after"])
+        print(table(rows, args.run), flush=True)
+    command = "python experiments/manager_rl.py " + " ".join(map(shlex.quote, argv or sys.argv[1:]))
+    stem = os.path.join(RESULTS, f"manager_rl_{run['preset']}_seed{run['seed']}")
+    with open(stem + ".json", "w") as fp:
+        json.dump({"command": command, "started": started, "run": run, "provenance": made_by,
+                   "variants": rows}, fp, indent=2, sort_keys=True)  # fmt: skip
+        fp.write("\n")
+    text = table(rows, args.run)
+    with open(stem + ".md", "w") as fp:
+        fp.write(f"Command: `{command}` (started {started}; commit {made_by.get('commit')}, "
+                 f"dirty {made_by.get('dirty')})\n\n{text}\n")  # fmt: skip
+    plot(rows, stem + ".png")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
