@@ -91,6 +91,8 @@ def test_every_stage_writes_its_checkpoint_and_metrics(pipeline):
     assert 0.0 <= sampled["subgoal_success"] <= 1.0
     assert sampled["subgoal_success"] >= sampled["already_reached_at_start"]
     assert 0.0 <= sampled["ewm_replay_divergence"] <= 1.0
+    # The EWM is judged at the threshold the world models roll out with (calibrated).
+    assert sampled["ewm_threshold"] == results["ewm"].outputs["threshold"]
 
 
 def test_the_cached_state_latent_is_the_encoders(pipeline, tiny_dataset, tiny_config):

@@ -64,8 +64,10 @@ def employee_milestones(
     command_latents,
     budget: Budget,
     seed: int,
+    ewm_threshold: float = 0.0,
 ) -> dict:
-    """The rollout figures of the employee stage (see the module docstring)."""
+    """The rollout figures of the employee stage (see the module docstring).  The EWM is
+    judged at `ewm_threshold`, the acceptance threshold the world models roll out with."""
     tables, world = default_tokenizer().tables, default_world()
     prev, state, seen, true, rows, replayed_ok = phi0_starts(
         dataset,
@@ -125,16 +127,17 @@ def employee_milestones(
         episode = np.nonzero(active)[0]  # the episode of each executed step
         task = jax.tree.map(lambda x, e=episode: np.asarray(x)[e], state.task)
         strict = M.strict_validity(world, task, counts, tokens, tables)
-        predicted = _ewm_on_views(models, params, tables, trace, active)
+        predicted = _ewm_on_views(models, params, tables, trace, active, ewm_threshold)
         entry["ewm_vs_strict_env"] = M.validity_metrics(predicted, strict)
         entry["ewm_vs_true_env"] = M.validity_metrics(predicted, np.asarray(trace.valid)[active])
-        replay = M.ewm_replay(models, params, tables, world, prev, state, trace)
+        replay = M.ewm_replay(models, params, tables, world, prev, state, trace, ewm_threshold)
         entry["ewm_replay_divergence"] = float(replay["diverged"].mean())
+        entry["ewm_threshold"] = float(ewm_threshold)
         out[f"employee_{mode}"] = entry
     return out
 
 
-def _ewm_on_views(models, params, tables, trace, active) -> np.ndarray:
+def _ewm_on_views(models, params, tables, trace, active, threshold: float) -> np.ndarray:
     """EWM validity decisions for the executed steps, from the states the employee saw."""
 
     def one(view, tokens):
@@ -148,7 +151,7 @@ def _ewm_on_views(models, params, tables, trace, active) -> np.ndarray:
         )
         parseable = parse_action(tables, tokens).kind
         ok = (parseable == ActionKind.GET) | (parseable == ActionKind.CRAFT)
-        return (models.ewm.logit(params.ewm, ewm_inputs) > 0) & ok
+        return (models.ewm.logit(params.ewm, ewm_inputs) > threshold) & ok
 
     flat = jax.tree.map(lambda x: np.asarray(x)[active], trace.view)
     tokens = np.asarray(trace.tokens)[active]
@@ -200,6 +203,7 @@ def run(ctx, inputs, budget) -> StageOutput:
         cache["command_latents"],
         budget,
         ctx.seed,
+        ewm_threshold=inputs["ewm"]["threshold"],
     )
     metrics |= {
         "train_examples": int(len(train["tokens"])),

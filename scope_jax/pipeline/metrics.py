@@ -154,11 +154,14 @@ def _env_rollouts(models, tables, world, greedy, max_steps, retry, sampled_retry
     return jax.jit(batch)
 
 
-def ewm_replay(models, params, tables, world: World, prev, state, trace) -> dict[str, np.ndarray]:
-    """Replay each episode's executed action tokens through the EWM transition from the
-    same start; per episode: `diverged` (the EWM's held counts differ from the true env's
-    before some executed step or at the end) and the EWM's validity decision per step."""
-    transition = policies.ewm_transition(models, params, world, tables)
+def ewm_replay(
+    models, params, tables, world: World, prev, state, trace, threshold: float = 0.0
+) -> dict[str, np.ndarray]:
+    """Replay each episode's executed action tokens through the EWM transition (accepting
+    above `threshold`) from the same start; per episode: `diverged` (the EWM's held counts
+    differ from the true env's before some executed step or at the end) and the EWM's
+    validity decision per step."""
+    transition = policies.ewm_transition(models, params, world, tables, threshold)
 
     def one(prev, state, tokens, active, true_counts, true_final):
         def body(carry, xs):
