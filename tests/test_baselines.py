@@ -63,3 +63,24 @@ def test_random_agent_is_a_floor_and_the_planner_a_ceiling(world, tokenizer):
     assert ceiling["success"] == 1.0 and ceiling["invalid_action_rate"] == 0.0
     assert floor["success"] < ceiling["success"]
     assert 0.0 < floor["invalid_action_rate"] <= 1.0 and floor["mean_env_steps"] > 0
+
+
+def test_each_baseline_row_says_which_games_it_solved(world, tokenizer, monkeypatch):
+    # Table 1's claims are tested game by game (experiments/common.paired_bootstrap): every
+    # row keeps its per-game outcomes, one '0'/'1' a game in the games' order.
+    batch = _games(world, 4)
+    n = batch.goal.shape[0]
+    floor = baselines.random_agent_success(MODELS, world, tokenizer.tables, batch,
+                                           jax.random.key(1), 4, 8)  # fmt: skip
+    ceiling = baselines.planner_success(world, batch, 64)
+    monkeypatch.setattr(baselines.policies, "employee_fn",
+                        lambda *a, **k: _planner_employee(world, tokenizer.tables))  # fmt: skip
+    goal_first = jnp.zeros((n, 4, world.n_items), jnp.int32).at[jnp.arange(n), 0,
+                                                                  batch.goal].set(1)  # fmt: skip
+    goal_first = goal_first.at[0].set(0)  # game 0 gets no proposal: it cannot be solved
+    fixed = baselines.fixed_sequence_success(MODELS, None, world, tokenizer.tables, batch,
+                                             goal_first, jax.random.key(0), 4, 40)  # fmt: skip
+    assert ceiling["solved"] == "1111" and fixed["solved"] == "0111"
+    for row in (floor, ceiling, fixed):
+        assert len(row["solved"]) == row["games"] == n and set(row["solved"]) <= {"0", "1"}
+        assert row["solved"].count("1") / n == row["success"]

@@ -7,6 +7,9 @@ the true JAX env, with the same metrics as the hierarchical agent (`summarize`):
 * `random_agent_success`: the floor: random actions of the task (the exploration rule,
   `agents.exploration`) for the same budget of subgoals x steps;
 * `planner_success`: the ceiling: the expert planner, re-planned from the current state.
+
+Each also says which games it solved (`solved`, `pipeline.starts.solved_string`, in the
+games' order), so that a row can be compared with another game by game (a paired test).
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from scope_jax.agents.exploration import random_action_tokens
 from scope_jax.env.types import Task
 from scope_jax.evaluation.hierarchical import make_evaluate, summarize
 from scope_jax.evaluation.reports import success_by_plan_length
+from scope_jax.pipeline.starts import solved_string
 from scope_jax.planning.planner import rollout_plan
 from scope_jax.text.parse import parse_action
 from scope_jax.world.compiled import World
@@ -68,7 +72,8 @@ def fixed_sequence_success(models, agent, world: World, tables, tasks: Task, pro
         world, policies.fixed_sequence_manager(models, tables),
         policies.employee_fn(models, agent, tables, greedy=True), budget, employee_steps,
     )  # fmt: skip
-    return summarize(jax.jit(evaluate)(key, tasks, proposals))
+    trace = jax.jit(evaluate)(key, tasks, proposals)
+    return summarize(trace) | {"solved": solved_string(trace.success)}
 
 
 def random_employee(world: World, tables, length: int):
@@ -93,7 +98,7 @@ def random_agent_success(models, world: World, tables, tasks: Task, key, budget:
         random_employee(world, tables, models.length), budget, employee_steps,
     )  # fmt: skip
     trace = jax.jit(evaluate)(key, tasks, proposals)
-    out = summarize(trace)
+    out = summarize(trace) | {"solved": solved_string(trace.success)}
     if plan_length is not None:
         out["success_by_plan_length"] = success_by_plan_length(trace.success, plan_length)
     return out
@@ -107,6 +112,7 @@ def planner_success(world: World, tasks: Task, max_steps: int) -> dict:
     return {
         "games": int(solved.size),
         "success": float(solved.mean()),
+        "solved": solved_string(solved),
         "mean_env_steps": float(length.mean()),
         "invalid_action_rate": float(
             (~np.asarray(out.results.valid) & np.asarray(out.active)).sum() / max(length.sum(), 1)
