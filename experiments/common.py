@@ -9,16 +9,30 @@ autoencoder and EWM per (preset, seed) for all of them, and the result files.
 
 The decomposition is the only thing that differs between the variants' runs, so the table
 costs one autoencoder and one EWM per seed, not one per row.
+
+What keeps a tabulation honest, shared by `table1.py` and `subgoal_quality.py`:
+
+* `provenance` / `write_results`: every result file records the commit and tree state of
+  the code that tabulated it, the date, the preset in full and the wall time, and its
+  table ends with a line naming that commit;
+* `check_commits`: the runs a table combines must come from one commit on a clean tree
+  (`--allow-mixed-commits` overrides, and the result then says so);
+* `spread`: the sample std (ddof=1) over seeds, None with one seed;
+* `paired_bootstrap`: the stated test that judges each ordering claim, on the per-game
+  outcomes of two rows (`Games`) measured on the same games.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import json
 import os
 import platform
 import shlex
 import sys
+
+import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(HERE, "results")
@@ -57,10 +71,16 @@ def variant_run(root: str, preset: str, seed: int, variant: str, progress: bool 
     )  # fmt: skip
 
 
-def provenance(argv, started: str, began: float) -> dict:
+def provenance(argv, started: str, began: float, preset: str | None = None) -> dict:
+    """What a result file records of its making: the command, the date it started, the wall
+    time, the machine, the commit and tree state of the tabulating code (`code`) and the
+    preset in full (`preset_full`; None for a script whose presets are its own)."""
     import time
 
     import jax
+
+    from scope_jax.presets import get_preset, preset_dict
+    from scope_jax.provenance import code_version
 
     return {
         "command": "python " + " ".join(map(shlex.quote, [sys.argv[0], *(argv or sys.argv[1:])])),
@@ -68,21 +88,38 @@ def provenance(argv, started: str, began: float) -> dict:
         "wall_s": time.perf_counter() - began,
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__} "
                    f"on {jax.default_backend()}",
+        "code": dict(code_version()),
+        "preset_full": None if preset is None else preset_dict(get_preset(preset)),
     }  # fmt: skip
 
 
 def provenance_line(meta: dict) -> str:
-    """The closing line of every results table: the command, the machine, the wall time."""
+    """The command, the machine, the wall time: the line before a table's commit line."""
     return (f"Command: `{meta['command']}`; {meta['machine']}; wall time of this call "
             f"{meta['wall_s'] / 60:.1f} min.")  # fmt: skip
+
+
+def commit_line(code: dict) -> str:
+    """The closing line of every results table: the commit of the code that tabulated it."""
+    return f"Tabulated by the code of commit {commit_label(code)}."
 
 
 def now() -> str:
     return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
 
 
+# What every result file of `write_results` must record (`provenance` gives them all).
+RECORDED = ("code", "started", "wall_s", "preset_full")
+
+
 def write_results(stem: str, data: dict, table: str, results: str = RESULTS) -> None:
-    """`<results>/<stem>.json` (the numbers) and `.md` (the table), and the table printed."""
+    """`<results>/<stem>.json` (the numbers) and `.md` (the table, ending with the line
+    naming the tabulating code's commit), and the table printed."""
+    missing = [k for k in RECORDED if k not in data]
+    if missing:
+        raise ValueError(f"{stem}: a result file must record {', '.join(missing)} "
+                         "(common.provenance gives them)")  # fmt: skip
+    table = table.rstrip("\n") + "\n\n" + commit_line(data["code"])
     os.makedirs(results, exist_ok=True)
     path = os.path.join(results, stem)
     with open(path + ".json", "w") as fp:
@@ -92,3 +129,216 @@ def write_results(stem: str, data: dict, table: str, results: str = RESULTS) -> 
         fp.write(table + "\n")
     print(table)
     print(f"\nwritten: {path}.json, {path}.md")
+
+
+# -- which code made the runs a table combines ---------------------------------------------
+
+UNKNOWN_COMMIT = "unknown commit"
+MIXED_FLAG = "--allow-mixed-commits"
+
+
+class RefusedError(Exception):
+    """A tabulation refused: the runs or rows it would combine do not belong together."""
+
+
+def add_mixed_commits_flag(parser) -> None:
+    parser.add_argument(MIXED_FLAG, action="store_true",
+                        help="combine runs made by different commits, by a dirty tree, or "
+                        "by an unknown commit (older runs record none); the result says "
+                        "so")  # fmt: skip
+
+
+def made_by(record) -> dict:
+    """{commit, dirty} of a provenance record (a results.json's "provenance", a result
+    file's "code"); None for both when there is no record (older runs)."""
+    record = record if isinstance(record, dict) else {}
+    return {"commit": record.get("commit"), "dirty": record.get("dirty")}
+
+
+def commit_label(entry: dict) -> str:
+    if not entry.get("commit"):
+        return UNKNOWN_COMMIT
+    tree = {False: "clean tree", True: "dirty tree"}.get(entry.get("dirty"), "tree state unknown")
+    return f"{entry['commit']} ({tree})"
+
+
+def check_commits(runs: dict[str, dict], allow: bool) -> dict:
+    """The record of what made the runs (`{folder or file: made_by}`) a table combines.
+
+    They must be one known commit on a clean tree; otherwise a `RefusedError` naming each
+    run and its commit / tree state, unless `allow` (`--allow-mixed-commits`), and then the
+    record says they were mixed."""
+    commits = sorted({r["commit"] or UNKNOWN_COMMIT for r in runs.values()})
+    one = (len(commits) == 1 and commits[0] != UNKNOWN_COMMIT
+           and all(r["dirty"] is False for r in runs.values()))  # fmt: skip
+    if not one and not allow:
+        lines = "".join(f"\n  {name}: {commit_label(r)}" for name, r in sorted(runs.items()))
+        raise RefusedError(
+            "refusing to combine runs that are not all one commit on a clean tree (pass "
+            f"{MIXED_FLAG} to combine them anyway; the result will record it):{lines}"
+        )
+    return {"run_commits": commits, "runs_made_by": dict(sorted(runs.items())),
+            "mixed_commits": not one, "allow_mixed_commits": bool(allow)}  # fmt: skip
+
+
+def commits_line(record: dict) -> str:
+    """One markdown line saying which commits made the runs of a table."""
+    commits = ", ".join(f"`{c}`" for c in record["run_commits"])
+    if not record["mixed_commits"]:
+        return f"Runs: all made by commit {commits} on a clean tree."
+    return (f"Runs: **mixed** ({MIXED_FLAG}): commits {commits}; per run in the JSON "
+            "(`runs_made_by`).")  # fmt: skip
+
+
+# -- spread over seeds -----------------------------------------------------------------------
+
+
+def spread(values) -> dict:
+    """{mean, std, n, values}: std is the sample std (ddof=1), None with one value."""
+    values = [float(v) for v in values]
+    std = float(np.std(values, ddof=1)) if len(values) > 1 else None
+    return {"mean": float(np.mean(values)), "std": std, "n": len(values), "values": values}
+
+
+def spread_text(entry: dict) -> str:
+    """'0.420 ± 0.028 (n=2)', or '0.420 (n=1)' with no std."""
+    std = "" if entry.get("std") is None else f" ± {entry['std']:.3f}"
+    return f"{entry['mean']:.3f}{std} (n={entry['n']})"
+
+
+# -- per-game outcomes and the paired bootstrap ----------------------------------------------
+
+# The fields of a per-game row that say which game it is (those a row has: the test split's
+# rows have only their index, ADaPT's also their id, seed, goal and line).
+GAME_IDENTITY = ("game", "id", "seed", "goal", "line")
+
+
+@dataclasses.dataclass(frozen=True)
+class Games:
+    """One row's per-game outcomes on one set, in game order."""
+
+    source: str  # where they were read
+    success: np.ndarray  # [G] bool
+    subgoals: np.ndarray | None = None  # [G] proposals made (None: not recorded)
+    reached: np.ndarray | None = None  # [G] of them reached
+    identity: tuple = ()  # [G] {field: value} of GAME_IDENTITY
+
+    def figure(self, name: str) -> tuple[np.ndarray, np.ndarray] | None:
+        """Per game (numerator, denominator) of a success figure: `success` (the game
+        solved, over 1) or `subgoal_success` (subgoals reached, over subgoals made)."""
+        if name == "success":
+            return self.success.astype(float), np.ones(self.success.shape)
+        if name == "subgoal_success" and self.subgoals is not None:
+            return self.reached.astype(float), self.subgoals.astype(float)
+        return None
+
+
+def games_file(folder: str, set_name: str) -> str:
+    return os.path.join(folder, "evaluation", f"{set_name}_games.jsonl")
+
+
+def read_games(folder: str, set_name: str) -> Games | None:
+    """A pipeline run's per-game outcomes on a set (`evaluation/<set>_games.jsonl`), or None
+    when the run has no such file."""
+    path = games_file(folder, set_name)
+    if not os.path.exists(path):
+        return None
+    with open(path) as fp:
+        rows = [json.loads(line) for line in fp if line.strip()]
+    counts = all("subgoals" in r and "subgoals_reached" in r for r in rows)
+    return Games(
+        source=path,
+        success=np.array([bool(r["success"]) for r in rows], bool),
+        subgoals=np.array([r["subgoals"] for r in rows]) if counts else None,
+        reached=np.array([r["subgoals_reached"] for r in rows]) if counts else None,
+        identity=tuple({k: r[k] for k in GAME_IDENTITY if k in r} for r in rows),
+    )  # fmt: skip
+
+
+def solved_games(solved: str | None, source: str) -> Games | None:
+    """Per-game outcomes from a '0'/'1' string (`pipeline.starts.solved_string`)."""
+    if not isinstance(solved, str) or set(solved) - {"0", "1"}:
+        return None
+    return Games(source=source, success=np.array([c == "1" for c in solved], bool),
+                 identity=tuple({"game": g} for g in range(len(solved))))  # fmt: skip
+
+
+def check_same_games(a: Games, b: Games) -> None:
+    """A `RefusedError` unless `a` and `b` are outcomes on the same games in the same order:
+    as many, and every identity field that both rows of a game have equal."""
+    if a.success.shape != b.success.shape:
+        raise RefusedError(f"not the same games: {a.source} has {a.success.size} games, "
+                           f"{b.source} has {b.success.size}")  # fmt: skip
+    for g, (x, y) in enumerate(zip(a.identity, b.identity, strict=False)):
+        differing = sorted(k for k in set(x) & set(y) if x[k] != y[k])
+        if differing:
+            here, there = ({k: row[k] for k in differing} for row in (x, y))
+            raise RefusedError(
+                f"not the same games: game {g} is {here} in {a.source} but {there} in {b.source}"
+            )
+
+
+BOOTSTRAP = {"test": "paired bootstrap over games", "resamples": 10_000, "seed": 0,
+             "alpha": 0.05}  # fmt: skip
+_CHUNK = 1000  # resamples drawn at a time (memory: _CHUNK x games indices)
+
+
+def bootstrap_description(difference: str = "in mean success, higher row minus lower row"
+                          ) -> str:  # fmt: skip
+    """The test as the tables state it (`difference`: what is compared)."""
+    b = BOOTSTRAP
+    return (f"Test: {b['test']}: within each seed the game indices are resampled with "
+            "replacement, the same indices for both rows, and the seeds are pooled; "
+            f"{b['resamples']:,} resamples, numpy seed {b['seed']}; the difference "
+            f"{difference}, its 95% percentile interval, and the "
+            "one-sided p = the share of resamples with difference <= 0.  A claim is "
+            f"*supported* when p < {b['alpha']}, *contradicted* when the interval lies below "
+            "0, *not resolved* otherwise.")  # fmt: skip
+
+
+def paired_bootstrap(pairs: list[tuple[Games, Games]], figure: str = "success",
+                     resamples: int = BOOTSTRAP["resamples"],
+                     seed: int = BOOTSTRAP["seed"]) -> dict | None:  # fmt: skip
+    """The paired bootstrap of `BOOTSTRAP` for "row a's `figure` exceeds row b's", on one
+    (a, b) pair of `Games` per seed (checked to be the same games); None when a pair lacks
+    the figure's per-game counts.  The figure is pooled over all games of all seeds (the
+    mean success over games; for subgoal success, reached over made)."""
+    parts = []
+    for a, b in pairs:
+        check_same_games(a, b)
+        fa, fb = a.figure(figure), b.figure(figure)
+        if fa is None or fb is None:
+            return None
+        parts.append(np.stack([*fa, *fb]))  # [4, G]: a's num, den, b's num, den
+
+    def difference(sums):  # sums [..., 4]
+        a = sums[..., 0] / np.maximum(sums[..., 1], 1e-12)
+        return a - sums[..., 2] / np.maximum(sums[..., 3], 1e-12)
+
+    rng = np.random.default_rng(seed)
+    sums = np.zeros((resamples, 4))
+    for part in parts:  # seeds in the given order, then chunks: deterministic
+        n = part.shape[1]
+        for lo in range(0, resamples, _CHUNK):
+            index = rng.integers(0, n, size=(min(_CHUNK, resamples - lo), n))
+            sums[lo : lo + len(index)] += part[:, index].sum(-1).T
+    observed = float(difference(np.sum([p.sum(1) for p in parts], 0)))
+    diffs = difference(sums)
+    low, high = (float(x) for x in np.percentile(diffs, [2.5, 97.5]))
+    p = float(np.mean(diffs <= 0))
+    verdict = ("supported" if p < BOOTSTRAP["alpha"] else
+               "contradicted" if high < 0 else "not resolved")  # fmt: skip
+    return {**BOOTSTRAP, "resamples": resamples, "seed": seed, "figure": figure,
+            "games": int(sum(p.shape[1] for p in parts)), "difference": observed,
+            "interval_95": [low, high], "p_one_sided": p, "verdict": verdict}  # fmt: skip
+
+
+def claim_text(result: dict | None, missing: str = "no per-game outcomes: not tested") -> str:
+    """'+0.041, 95% interval [+0.010, +0.072], p = 0.0040: supported' (or `missing`)."""
+    if result is None:
+        return missing
+    low, high = result["interval_95"]
+    p = result["p_one_sided"]
+    p = f"p < {1 / result['resamples']:g}" if p == 0 else f"p = {p:.4f}"
+    return (f"{result['difference']:+.3f}, 95% interval [{low:+.3f}, {high:+.3f}], {p}: "
+            f"{result['verdict']}")  # fmt: skip

@@ -106,16 +106,17 @@ def _title(ax, text: str, preset: str):
     ax.set_title(f"{text}\n({preset} preset, CPU run)", fontsize=10)
 
 
-def mean_std(groups) -> tuple[list[float], list[float]]:
-    """The mean and population std (as Table 1's) of each group of values."""
-    import numpy as np
-
-    return [float(np.mean(g)) for g in groups], [float(np.std(g)) for g in groups]
+def mean_std(groups) -> tuple[list[float], list[float | None]]:
+    """The mean and sample std (ddof=1, as Table 1's) of each group of values; the std is
+    None for a group of one value."""
+    cells = [common.spread(g) for g in groups]
+    return [c["mean"] for c in cells], [c["std"] for c in cells]
 
 
 def fig4(root: str, preset: str, seeds, variants, plt, results: str = common.RESULTS) -> str | None:
     """One colour per variant: each seed's MWM success per iteration (thin), and the
-    held-out true-env success before and after the CEM, mean ± std over the seeds."""
+    held-out true-env success before and after the CEM, mean ± sample std over the seeds
+    (no error bar with one seed)."""
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     drawn = False
     for k, variant in enumerate(variants):
@@ -136,6 +137,7 @@ def fig4(root: str, preset: str, seeds, variants, plt, results: str = common.RES
             continue
         drawn = True
         mean, spread = mean_std([before, after])
+        spread = None if None in spread else spread  # one seed: no error bar
         ax.errorbar([0, last], mean, yerr=spread, fmt="o--", color=colour, capsize=3,
                     label=f"{variant}: held-out, true env (n={len(before)} seeds)")  # fmt: skip
         if variant in PAPER_FINAL:

@@ -252,7 +252,7 @@ def markdown(data: dict, meta: dict) -> str:
         cells = []
         for name in ("test", "adapt"):
             values = [s[name]["success"] for s in row["per_seed"].values() if name in s]
-            cells.append(f"{np.mean(values):.3f} ± {np.std(values):.3f}" if values else "-")
+            cells.append(common.spread_text(common.spread(values)) if values else "-")
         label = f"PPO {'with' if variant == 'masked' else 'without'} action mask"
         lines.append(
             f"| {label} | {cells[0]} | {cells[1]} | {row['timing']['env_steps_per_s']:,.0f} |"

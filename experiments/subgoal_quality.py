@@ -6,7 +6,11 @@ explainability (no quantities) and as a proportion p of their item names is rema
 
 Variants (one pipeline run each, sharing the seed's dataset, autoencoder and EWM with the
 Table 1 runs, `experiments/common.py`): llm (p = 0, with quantities), noqty, remap-0.25,
-remap-0.5, remap-1.0.  Output: experiments/results/subgoal_quality_<preset>.{json,md}.
+remap-0.5, remap-1.0.  Mean +- sample std over the seeds (no std with one seed).  Each
+step of the remap sweep is judged by a paired bootstrap over the test split's games
+(`common.paired_bootstrap`): does the figure fall from one p to the next?  The runs combined
+must be one commit on a clean tree (`--allow-mixed-commits` overrides).  Output:
+experiments/results/subgoal_quality_<preset>.{json,md}.
 """
 
 from __future__ import annotations
@@ -16,8 +20,7 @@ import json
 import os
 import sys
 import time
-
-import numpy as np
+from typing import NamedTuple
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
@@ -33,57 +36,89 @@ VARIANTS = (  # (variant, label, remap p, paper (subgoal, ultimate) where the pa
 FIGURES = ("success", "subgoal_success")
 
 
+class VariantRun(NamedTuple):
+    figures: dict  # {"test": {figure: value}, "employee_subgoal_success_heldout": value}
+    made_by: dict  # {commit, dirty} of the run
+    games: object  # common.Games on the test split, or None where not recorded
+
+
 def variant_figures(root: str, preset: str, seed: int, variant: str, train: bool,
-                    progress: bool) -> dict | None:  # fmt: skip
+                    progress: bool) -> VariantRun | None:  # fmt: skip
     from scope_jax.pipeline.run import RESULTS_FILE
 
     if train:
         common.variant_run(root, preset, seed, variant, progress=progress)
-    path = os.path.join(common.run_folder(root, preset, seed, variant), RESULTS_FILE)
+    folder = common.run_folder(root, preset, seed, variant)
+    path = os.path.join(folder, RESULTS_FILE)
     if not os.path.exists(path):
         return None
     with open(path) as fp:
-        stages = json.load(fp)["stages"]
+        summary = json.load(fp)
+    stages = summary["stages"]
     test = stages["evaluation"]["sets"]["test"]
     employee = stages["employee_cem"]["heldout_true_env_after"]
-    return {"test": {k: test[k] for k in FIGURES},
-            "employee_subgoal_success_heldout": employee["subgoal_success"]}  # fmt: skip
+    figures = {"test": {k: test[k] for k in FIGURES},
+               "employee_subgoal_success_heldout": employee["subgoal_success"]}  # fmt: skip
+    return VariantRun(figures, common.made_by(summary.get("provenance")),
+                      common.read_games(folder, "test"))  # fmt: skip
 
 
 def tabulate(found: dict[str, dict[int, dict]]) -> dict:
-    """{variant: {figure: {mean, std, n}, employee_subgoal_success_heldout}} over seeds."""
+    """{variant: {figure: {mean, std, n, values, seeds}, employee_subgoal_success_heldout}}
+    over seeds; std the sample std, None with one seed."""
     table = {}
     for variant, per_seed in found.items():
         entry = {}
         for figure in FIGURES:
             values = [f["test"][figure] for f in per_seed.values()]
-            entry[figure] = {"mean": float(np.mean(values)), "std": float(np.std(values)),
-                             "n": len(values)}  # fmt: skip
+            entry[figure] = common.spread(values) | {"seeds": list(per_seed)}
         values = [f["employee_subgoal_success_heldout"] for f in per_seed.values()]
-        entry["employee_subgoal_success_heldout"] = float(np.mean(values))
+        entry["employee_subgoal_success_heldout"] = common.spread(values)["mean"]
         table[variant] = entry
     return table
 
 
-def monotone(table: dict) -> dict:
+def monotone(table: dict, games: dict[str, dict[int, object]] | None = None) -> dict:
     """{figure: {points: [[p, mean]], steps: [...], holds, complete}}: whether each figure
     degrades (does not rise) from each remap p to the next, over the measured p.
     `complete` says whether every p of the paper's sweep was measured; `holds` is None
-    with fewer than two points."""
+    with fewer than two points.  Each step's `test` is the paired bootstrap that the
+    figure at the lower p exceeds the one at the next (`common.paired_bootstrap`, on the
+    test split's per-game outcomes `games` ({variant: {seed: Games}}) of the seeds both
+    have), None (`untested` says why) where a run lacks them."""
+    games = games or {}
     sweep = [(p, v) for v, _, p, _ in VARIANTS if p is not None]
     out = {}
     for figure in FIGURES:
-        points = [[p, table[v][figure]["mean"]] for p, v in sweep if v in table]
-        steps = [{"from": a[0], "to": b[0], "change": b[1] - a[1], "degrades": b[1] <= a[1]}
-                 for a, b in zip(points, points[1:], strict=False)]  # fmt: skip
+        measured = [(p, v) for p, v in sweep if v in table]
+        points = [[p, table[v][figure]["mean"]] for p, v in measured]
+        steps = []
+        for (p, a), (q, b) in zip(measured, measured[1:], strict=False):
+            change = table[b][figure]["mean"] - table[a][figure]["mean"]
+            seeds = sorted(set(table[a][figure].get("seeds", ()))
+                           & set(table[b][figure].get("seeds", ())))  # fmt: skip
+            missing = [f"{v} (seed {s})" for s in seeds for v in (a, b)
+                       if games.get(v, {}).get(s) is None]  # fmt: skip
+            test = None
+            if seeds and not missing:
+                test = common.paired_bootstrap([(games[a][s], games[b][s]) for s in seeds],
+                                               figure)  # fmt: skip
+            untested = None
+            if test is None:
+                why = ", ".join(missing) or "no seed has both runs"
+                untested = f"no per-game outcomes: not tested ({why})"
+            steps.append({"from": p, "to": q, "change": change, "degrades": change <= 0,
+                          "test": test, "untested": untested})  # fmt: skip
         out[figure] = {"points": points, "steps": steps,
                        "holds": all(s["degrades"] for s in steps) if steps else None,
                        "complete": len(points) == len(sweep)}  # fmt: skip
     return out
 
 
-def markdown(table: dict, preset: str, meta: dict) -> str:
+def markdown(table: dict, preset: str, meta: dict, check: dict | None = None,
+             runs: dict | None = None) -> str:  # fmt: skip
     lines = [f"# Subgoal quality (Fig. 6), `{preset}` preset, test split",
+             "", "Mean ± sample std (ddof=1) over the seeds, n seeds; no std with one seed.",
              "", "| variant | subgoal success | ultimate success | employee subgoal success, "
              "held-out Φ0 | paper (subgoal, ultimate) |", "|---|---|---|---|---|"]  # fmt: skip
     for variant, label, _, paper in VARIANTS:
@@ -92,20 +127,28 @@ def markdown(table: dict, preset: str, meta: dict) -> str:
             lines.append(f"| {label} | not run | not run | not run | {paper} |")
             continue
         e = table[variant]
-
-        def cell(figure: str, e=e) -> str:
-            std = f" ± {e[figure]['std']:.3f}" if e[figure]["n"] > 1 else ""
-            return f"{e[figure]['mean']:.3f}{std} (n={e[figure]['n']})"
-
-        lines.append(f"| {label} | {cell('subgoal_success')} | {cell('success')} | "
+        lines.append(f"| {label} | {common.spread_text(e['subgoal_success'])} | "
+                     f"{common.spread_text(e['success'])} | "
                      f"{e['employee_subgoal_success_heldout']:.3f} | {paper} |")  # fmt: skip
-    lines += ["", "Does success degrade monotonically with p (on our means)?", ""]
-    for figure, check in monotone(table).items():
-        points = ", ".join(f"p={p:g}: {m:.3f}" for p, m in check["points"])
+    lines += ["", "Does success degrade monotonically with p (on our means; each step by the "
+                  "test below)?", ""]  # fmt: skip
+    for figure, found in (monotone(table) if check is None else check).items():
+        points = ", ".join(f"p={p:g}: {m:.3f}" for p, m in found["points"])
         verdict = {None: "not measured (fewer than two p)", True: "yes",
-                   False: "no"}[check["holds"]]  # fmt: skip
-        missing = "" if check["complete"] else " (not every p measured)"
+                   False: "no"}[found["holds"]]  # fmt: skip
+        missing = "" if found["complete"] else " (not every p measured)"
         lines.append(f"- {figure.replace('_', ' ')}: {verdict}{missing}; {points}")
+        for step in found["steps"]:
+            test = common.claim_text(step["test"], step["untested"] or "not tested")
+            lines.append(f"  - p={step['from']:g} → {step['to']:g}: {step['change']:+.3f} on the "
+                         f"means; bootstrap that it falls (p={step['from']:g} minus "
+                         f"p={step['to']:g}): {test}")  # fmt: skip
+    compared = ("in the figure pooled over the games (ultimate success: solved over games; "
+                "subgoal success: subgoals reached over subgoals proposed), at one p minus at "
+                "the next")  # fmt: skip
+    lines += ["", common.bootstrap_description(compared)]
+    if runs is not None:
+        lines += ["", common.commits_line(runs)]
     lines += ["", common.provenance_line(meta)]
     return "\n".join(lines)
 
@@ -120,26 +163,36 @@ def main(argv=None) -> int:
     parser.add_argument("--results", default=common.RESULTS, help="where the table goes")
     parser.add_argument("--no-train", action="store_true", help="tabulate finished runs only")
     parser.add_argument("--quiet", action="store_true")
+    common.add_mixed_commits_flag(parser)
     args = parser.parse_args(argv)
     began, started = time.perf_counter(), common.now()
     common.enable_compilation_cache(args.root)
     found: dict[str, dict[int, dict]] = {}
+    made, games = {}, {}
     for variant in args.variants:
         for seed in args.seeds:
-            figures = variant_figures(args.root, args.preset, seed, variant, not args.no_train,
-                                      not args.quiet)  # fmt: skip
-            if figures is not None:
-                found.setdefault(variant, {})[seed] = figures
+            run = variant_figures(args.root, args.preset, seed, variant, not args.no_train,
+                                  not args.quiet)  # fmt: skip
+            if run is not None:
+                found.setdefault(variant, {})[seed] = run.figures
+                made[common.run_folder(args.root, args.preset, seed, variant)] = run.made_by
+                games.setdefault(variant, {})[seed] = run.games
     if not found:
         print("no variant has a finished run: nothing to tabulate", file=sys.stderr)
         return 1
     table = tabulate(found)
-    meta = common.provenance(argv, started, began)
+    try:
+        runs = common.check_commits(made, args.allow_mixed_commits)
+        check = monotone(table, games)
+    except common.RefusedError as error:
+        print(f"subgoal_quality: {error}", file=sys.stderr)
+        return 2
+    meta = common.provenance(argv, started, began, args.preset)
     data = {"preset": args.preset, "table": table, "per_seed": found,
-            "remap_p": {v: p for v, _, p, _ in VARIANTS}, "monotone": monotone(table),
-            "paper": {v: paper for v, _, _, paper in VARIANTS}, **meta}  # fmt: skip
+            "remap_p": {v: p for v, _, p, _ in VARIANTS}, "monotone": check,
+            "paper": {v: paper for v, _, _, paper in VARIANTS}, **runs, **meta}  # fmt: skip
     common.write_results(f"subgoal_quality_{args.preset}", data,
-                         markdown(table, args.preset, meta), args.results)  # fmt: skip
+                         markdown(table, args.preset, meta, check, runs), args.results)  # fmt: skip
     return 0
 
 

@@ -12,7 +12,11 @@ Rows, each on the generated test split and on ADaPT's 200 games:
   * the planner (the ceiling) and a random agent (the floor), same games and budgets;
   * flat PPO with and without the action mask, read from experiments/ppo_flat.py's
     result file when it is there (`ppo_flat_<preset>.json`).
-Mean +- std over the seeds that finished (n is given per row).  Output:
+Mean +- sample std over the seeds that finished (n is given per row; no std with one
+seed); beside it, each row's success by the planner's plan length with the random agent's.
+Each pairwise claim of the paper's ordering is judged by a paired bootstrap over games
+(`common.paired_bootstrap`) on the rows' per-game outcomes.  The runs combined must be one
+commit on a clean tree (`--allow-mixed-commits` overrides).  Output:
 experiments/results/table1_<preset>.{json,md}.
 """
 
@@ -23,8 +27,7 @@ import json
 import os
 import sys
 import time
-
-import numpy as np
+from typing import NamedTuple
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
@@ -48,23 +51,39 @@ SETS = ("test", "adapt")
 # The paper's ordering, hand-engineered >= LLM > non-hierarchical > without manager RL,
 # as pairwise claims (higher row, lower row, strict).
 PAPER_ORDER = (("hand", "llm", False), ("llm", "flat", True), ("flat", "no-manager-rl", True))
+LABELS = {"llm": "LLM", "hand": "hand", "flat": "non-hierarchical",
+          "no-manager-rl": "without manager RL"}  # fmt: skip
+BASELINE_FILE = "baseline_rows.json"
+BASELINE_META = ("seconds", "provenance")  # its keys that are no row
+# The planner-plan-length buckets (`scope_jax.evaluation.reports.PLAN_BUCKETS`' names).
+PLAN_BUCKETS = ("3-4", "5-8", "9-16", "17+")
+
+
+def baseline_file(root: str, preset: str, seed: int) -> str:
+    """Where a seed's baseline rows are cached: beside its variants' run folders."""
+    return os.path.join(os.path.dirname(common.run_folder(root, preset, seed, "llm")),
+                        BASELINE_FILE)  # fmt: skip
 
 
 def baseline_rows(root: str, preset: str, seed: int) -> dict:
     """{row: {set: summary}} of the rows that are no trained manager, for one seed
-    (cached in the seed's folder: they are a pure function of the hand run and the seed)."""
+    (cached in the seed's folder: they are a pure function of the hand run and the seed).
+    Each summary holds the per-game outcomes (`solved`, one '0'/'1' a game, the games in
+    the evaluation stage's order) and the success by the planner's plan length; the file
+    records the code that computed it (`provenance`)."""
     from scope_jax import keys
     from scope_jax.evaluation import baselines
     from scope_jax.evaluation.games import adapt_path, as_task, load_games
+    from scope_jax.evaluation.reports import plan_lengths, success_by_plan_length
     from scope_jax.pipeline.budget import HELDOUT
     from scope_jax.pipeline.setup import rollout_models, rollout_width
     from scope_jax.pipeline.starts import split_tasks
     from scope_jax.pipeline.trained import load_run
+    from scope_jax.provenance import code_version
     from scope_jax.text.tokenizer import default_tokenizer
     from scope_jax.world.compiled import default_book, default_world
 
-    path = os.path.join(os.path.dirname(common.run_folder(root, preset, seed, "llm")),
-                        "baseline_rows.json")  # fmt: skip
+    path = baseline_file(root, preset, seed)
     if os.path.exists(path):
         with open(path) as fp:
             return json.load(fp)
@@ -85,6 +104,7 @@ def baseline_rows(root: str, preset: str, seed: int) -> dict:
     key = keys.key_for(seed, "evaluation", keys.MEASURE)
     rows: dict = {"no-manager-rl": {}, "random": {}, "oracle": {}}
     for name, task in sets.items():
+        lengths = plan_lengths(world, task)  # as the evaluation stage splits its games
         proposals, covered = baselines.proposals_for(task, sequences, world.n_items,
                                                      b.subgoal_budget)  # fmt: skip
         rows["no-manager-rl"][name] = baselines.fixed_sequence_success(
@@ -92,20 +112,28 @@ def baseline_rows(root: str, preset: str, seed: int) -> dict:
             b.rollout_steps,
         ) | {"games_with_a_validation_sequence": float(covered.mean())}  # fmt: skip
         rows["random"][name] = baselines.random_agent_success(
-            models, world, tables, task, key, b.subgoal_budget, b.rollout_steps
+            models, world, tables, task, key, b.subgoal_budget, b.rollout_steps, lengths
         )
         rows["oracle"][name] = baselines.planner_success(
             world, task, b.subgoal_budget * b.rollout_steps
         )
+        for row in ("no-manager-rl", "oracle"):
+            solved = common.solved_games(rows[row][name]["solved"], path).success
+            rows[row][name]["success_by_plan_length"] = success_by_plan_length(solved, lengths)
     rows["seconds"] = time.perf_counter() - began
+    rows["provenance"] = dict(code_version())
     with open(path, "w") as fp:
         json.dump(rows, fp, indent=2, sort_keys=True)
     return rows
 
 
+def ppo_file(results: str, preset: str) -> str:
+    return os.path.join(results, f"ppo_flat_{preset}.json")
+
+
 def ppo_rows(results: str, preset: str, seed: int) -> dict:
     """{row: {set: summary}} of `experiments/ppo_flat.py`'s result for one seed, if any."""
-    path = os.path.join(results, f"ppo_flat_{preset}.json")
+    path = ppo_file(results, preset)
     if not os.path.exists(path):
         return {}
     with open(path) as fp:
@@ -114,11 +142,26 @@ def ppo_rows(results: str, preset: str, seed: int) -> dict:
             if str(seed) in variants.get(v, {}).get("per_seed", {})}  # fmt: skip
 
 
-def seed_rows(root: str, preset: str, seed: int, train: bool, progress: bool) -> dict | None:
-    """{row: {set: summary}} for one seed, or None if its runs are not all finished."""
+def ppo_made_by(results: str, preset: str) -> dict:
+    """{commit, dirty} of the code that made `ppo_flat.py`'s result (`code`, or `git` in
+    files written before `common.provenance` recorded it)."""
+    with open(ppo_file(results, preset)) as fp:
+        data = json.load(fp)
+    return common.made_by(data.get("code") or data.get("git"))
+
+
+class SeedRows(NamedTuple):
+    rows: dict  # {row: {set: summary}}
+    made_by: dict  # {run folder or file: {commit, dirty}}
+    games: dict  # {row: {set: common.Games}}: per-game outcomes, where recorded
+
+
+def seed_rows(root: str, preset: str, seed: int, train: bool, progress: bool) -> SeedRows | None:
+    """The rows of one seed, what made them and their per-game outcomes, or None if its
+    runs are not all finished."""
     from scope_jax.pipeline.run import RESULTS_FILE
 
-    rows = {}
+    rows, made, games = {}, {}, {}
     for variant in TRAINED:
         folder = common.run_folder(root, preset, seed, variant)
         if train:
@@ -129,32 +172,89 @@ def seed_rows(root: str, preset: str, seed: int, train: bool, progress: bool) ->
         with open(results) as fp:
             summary = json.load(fp)
         rows[variant] = summary["stages"]["evaluation"]["sets"]
-    rows |= {k: v for k, v in baseline_rows(root, preset, seed).items() if k != "seconds"}
-    return rows
+        made[folder] = common.made_by(summary.get("provenance"))
+        found = {name: common.read_games(folder, name) for name in rows[variant]}
+        games[variant] = {name: g for name, g in found.items() if g is not None}
+    baseline = baseline_rows(root, preset, seed)
+    path = baseline_file(root, preset, seed)
+    made[path] = common.made_by(baseline.get("provenance"))
+    for row, sets in baseline.items():
+        if row in BASELINE_META:
+            continue
+        rows[row] = sets
+        found = {name: common.solved_games(summary.get("solved"), f"{path} ({row}, {name})")
+                 for name, summary in sets.items()}  # fmt: skip
+        games[row] = {name: g for name, g in found.items() if g is not None}
+    return SeedRows(rows, made, games)
 
 
 def aggregate(per_seed: dict[int, dict]) -> dict:
+    """{row: {set: {mean, std, n, values, seeds}}}: std the sample std, None with one seed."""
     table = {}
     for key, _, _ in ROWS:
         table[key] = {}
         for set_name in SETS:
-            values = [rows[key][set_name]["success"] for rows in per_seed.values()
-                      if set_name in rows.get(key, {})]  # fmt: skip
-            if values:
-                table[key][set_name] = {"mean": float(np.mean(values)),
-                                        "std": float(np.std(values)), "n": len(values),
-                                        "values": values}  # fmt: skip
+            seeds = [s for s, rows in per_seed.items() if set_name in rows.get(key, {})]
+            if seeds:
+                values = [per_seed[s][key][set_name]["success"] for s in seeds]
+                table[key][set_name] = common.spread(values) | {"seeds": seeds}
     return table
 
 
-def ordering(table: dict) -> dict:
-    """{set: [claim]}: each pairwise claim of the paper's ordering, checked on our means.
+def _plan_split(summary: dict | None) -> dict | None:
+    summary = summary or {}
+    return ((summary.get("report") or {}).get("success_by_plan_length")
+            or summary.get("success_by_plan_length"))  # fmt: skip
 
-    A claim holds when the means satisfy it (`>=` or `>`).  `beyond_spread` says whether
-    the difference, either way, is larger than the larger (population) std of the two
-    rows over seeds: a rough guide, not a test (with 2 seeds that std is half the range),
-    and None with one seed, where there is no spread to compare with.  For a claim that
-    fails, True means the reversal is beyond the spread."""
+
+def _random_split(rows: dict, set_name: str, summary: dict) -> dict | None:
+    """The random agent's split at the same budget on the same games: the run's own
+    (`random_agent`), else the seed's random row's."""
+    own = (summary.get("random_agent") or {}).get("success_by_plan_length")
+    return own or _plan_split(rows.get("random", {}).get(set_name))
+
+
+def by_plan_length(per_seed: dict[int, dict]) -> dict:
+    """{row: {set: {bucket: {games, success, random}}}}: per bucket, the games summed over
+    the seeds, the row's success and the random agent's beside it (`common.spread` over
+    the seeds whose bucket holds games; None where none does)."""
+    out: dict = {}
+    for key, _, _ in ROWS:
+        if key == "random":  # it is beside every row
+            continue
+        for set_name in SETS:
+            cells = {b: {"games": 0, "success": [], "random": []} for b in PLAN_BUCKETS}
+            for rows in per_seed.values():
+                summary = rows.get(key, {}).get(set_name)
+                ours = _plan_split(summary)
+                if not ours:
+                    continue
+                random = _random_split(rows, set_name, summary) or {}
+                for bucket, cell in cells.items():
+                    mine = ours.get(bucket) or {}
+                    cell["games"] += int(mine.get("games") or 0)
+                    if mine.get("success") is not None:
+                        cell["success"].append(mine["success"])
+                    if (random.get(bucket) or {}).get("success") is not None:
+                        cell["random"].append(random[bucket]["success"])
+            if any(c["games"] for c in cells.values()):
+                out.setdefault(key, {})[set_name] = {
+                    b: {"games": c["games"],
+                        "success": common.spread(c["success"]) if c["success"] else None,
+                        "random": common.spread(c["random"]) if c["random"] else None}
+                    for b, c in cells.items()
+                }  # fmt: skip
+    return out
+
+
+def ordering(table: dict, games: dict[int, dict] | None = None) -> dict:
+    """{set: [claim]}: each pairwise claim of the paper's ordering.
+
+    `holds` says whether our means satisfy it (`>=` or `>`); `test` is the paired
+    bootstrap over games (`common.paired_bootstrap`) on the per-game outcomes `games`
+    ({seed: {row: {set: Games}}}) of every seed both rows have, or None (`untested` says
+    why) when a row lacks them for a seed."""
+    games = games or {}
     out = {}
     for set_name in SETS:
         claims = []
@@ -163,45 +263,75 @@ def ordering(table: dict) -> dict:
             if not a or not b:
                 continue
             difference = a["mean"] - b["mean"]
-            spread = max(a["std"], b["std"]) if min(a["n"], b["n"]) > 1 else None
+            seeds = sorted(set(a["seeds"]) & set(b["seeds"]))
+            missing = [f"{row} (seed {s})" for s in seeds for row in (higher, lower)
+                       if set_name not in games.get(s, {}).get(row, {})]  # fmt: skip
+            test = None
+            if not missing:
+                pairs = [(games[s][higher][set_name], games[s][lower][set_name]) for s in seeds]
+                test = common.paired_bootstrap(pairs)
             claims.append({
                 "higher": higher, "lower": lower, "relation": ">" if strict else ">=",
                 "difference": difference,
                 "holds": bool(difference > 0 if strict else difference >= 0),
-                "beyond_spread": None if spread is None else bool(abs(difference) > spread),
+                "seeds": seeds, "test": test,
+                "untested": (f"no per-game outcomes: not tested ({', '.join(missing)})"
+                             if missing else None),
             })  # fmt: skip
         out[set_name] = claims
     return out
 
 
 def _ordering_lines(order: dict) -> list[str]:
-    labels = {"llm": "LLM", "hand": "hand", "flat": "non-hierarchical",
-              "no-manager-rl": "without manager RL"}  # fmt: skip
-    lines = ["", "The paper's ordering (hand ≥ LLM > non-hierarchical > without manager RL) on "
-                 "our means:", ""]  # fmt: skip
+    lines = ["", "The paper's ordering (hand ≥ LLM > non-hierarchical > without manager RL), "
+                 "each claim on our means and by the test below:", ""]  # fmt: skip
     for set_name, claims in order.items():
-        parts = []
+        lines.append(f"- {set_name}:" + ("" if claims else " not measured"))
         for c in claims:
-            spread = {None: "", True: ", beyond the seeds' spread",
-                      False: ", within the seeds' spread"}[c["beyond_spread"]]  # fmt: skip
             relation = {">=": "≥", ">": ">"}[c["relation"]]
-            parts.append(f"{labels[c['higher']]} {relation} {labels[c['lower']]}: "
-                         f"{'holds' if c['holds'] else 'does not hold'} "
-                         f"({c['difference']:+.3f}{spread})")  # fmt: skip
-        lines.append(f"- {set_name}: " + ("; ".join(parts) or "not measured"))
+            test = common.claim_text(c["test"], c["untested"] or "not tested")
+            lines.append(f"  - {LABELS[c['higher']]} {relation} {LABELS[c['lower']]}: "
+                         f"{'holds' if c['holds'] else 'does not hold'} on the means "
+                         f"({c['difference']:+.3f}); bootstrap: {test}")  # fmt: skip
+    lines += ["", common.bootstrap_description()]
     return lines
 
 
 def _cell(entry) -> str:
-    if not entry:
-        return "-"
-    text = f"{entry['mean']:.3f}"
-    return text + (f" ± {entry['std']:.3f} (n={entry['n']})" if entry["n"] > 1 else " (n=1)")
+    return common.spread_text(entry) if entry else "-"
 
 
-def markdown(table: dict, preset: str, seeds: list[int], meta: dict) -> str:
+def _split_lines(split: dict) -> list[str]:
+    labels = {key: label for key, label, _ in ROWS}
+    lines = []
+    for set_name in SETS:
+        rows = [(key, split[key][set_name]) for key, _, _ in ROWS
+                if set_name in split.get(key, {})]  # fmt: skip
+        if not rows:
+            continue
+        lines += ["", f"Success by the planner's plan length, {set_name} (mean over the seeds; "
+                      "ours / the random agent at the same budget on the same games):", "",
+                  "| setting | " + " | ".join(f"{b} steps" for b in PLAN_BUCKETS) + " |",
+                  "|---|" + "---|" * len(PLAN_BUCKETS),
+                  "| games (summed over the seeds) | " + " | ".join(
+                      str(rows[0][1][b]["games"]) for b in PLAN_BUCKETS) + " |"]  # fmt: skip
+
+        def mean(entry):
+            return "-" if entry is None else f"{entry['mean']:.3f}"
+
+        for key, cells in rows:
+            lines.append(f"| {labels[key]} | " + " | ".join(
+                f"{mean(cells[b]['success'])} / {mean(cells[b]['random'])}"
+                for b in PLAN_BUCKETS) + " |")  # fmt: skip
+    return lines
+
+
+def markdown(table: dict, preset: str, seeds: list[int], meta: dict, order: dict | None = None,
+             split: dict | None = None, runs: dict | None = None) -> str:  # fmt: skip
     lines = [
         f"# Table 1, `{preset}` preset: ultimate success (seeds {', '.join(map(str, seeds))})",
+        "",
+        "Mean ± sample std (ddof=1) over the seeds, n seeds; no std with one seed.",
         "",
         "| setting | ours, test split | ours, ADaPT 200 | paper |",
         "|---|---|---|---|",
@@ -212,9 +342,19 @@ def markdown(table: dict, preset: str, seeds: list[int], meta: dict) -> str:
                      f"{'-' if paper is None else paper} |")  # fmt: skip
     for label, paper in ADAPT_ROWS:
         lines.append(f"| {label} (paper's Table 2) | - | - | {paper} |")
-    lines += _ordering_lines(ordering(table))
+    lines += _split_lines(split or {})
+    lines += _ordering_lines(ordering(table) if order is None else order)
+    if runs is not None:
+        lines += ["", common.commits_line(runs)]
     lines += ["", common.provenance_line(meta)]
     return "\n".join(lines)
+
+
+def _without_solved(tree):
+    """The tree without its per-game strings (the result file keeps the summaries)."""
+    if isinstance(tree, dict):
+        return {k: _without_solved(v) for k, v in tree.items() if k != "solved"}
+    return tree
 
 
 def main(argv=None) -> int:
@@ -227,28 +367,42 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--results", default=common.RESULTS, help="where the table goes")
     parser.add_argument("--quiet", action="store_true")
+    common.add_mixed_commits_flag(parser)
     args = parser.parse_args(argv)
     began, started = time.perf_counter(), common.now()
     common.enable_compilation_cache(args.root)
-    per_seed = {}
+    per_seed, made, games = {}, {}, {}
     for seed in args.seeds:
-        rows = seed_rows(args.root, args.preset, seed, not args.no_train, not args.quiet)
-        if rows is None:
+        found = seed_rows(args.root, args.preset, seed, not args.no_train, not args.quiet)
+        if found is None:
             print(f"seed {seed}: runs not finished, left out", file=sys.stderr)
             continue
-        per_seed[seed] = rows | ppo_rows(args.results, args.preset, seed)
+        ppo = ppo_rows(args.results, args.preset, seed)
+        per_seed[seed] = found.rows | ppo
+        made |= found.made_by
+        if ppo:
+            made[ppo_file(args.results, args.preset)] = ppo_made_by(args.results, args.preset)
+        games[seed] = found.games
     if not per_seed:
         print("no seed has finished runs: nothing to tabulate", file=sys.stderr)
         return 1
     table = aggregate(per_seed)
-    meta = common.provenance(argv, started, began)
+    try:
+        runs = common.check_commits(made, args.allow_mixed_commits)
+        order = ordering(table, games)
+    except common.RefusedError as error:
+        print(f"table1: {error}", file=sys.stderr)
+        return 2
+    split = by_plan_length(per_seed)
+    meta = common.provenance(argv, started, began, args.preset)
     seeds = sorted(per_seed)
     paper = {k: p for k, _, p in ROWS}
-    data = {"preset": args.preset, "seeds": seeds, "table": table, "per_seed": per_seed,
-            "paper": paper, "paper_adapt": dict(ADAPT_ROWS), "ordering": ordering(table),
-            **meta}  # fmt: skip
-    common.write_results(f"table1_{args.preset}", data, markdown(table, args.preset, seeds, meta),
-                         args.results)  # fmt: skip
+    data = {"preset": args.preset, "seeds": seeds, "table": table,
+            "per_seed": _without_solved(per_seed), "paper": paper,
+            "paper_adapt": dict(ADAPT_ROWS), "ordering": order, "by_plan_length": split,
+            **runs, **meta}  # fmt: skip
+    table_md = markdown(table, args.preset, seeds, meta, order, split, runs)
+    common.write_results(f"table1_{args.preset}", data, table_md, args.results)
     return 0
 
 

@@ -14,6 +14,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(__file__)), "exp
 import common  # noqa: E402
 import figures  # noqa: E402
 import manager_rl  # noqa: E402
+import ppo_flat  # noqa: E402
 import subgoal_quality  # noqa: E402
 import table1  # noqa: E402
 
@@ -26,20 +27,54 @@ def no_cache_switch(monkeypatch):
     monkeypatch.setattr(common, "enable_compilation_cache", lambda root: None)
 
 
-def _sets(test, adapt, subgoal=0.5):
-    return {"test": {"success": test, "subgoal_success": subgoal},
-            "adapt": {"success": adapt, "subgoal_success": subgoal}}  # fmt: skip
+COMMIT = "c0ffee" * 6 + "abcd"  # the made-up commit of every hand-made run
+CLEAN = {"commit": COMMIT, "dirty": False}
+GAMES = 100  # per set: every rate below is a whole number of games
 
 
-def _write_run(root, seed, variant, sets, employee_subgoal=0.7):
+def _solved(rate, n=GAMES):
+    """Per-game outcomes at `rate`, the solved games first (so two rows' sets are nested)."""
+    k = round(rate * n)
+    return "1" * k + "0" * (n - k)
+
+
+def _sets(test, adapt, subgoal=0.5, **extra):
+    return {name: {"success": rate, "subgoal_success": subgoal, "games": GAMES, **extra}
+            for name, rate in (("test", test), ("adapt", adapt))}  # fmt: skip
+
+
+def _game_rows(summary, set_name):
+    """A run's `evaluation/<set>_games.jsonl` rows for a summary: ADaPT's rows name their
+    game (id, goal), the test split's only their index, as the pipeline writes them."""
+    rows = []
+    reached = _solved(summary["subgoal_success"])
+    for g, c in enumerate(_solved(summary["success"])):
+        row = {"game": g, "success": c == "1", "subgoals": 4,
+               "subgoals_reached": 4 if reached[g] == "1" else 0}  # fmt: skip
+        if set_name == "adapt":
+            row = {"id": f"env_{g}", "goal": f"item {g % 7}", "line": g + 1, **row}
+        rows.append(row)
+    return rows
+
+
+def _write_run(root, seed, variant, sets, employee_subgoal=0.7, made_by=CLEAN, games=True):
     folder = common.run_folder(str(root), "smoke", seed, variant)
     os.makedirs(folder)
     stages = {
         "evaluation": {"sets": sets},
         "employee_cem": {"heldout_true_env_after": {"subgoal_success": employee_subgoal}},
     }
+    record = {"stages": stages}
+    if made_by is not None:  # runs older than provenance have none
+        record["provenance"] = {**made_by, "packages": {}, "python": "3.11"}
     with open(os.path.join(folder, RESULTS_FILE), "w") as fp:
-        json.dump({"stages": stages}, fp)
+        json.dump(record, fp)
+    if games:
+        os.makedirs(os.path.join(folder, "evaluation"))
+        for name, summary in sets.items():
+            with open(common.games_file(folder, name), "w") as fp:
+                fp.writelines(json.dumps(r) + "\n" for r in _game_rows(summary, name))
+    return folder
 
 
 # Made-up success rates, chosen so that each of the paper's claims is decided differently.
@@ -51,14 +86,35 @@ SEEDS = {  # seed: {row: (test, adapt)}
 }  # fmt: skip
 
 
-def _write_seed(root, seed):
+def _write_seed(root, seed, made_by=CLEAN, baseline_made_by=CLEAN, solved=True):
     rows = SEEDS[seed]
     for variant in table1.TRAINED:
-        _write_run(root, seed, variant, _sets(*rows[variant]))
+        _write_run(root, seed, variant, _sets(*rows[variant]), made_by=made_by)
     baseline = {k: _sets(*rows[k]) for k in ("no-manager-rl", "oracle", "random")}
-    path = os.path.join(str(root), "smoke", f"seed{seed}", "baseline_rows.json")
-    with open(path, "w") as fp:
+    for sets in baseline.values():
+        for summary in sets.values():
+            if solved:  # older baseline rows hold summaries only
+                summary["solved"] = _solved(summary["success"])
+    if baseline_made_by is not None:
+        baseline["provenance"] = baseline_made_by
+    with open(table1.baseline_file(str(root), "smoke", seed), "w") as fp:
         json.dump(baseline | {"seconds": 1.0}, fp)
+
+
+def _argv(root, results, *seeds, extra=()):
+    return ["--preset", "smoke", "--seeds", *map(str, seeds), "--no-train", "--root", str(root),
+            "--results", str(results), "--quiet", *extra]  # fmt: skip
+
+
+def _assert_made_by_this_code(data, md):
+    from scope_jax.presets import get_preset, preset_dict
+    from scope_jax.provenance import code_version
+
+    assert data["code"] == code_version() and set(data["code"]) == {"commit", "dirty"}
+    assert data["preset_full"] == json.loads(json.dumps(preset_dict(get_preset("smoke"))))
+    assert data["started"] and data["wall_s"] >= 0
+    assert md.rstrip("\n").split("\n")[-1] == common.commit_line(data["code"])
+    assert str(code_version()["commit"]) in md.rstrip("\n").split("\n")[-1]
 
 
 def test_table1_tabulates_finished_seeds_and_checks_the_papers_ordering(tmp_path):
@@ -66,39 +122,247 @@ def test_table1_tabulates_finished_seeds_and_checks_the_papers_ordering(tmp_path
     for seed in SEEDS:
         _write_seed(root, seed)
     os.makedirs(common.run_folder(str(root), "smoke", 2, "llm"))  # seed 2: unfinished
-    argv = ["--preset", "smoke", "--seeds", "0", "1", "2", "--no-train", "--root", str(root),
-            "--results", str(results), "--quiet"]  # fmt: skip
-    assert table1.main(argv) == 0
+    assert table1.main(_argv(root, results, 0, 1, 2)) == 0
     data = json.loads((results / "table1_smoke.json").read_text())
     assert data["seeds"] == [0, 1]
     llm = data["table"]["llm"]["test"]
-    assert llm["n"] == 2 and llm["values"] == [0.40, 0.44]
-    assert llm["mean"] == pytest.approx(0.42) and llm["std"] == pytest.approx(0.02)
+    assert llm["n"] == 2 and llm["values"] == [0.40, 0.44] and llm["seeds"] == [0, 1]
+    # The sample std (ddof=1): 0.02 * sqrt(2), not the population std's 0.02.
+    assert llm["mean"] == pytest.approx(0.42) and llm["std"] == pytest.approx(0.02 * 2**0.5)
     assert data["table"]["oracle"]["adapt"]["mean"] == 1.0
     claims = {(c["higher"], c["lower"]): c for c in data["ordering"]["test"]}
-    # hand >= llm: 0.37 vs 0.42, fails; llm > flat: +0.09, beyond the spread (0.03)
-    assert not claims[("hand", "llm")]["holds"]
-    assert claims[("llm", "flat")]["holds"] and claims[("llm", "flat")]["beyond_spread"]
-    # flat > no-manager-rl: 0.33 vs 0.41 fails
-    assert not claims[("flat", "no-manager-rl")]["holds"]
-    assert claims[("flat", "no-manager-rl")]["difference"] == pytest.approx(-0.08)
+    # hand >= llm: 0.37 vs 0.42 on the means; every game that differs favours llm
+    hand = claims[("hand", "llm")]
+    assert not hand["holds"] and hand["test"]["verdict"] == "contradicted"
+    assert hand["test"]["difference"] == pytest.approx(-0.05)
+    assert hand["test"]["interval_95"][1] < 0 and hand["test"]["p_one_sided"] == 1.0
+    # llm > flat: +0.09 over 200 paired games
+    flat = claims[("llm", "flat")]
+    assert flat["holds"] and flat["test"]["verdict"] == "supported"
+    assert flat["test"]["p_one_sided"] < 0.05 and flat["test"]["games"] == 2 * GAMES
+    low, high = flat["test"]["interval_95"]
+    assert 0 < low < 0.09 < high
+    stated = {"test": "paired bootstrap over games", "resamples": 10_000, "seed": 0}
+    assert {k: flat["test"][k] for k in stated} == stated
+    # flat > no-manager-rl: 0.33 vs 0.41 fails (the baseline row's outcomes are its `solved`)
+    nmrl = claims[("flat", "no-manager-rl")]
+    assert not nmrl["holds"] and nmrl["difference"] == pytest.approx(-0.08)
+    assert nmrl["test"]["verdict"] == "contradicted"
+    # Deterministic: the same inputs give the same resamples.
+    assert table1.main(_argv(root, results, 0, 1)) == 0
+    again = json.loads((results / "table1_smoke.json").read_text())
+    assert again["ordering"] == data["ordering"]
     table = (results / "table1_smoke.md").read_text()
-    assert "| SCOPE (LLM subgoals) | 0.420 ± 0.020 (n=2) | 0.510 ± 0.010 (n=2) | 0.56 |" in table
-    assert "hand ≥ LLM: does not hold (-0.050" in table
+    assert "| SCOPE (LLM subgoals) | 0.420 ± 0.028 (n=2) | 0.510 ± 0.014 (n=2) | 0.56 |" in table
+    claim = "hand ≥ LLM: does not hold on the means (-0.050); bootstrap: -0.050, 95% interval"
+    assert claim in table
+    assert "Test: paired bootstrap over games" in table and "10,000 resamples" in table
+    assert "numpy seed 0" in table
+    # The runs it combined: one commit, clean.
+    assert data["run_commits"] == [COMMIT] and not data["mixed_commits"]
+    assert len(data["runs_made_by"]) == 8  # 3 runs and the baseline rows, per seed
+    assert f"all made by commit `{COMMIT}` on a clean tree" in table
+    _assert_made_by_this_code(data, table)
+    # The per-game strings stay in the runs; the result file keeps the summaries.
+    assert "solved" not in json.dumps(data["per_seed"])
 
 
 def test_table1_with_one_seed_has_no_spread_and_with_none_writes_nothing(tmp_path, capsys):
     root, results = tmp_path / "runs", tmp_path / "results"
-    argv = ["--preset", "smoke", "--seeds", "0", "--no-train", "--root", str(root),
-            "--results", str(results), "--quiet"]  # fmt: skip
+    argv = _argv(root, results, 0)
     assert table1.main(argv) == 1
     assert "nothing to tabulate" in capsys.readouterr().err
     assert not results.exists()
     _write_seed(root, 0)
     assert table1.main(argv) == 0
     data = json.loads((results / "table1_smoke.json").read_text())
-    assert {c["beyond_spread"] for c in data["ordering"]["adapt"]} == {None}
-    assert "(n=1)" in (results / "table1_smoke.md").read_text()
+    assert {e["std"] for row in data["table"].values() for e in row.values()} == {None}
+    table = (results / "table1_smoke.md").read_text()
+    assert "| SCOPE (LLM subgoals) | 0.400 (n=1) | 0.500 (n=1) | 0.56 |" in table
+    # One seed still has its games: the claims are tested on them.
+    assert {c["test"]["games"] for c in data["ordering"]["adapt"]} == {GAMES}
+
+
+def test_table1_refuses_runs_of_other_commits_dirty_trees_or_unknown_commits(tmp_path, capsys):
+    results = tmp_path / "results"
+    cases = {  # name: (seed 0's runs, seed 1's runs, seed 1's baseline rows)
+        "mixed": (CLEAN, {"commit": "beef" * 10, "dirty": False}, CLEAN),
+        "dirty": (CLEAN, {"commit": COMMIT, "dirty": True}, CLEAN),
+        "unknown": (CLEAN, CLEAN, None),  # baseline rows from before provenance
+    }  # fmt: skip
+    for name, (first, second, baseline) in cases.items():
+        root = tmp_path / name
+        _write_seed(root, 0, first)
+        _write_seed(root, 1, second, baseline)
+        assert table1.main(_argv(root, results, 0, 1)) == 2, name
+        err = capsys.readouterr().err
+        assert "refusing to combine" in err and "--allow-mixed-commits" in err
+        # Every run is named with its commit and tree state.
+        for seed in (0, 1):
+            for variant in table1.TRAINED:
+                assert common.run_folder(str(root), "smoke", seed, variant) + ": " in err
+        assert f"{table1.baseline_file(str(root), 'smoke', 1)}: " in err
+        assert {"mixed": "beef" * 10 + " (clean tree)", "dirty": f"{COMMIT} (dirty tree)",
+                "unknown": "baseline_rows.json: unknown commit"}[name] in err  # fmt: skip
+        assert not results.exists()
+    # Told to, it combines them, and says so.
+    root = tmp_path / "mixed"
+    assert table1.main(_argv(root, results, 0, 1, extra=["--allow-mixed-commits"])) == 0
+    data = json.loads((results / "table1_smoke.json").read_text())
+    assert data["run_commits"] == sorted([COMMIT, "beef" * 10])
+    assert data["mixed_commits"] and data["allow_mixed_commits"]
+    folder = common.run_folder(str(root), "smoke", 1, "llm")
+    assert data["runs_made_by"][folder] == {"commit": "beef" * 10, "dirty": False}
+    assert "Runs: **mixed** (--allow-mixed-commits)" in (results / "table1_smoke.md").read_text()
+    # Runs with no provenance at all count as an unknown commit.
+    root = tmp_path / "old"
+    _write_seed(root, 0, None, None)
+    assert table1.main(_argv(root, results, 0)) == 2
+    assert "llm: unknown commit" in capsys.readouterr().err
+    assert table1.main(_argv(root, results, 0, extra=["--allow-mixed-commits"])) == 0
+    old = json.loads((results / "table1_smoke.json").read_text())
+    assert old["run_commits"] == [common.UNKNOWN_COMMIT]
+
+
+def test_table1_claims_on_rows_without_per_game_outcomes_are_not_tested(tmp_path):
+    root, results = tmp_path / "runs", tmp_path / "results"
+    _write_seed(root, 0, solved=False)  # baseline rows made before they kept `solved`
+    assert table1.main(_argv(root, results, 0)) == 0
+    data = json.loads((results / "table1_smoke.json").read_text())
+    claims = {(c["higher"], c["lower"]): c for c in data["ordering"]["test"]}
+    assert claims[("llm", "flat")]["test"]["verdict"] == "supported"
+    untested = claims[("flat", "no-manager-rl")]
+    assert untested["test"] is None
+    assert untested["untested"] == "no per-game outcomes: not tested (no-manager-rl (seed 0))"
+    table = (results / "table1_smoke.md").read_text()
+    assert ("non-hierarchical > without manager RL: does not hold on the means (-0.060); "
+            "bootstrap: no per-game outcomes: not tested") in table  # fmt: skip
+
+
+def test_table1_refuses_to_pair_rows_measured_on_other_games(tmp_path, capsys):
+    root, results = tmp_path / "runs", tmp_path / "results"
+    _write_seed(root, 0)
+    path = common.games_file(common.run_folder(str(root), "smoke", 0, "hand"), "adapt")
+    rows = [json.loads(line) for line in open(path)]
+    rows[3]["goal"] = "another item"
+    with open(path, "w") as fp:
+        fp.writelines(json.dumps(r) + "\n" for r in rows)
+    assert table1.main(_argv(root, results, 0)) == 2
+    err = capsys.readouterr().err
+    assert "not the same games: game 3 is {'goal': 'another item'}" in err and path in err
+    # A run with fewer games than the other cannot be paired either.
+    with open(path, "w") as fp:
+        fp.writelines(json.dumps(r) + "\n" for r in rows[:50])
+    assert table1.main(_argv(root, results, 0)) == 2
+    assert f"{path} has 50 games" in capsys.readouterr().err
+    assert not results.exists()
+
+
+def _split(*successes, games=(10, 20, 30, 0)):
+    return {b: {"games": n, "success": None if n == 0 else s}
+            for b, s, n in zip(table1.PLAN_BUCKETS, successes, games, strict=True)}  # fmt: skip
+
+
+def test_table1_splits_each_row_by_plan_length_beside_the_random_agent(tmp_path):
+    root, results = tmp_path / "runs", tmp_path / "results"
+    for seed in SEEDS:
+        _write_seed(root, seed)
+    for seed, scale in ((0, 1.0), (1, 0.5)):  # the llm run's split, and its random agent's
+        path = os.path.join(common.run_folder(str(root), "smoke", seed, "llm"), RESULTS_FILE)
+        record = json.loads(open(path).read())
+        for summary in record["stages"]["evaluation"]["sets"].values():
+            summary["report"] = {"success_by_plan_length": _split(0.8 * scale, 0.6, 0.4, 0.0)}
+            summary["random_agent"] = {"success_by_plan_length": _split(0.5, 0.1 * scale, 0, 0)}
+        open(path, "w").write(json.dumps(record))
+    # A baseline row with its own split: the random row's split is set beside it.
+    path = table1.baseline_file(str(root), "smoke", 0)
+    baseline = json.loads(open(path).read())
+    baseline["no-manager-rl"]["test"]["success_by_plan_length"] = _split(0.9, 0.7, 0.5, 0)
+    baseline["random"]["test"]["success_by_plan_length"] = _split(0.4, 0.2, 0.0, 0)
+    open(path, "w").write(json.dumps(baseline))
+    assert table1.main(_argv(root, results, 0, 1)) == 0
+    data = json.loads((results / "table1_smoke.json").read_text())
+    llm = data["by_plan_length"]["llm"]["test"]
+    assert llm["3-4"]["games"] == 20 and llm["17+"]["games"] == 0
+    assert llm["3-4"]["success"]["mean"] == pytest.approx(0.6)  # (0.8 + 0.4) / 2
+    assert llm["3-4"]["success"]["n"] == 2 and llm["17+"]["success"] is None
+    assert llm["5-8"]["random"]["mean"] == pytest.approx(0.075)
+    nmrl = data["by_plan_length"]["no-manager-rl"]["test"]
+    assert nmrl["3-4"]["success"]["n"] == 1 and nmrl["3-4"]["random"]["mean"] == 0.4
+    assert "random" not in data["by_plan_length"]  # it is beside every row
+    assert "hand" not in data["by_plan_length"]  # no split recorded
+    table = (results / "table1_smoke.md").read_text()
+    assert ("Success by the planner's plan length, test (mean over the seeds; ours / the "
+            "random agent at the same budget on the same games)") in table  # fmt: skip
+    assert "| setting | 3-4 steps | 5-8 steps | 9-16 steps | 17+ steps |" in table
+    assert "| games (summed over the seeds) | 20 | 40 | 60 | 0 |" in table
+    row = "| SCOPE (LLM subgoals) | 0.600 / 0.500 | 0.600 / 0.075 | 0.400 / 0.000 | - / - |"
+    assert row in table
+    row = "| SCOPE without manager RL (fixed hand-engineered sequences) | 0.900 / 0.400 |"
+    assert row in table
+
+
+def test_paired_bootstrap_resamples_games_with_replacement_pairs_rows_and_pools_seeds():
+    def games(solved, **kw):
+        return common.solved_games(solved, "made up") if not kw else common.Games(**kw)
+
+    # One game differs, a solves it: the difference is <= 0 exactly when no resample of the
+    # 10 games draws it, P = 0.9 ** 10 (draws with replacement, as many as there are games).
+    one = common.paired_bootstrap([(games("1" + "0" * 9), games("0" * 10))])
+    assert one["p_one_sided"] == pytest.approx(0.9**10, abs=0.02)
+    assert one["difference"] == pytest.approx(0.1) and one["games"] == 10
+    # Two seeds, that game in each: both seeds are resampled, and pooled: P = 0.9 ** 20.
+    pair = (games("1" + "0" * 9), games("0" * 10))
+    two = common.paired_bootstrap([pair, pair])
+    assert two["p_one_sided"] == pytest.approx(0.9**20, abs=0.02)
+    # A seed where the rows agree adds games but no difference: P stays 0.9 ** 10.
+    agree = common.paired_bootstrap([pair, (games("01" * 5), games("01" * 5))])
+    assert agree["p_one_sided"] == pytest.approx(0.9**10, abs=0.02)
+    assert agree["difference"] == pytest.approx(0.05) and agree["games"] == 20
+    # The same indices for both rows: equal rows never differ, whatever is drawn.
+    same = common.paired_bootstrap([(games("0110100111"), games("0110100111"))])
+    assert same["interval_95"] == [0.0, 0.0] and same["p_one_sided"] == 1.0
+    assert same["verdict"] == "not resolved"
+    # Deterministic (a fixed numpy seed), and another seed is another draw.
+    assert common.paired_bootstrap([pair]) == one
+    assert common.paired_bootstrap([pair], seed=1)["p_one_sided"] != one["p_one_sided"]
+    # Subgoal success: reached over made, pooled over the games.
+    a = games(None, source="a", success=np.zeros(4, bool), subgoals=np.array([2, 2, 4, 4]),
+              reached=np.array([2, 2, 4, 0]), identity=())  # fmt: skip
+    b = games(None, source="b", success=np.zeros(4, bool), subgoals=np.array([2, 2, 4, 4]),
+              reached=np.array([0, 0, 4, 0]), identity=())  # fmt: skip
+    sub = common.paired_bootstrap([(a, b)], "subgoal_success")
+    assert sub["difference"] == pytest.approx(8 / 12 - 4 / 12)
+    # A row without subgoal counts (a '0'/'1' string) cannot be tested on them.
+    assert common.paired_bootstrap([(games("0101"), games("0101"))], "subgoal_success") is None
+
+
+def test_paired_bootstrap_refuses_outcomes_of_other_games():
+    def named(source, goal):
+        return common.Games(source, np.ones(3, bool),
+                            identity=({"game": 0, "goal": "x"}, {"game": 1, "goal": goal},
+                                      {"game": 2}))  # fmt: skip
+
+    a, b = named("a", "y"), named("b", "z")
+    with pytest.raises(common.RefusedError, match="game 1 is {'goal': 'y'} in a but"):
+        common.paired_bootstrap([(a, b)])
+    # Fields only one side has are not compared (a '0'/'1' string knows only the index).
+    common.paired_bootstrap([(a, common.solved_games("111", "c"))])
+    with pytest.raises(common.RefusedError, match="c has 2"):
+        common.paired_bootstrap([(a, common.solved_games("11", "c"))])
+    assert common.solved_games(None, "x") is None and common.solved_games("012", "x") is None
+
+
+def test_write_results_records_what_made_the_file(tmp_path):
+    with pytest.raises(ValueError, match="must record code, started, wall_s, preset_full"):
+        common.write_results("x", {"table": 1}, "# x", str(tmp_path))
+    meta = common.provenance([], common.now(), 0.0, "smoke")
+    common.write_results("x", {"table": 1, **meta}, "# x\n\n| a |\n", str(tmp_path))
+    _assert_made_by_this_code(json.loads((tmp_path / "x.json").read_text()),
+                              (tmp_path / "x.md").read_text())  # fmt: skip
+    assert common.provenance([], common.now(), 0.0)["preset_full"] is None
+    assert common.commit_label({"commit": None, "dirty": None}) == common.UNKNOWN_COMMIT
+    assert common.commit_label({"commit": "abc", "dirty": None}) == "abc (tree state unknown)"
 
 
 def _quality_table(means):
@@ -140,6 +404,22 @@ def test_subgoal_quality_tabulates_runs_and_fig6_draws_them(tmp_path):
     table = (results / "subgoal_quality_smoke.md").read_text()
     assert "| remapped p = 0.5 | not run |" in table
     assert "- success: no (not every p measured)" in table
+    # One seed: no std.
+    assert data["table"]["llm"]["success"]["std"] is None and "0.400 (n=1)" in table
+    # Each step of the sweep by the paired bootstrap over the test split's games.
+    success = data["monotone"]["success"]["steps"]
+    assert [(s["from"], s["to"]) for s in success] == [(0.0, 0.25), (0.25, 1.0)]
+    assert [s["test"]["verdict"] for s in success] == ["supported", "contradicted"]
+    assert success[0]["test"]["difference"] == pytest.approx(0.20)  # p=0 minus p=0.25
+    subgoal = data["monotone"]["subgoal_success"]["steps"]
+    assert [s["test"]["verdict"] for s in subgoal] == ["supported", "supported"]
+    assert subgoal[1]["test"]["difference"] == pytest.approx(0.30)  # reached over made
+    assert subgoal[1]["test"]["figure"] == "subgoal_success"
+    assert ("  - p=0.25 → 1: +0.050 on the means; bootstrap that it falls (p=0.25 minus "
+            "p=1): -0.050, 95% interval") in table  # fmt: skip
+    assert "Test: paired bootstrap over games" in table
+    assert data["run_commits"] == [COMMIT] and len(data["runs_made_by"]) == 4
+    _assert_made_by_this_code(data, table)
 
     import matplotlib
 
@@ -150,6 +430,29 @@ def test_subgoal_quality_tabulates_runs_and_fig6_draws_them(tmp_path):
     assert path == str(results / "fig6_subgoal_quality_smoke.png")
     image = plt.imread(path)
     assert image.ndim == 3 and image.shape[0] > 100 and np.ptp(image) > 0
+
+
+def test_subgoal_quality_refuses_runs_of_other_commits_and_untested_steps_say_so(tmp_path,
+                                                                               capsys):  # fmt: skip
+    root, results = tmp_path / "runs", tmp_path / "results"
+    _write_run(root, 0, "llm", _sets(0.4, 0.4, 0.6))
+    _write_run(root, 0, "remap-0.25", _sets(0.3, 0.3, 0.5), games=False)  # no per-game file
+    _write_run(root, 0, "remap-1.0", _sets(0.2, 0.2, 0.4), made_by=None)  # an older run
+    argv = _argv(root, results, 0)
+    assert subgoal_quality.main(argv) == 2
+    err = capsys.readouterr().err
+    assert f"{common.run_folder(str(root), 'smoke', 0, 'remap-1.0')}: unknown commit" in err
+    assert f"{common.run_folder(str(root), 'smoke', 0, 'llm')}: {COMMIT} (clean tree)" in err
+    assert not results.exists()
+    assert subgoal_quality.main([*argv, "--allow-mixed-commits"]) == 0
+    data = json.loads((results / "subgoal_quality_smoke.json").read_text())
+    assert data["run_commits"] == sorted([COMMIT, common.UNKNOWN_COMMIT])
+    steps = data["monotone"]["success"]["steps"]
+    assert all(s["test"] is None for s in steps)
+    assert steps[0]["untested"] == ("no per-game outcomes: not tested "
+                                    "(remap-0.25 (seed 0))")  # fmt: skip
+    assert "bootstrap that it falls (p=0 minus p=0.25): no per-game outcomes: not tested" in (
+        results / "subgoal_quality_smoke.md").read_text()  # fmt: skip
 
 
 def test_fig4_draws_each_variant_over_its_seeds_and_nothing_without_runs(tmp_path, monkeypatch):
@@ -173,26 +476,51 @@ def test_fig4_draws_each_variant_over_its_seeds_and_nothing_without_runs(tmp_pat
     drawn, real = {}, figures.mean_std
     monkeypatch.setattr(figures, "mean_std", lambda g: drawn.setdefault("llm", real(g)))
     path = figures.fig4(str(root), "smoke", [0, 1], ["llm", "hand"], plt, str(results))
-    # before: 0.3 on both seeds; after: 0.35 and 0.45 (mean 0.40, std 0.05); hand has no run
+    # before: 0.3 on both seeds; after: 0.35 and 0.45 (mean 0.40, sample std 0.05 * sqrt(2));
+    # hand has no run
     mean, std = drawn["llm"]
-    assert mean == pytest.approx([0.3, 0.4]) and std == pytest.approx([0.0, 0.05])
+    assert mean == pytest.approx([0.3, 0.4]) and std == pytest.approx([0.0, 0.05 * 2**0.5])
+    # One seed: no std, and the figure is still drawn (without error bars).
+    monkeypatch.setattr(figures, "mean_std", real)
+    assert figures.mean_std([[0.3], [0.5, 0.7]])[1] == [None, pytest.approx(0.1 * 2**0.5)]
+    assert figures.fig4(str(root), "smoke", [1], ["llm"], plt, str(results)) is not None
     assert path == str(results / "fig4_manager_rl_smoke.png")
     assert np.ptp(plt.imread(path)) > 0
 
 
-def test_table1_reads_the_ppo_rows_of_ppo_flat(tmp_path):
+def test_table1_reads_the_ppo_rows_of_ppo_flat_and_checks_their_commit(tmp_path, capsys):
     root, results = tmp_path / "runs", tmp_path / "results"
     _write_seed(root, 0)
     os.makedirs(results)
     variants = {v: {"per_seed": {"0": _sets(t, a)}} for v, (t, a) in
                 (("plain", (0.01, 0.02)), ("masked", (0.11, 0.12)))}  # fmt: skip
-    (results / "ppo_flat_smoke.json").write_text(json.dumps({"variants": variants}))
-    argv = ["--preset", "smoke", "--seeds", "0", "--no-train", "--root", str(root),
-            "--results", str(results), "--quiet"]  # fmt: skip
-    assert table1.main(argv) == 0
+    ppo = results / "ppo_flat_smoke.json"
+    ppo.write_text(json.dumps({"variants": variants, "code": CLEAN}))
+    assert table1.main(_argv(root, results, 0)) == 0
     table = (results / "table1_smoke.md").read_text()
     assert "| flat PPO (rejax), no action mask | 0.010 (n=1) | 0.020 (n=1) | - |" in table
     assert "| flat PPO (rejax), with the action mask | 0.110 (n=1) | 0.120 (n=1) | - |" in table
+    # A file from before `code` was recorded: its `git` record, here another commit.
+    ppo.write_text(json.dumps({"variants": variants, "git": {"commit": "beef", "dirty": False}}))
+    assert table1.main(_argv(root, results, 0)) == 2
+    assert f"{ppo}: beef (clean tree)" in capsys.readouterr().err
+
+
+def test_ppo_flat_table_gives_the_sample_std_and_none_for_one_seed():
+    def seeds(*rates):
+        split = {f"{lo}-{hi}": {"games": 0, "success": None} for lo, hi in ppo_flat.PLAN_BINS}
+        return {str(k): {"test": {"success": r, "by_plan_length": split}}
+                for k, r in enumerate(rates)}  # fmt: skip
+
+    data = {"preset": "smoke", "test_source": "made up", "settings": {}, "train_seeds": "0..1",
+            "git": CLEAN, "date": "today",
+            "variants": {v: {"per_seed": rates, "timing": {"env_steps_per_s": 1.0}}
+                         for v, rates in (("plain", seeds(0.1, 0.2, 0.3)),
+                                          ("masked", seeds(0.4)))}}  # fmt: skip
+    meta = common.provenance([], common.now(), 0.0)
+    table = ppo_flat.markdown(data, meta)
+    assert "| PPO without action mask | 0.200 ± 0.100 (n=3) | - |" in table
+    assert "| PPO with action mask | 0.400 (n=1) | - |" in table
 
 
 def test_manager_rl_sign_test_counts_the_differing_games():
