@@ -105,6 +105,50 @@ def test_no_import_cycle_in_the_package():
     assert cycle is None, "import cycle: " + " -> ".join(cycle)
 
 
+# docs/ARCHITECTURE.md's layers, in order: a module imports only from its own layer or
+# earlier ones.  The presets are the pipeline's own table (presets.py reads the budget
+# classes, the driver reads the presets), so they share its layer.  Modules outside these
+# (keys, errors, memo, parallel, provenance, interrupts, reference, gymnax) are helpers
+# every layer may use, and use nothing above them.
+LAYERS = ("world", "env", "text", "planning", "data", "models", "training", "agents",
+          "evaluation", "pipeline presets", "cli")  # fmt: skip
+
+
+def layer_of(module: str) -> int | None:
+    parts = module.split(".")
+    if len(parts) < 2:
+        return None
+    for rank, names in enumerate(LAYERS):
+        if parts[1] in names.split():
+            return rank
+    return None
+
+
+def upward_imports(graph: dict[str, set[str]]) -> list[str]:
+    """Every import of a module from a later layer than its own."""
+    found = []
+    for source, targets in sorted(graph.items()):
+        rank = layer_of(source)
+        for target in sorted(targets):
+            other = layer_of(target)
+            if rank is not None and other is not None and other > rank:
+                found.append(f"{source} ({LAYERS[rank]}) imports {target} ({LAYERS[other]})")
+    return found
+
+
+def test_each_layer_imports_only_itself_and_earlier_layers():
+    assert upward_imports(_graph()) == []
+
+
+def test_the_layer_check_sees_an_upward_import():
+    graph = {"scope_jax.evaluation.baselines": {"scope_jax.pipeline.starts"},
+             "scope_jax.pipeline.starts": {"scope_jax.evaluation.hierarchical"}}  # fmt: skip
+    assert upward_imports(graph) == [
+        "scope_jax.evaluation.baselines (evaluation) imports scope_jax.pipeline.starts "
+        "(pipeline presets)"
+    ]
+
+
 def test_the_cycle_finder_finds_a_cycle():
     assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
     assert find_cycle({"a": {"b"}, "b": set()}) is None

@@ -8,7 +8,7 @@ the true JAX env, with the same metrics as the hierarchical agent (`summarize`):
   `agents.exploration`) for the same budget of subgoals x steps;
 * `planner_success`: the ceiling: the expert planner, re-planned from the current state.
 
-Each also says which games it solved (`solved`, `pipeline.starts.solved_string`, in the
+Each also says which games it solved (`solved`, `hierarchical.solved_string`, in the
 games' order), so that a row can be compared with another game by game (a paired test).
 """
 
@@ -21,9 +21,8 @@ import numpy as np
 from scope_jax.agents import policies
 from scope_jax.agents.exploration import random_action_tokens
 from scope_jax.env.types import Task
-from scope_jax.evaluation.hierarchical import make_evaluate, summarize
+from scope_jax.evaluation.hierarchical import make_evaluate, solved_string, summarize
 from scope_jax.evaluation.reports import success_by_plan_length
-from scope_jax.pipeline.starts import solved_string
 from scope_jax.planning.planner import rollout_plan
 from scope_jax.text.parse import parse_action
 from scope_jax.world.compiled import World

@@ -68,6 +68,12 @@ def summarize(trace) -> dict:
     }
 
 
+def solved_string(success) -> str:
+    """Per-game outcomes as a '0'/'1' string, game order kept: two agents measured on the
+    same games can then be compared game by game (a paired test), at 1 byte a game."""
+    return "".join("1" if s else "0" for s in np.asarray(success).reshape(-1))
+
+
 def timed_evaluation(evaluate, key, tasks: Task) -> tuple[dict, object]:
     """Run once to compile, then time a second run; adds wall time per game."""
     run = jax.jit(evaluate)

@@ -20,7 +20,7 @@ from scope_jax.data.types import Dataset, shown_items
 from scope_jax.env import core
 from scope_jax.env.types import Task
 from scope_jax.evaluation.games import agent_evaluate, as_task
-from scope_jax.evaluation.hierarchical import summarize
+from scope_jax.evaluation.hierarchical import solved_string, summarize
 from scope_jax.pipeline import metrics as M
 from scope_jax.pipeline.batches import subset
 from scope_jax.pipeline.budget import DECOMPOSITION, HELDOUT, Budget, acting
@@ -180,12 +180,6 @@ def mwm_success(
     keys = jax.random.split(key, tasks.goal.shape[0])
     trace = jax.jit(jax.vmap(one))(keys, tasks)
     return float(np.asarray(trace.success).mean()), solved_string(trace.success)
-
-
-def solved_string(success) -> str:
-    """Per-game outcomes as a '0'/'1' string, game order kept: two agents measured on the
-    same games can then be compared game by game (a paired test), at 1 byte a game."""
-    return "".join("1" if s else "0" for s in np.asarray(success).reshape(-1))
 
 
 def hierarchical_success(models, agent, world, tables, tasks: cem.TaskStarts, key, budget):
