@@ -76,15 +76,19 @@ def ewm_predict(ewm, params, data: dict, batch: int = 256) -> np.ndarray:
     return ewm_logits(ewm, params, data, batch) >= 0
 
 
-def _config(ctx, budget, train_valid=None):
-    """The EWM's model config with the budget's invalid-class weight."""
+def _config(ctx, budget, train_valid):
+    """The EWM's model config with the budget's invalid-class weight ("balanced": the
+    valid / invalid ratio of the training examples `train_valid`)."""
     weight = budget.ewm.invalid_weight
     if weight == "balanced":
-        if train_valid is None:  # loading: the weight does not change the parameters' shapes
-            return ctx.config.ewm
         n_invalid = max(int((~train_valid).sum()), 1)
         weight = float(train_valid.sum()) / n_invalid
     return dataclasses.replace(ctx.config.ewm, invalid_weight=float(weight))
+
+
+def _make_training(config, n_examples: int):
+    """The training of `config` over `n_examples` (one schedule step per batch)."""
+    return make_training(config, max(n_examples // config.batch_size, 1))
 
 
 def _training(ctx, budget, latents):
@@ -93,8 +97,7 @@ def _training(ctx, budget, latents):
     index = subset(len(train["valid"]), budget.ewm.examples, ctx.seed_for(NAME))
     train = select(train, index)
     config = _config(ctx, budget, np.asarray(train["valid"]))
-    steps = max(len(index) // config.batch_size, 1)
-    return make_training(config, steps), train
+    return _make_training(config, len(index)), train
 
 
 def run(ctx, inputs, budget) -> StageOutput:
@@ -152,13 +155,17 @@ def run(ctx, inputs, budget) -> StageOutput:
 
 
 def load(ctx, inputs, budget):
-    training, _ = _training(ctx, budget, inputs["latents"])
+    del inputs, budget
+    # The config (its class weight) and the schedule length the checkpoint was made with
+    # are in the stage's result: no need to rebuild the training set to learn them.
+    with open(os.path.join(ctx.folder(NAME), RESULT)) as fp:
+        metrics = json.load(fp)["metrics"]
+    config = dataclasses.replace(ctx.config.ewm, invalid_weight=float(metrics["invalid_weight"]))
+    training = _make_training(config, int(metrics["train_examples"]))
     params = restore_params(
         ctx.folder(NAME), training, default_tokenizer().vocab, ctx.seed_for(NAME)
     )
-    with open(os.path.join(ctx.folder(NAME), RESULT)) as fp:
-        threshold = float(json.load(fp)["metrics"].get("threshold", 0.0))
-    return {"params": params, "threshold": threshold}
+    return {"params": params, "threshold": float(metrics.get("threshold", 0.0))}
 
 
 STAGE = Stage(
