@@ -36,7 +36,7 @@ def test_every_stage_finishes_and_the_run_writes_its_results(finished, capsys):
     assert evaluation["text_replay"]["same_outcome"], evaluation["text_replay"]
     with open(os.path.join(finished, "evaluation", "test_games.jsonl")) as fp:
         rows = [json.loads(line) for line in fp]
-    assert len(rows) == 8 and {"success", "subgoals", "env_steps"} <= set(rows[0])
+    assert len(rows) == 8 and {"goal", "success", "subgoals", "env_steps"} <= set(rows[0])
     # No timing leaks into results.json (those go to timings.json).
     text = _read(os.path.join(finished, R.RESULTS_FILE)).decode()
     assert "seconds" not in text and "elapsed" not in text

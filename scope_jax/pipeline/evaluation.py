@@ -58,7 +58,11 @@ def run(ctx, inputs, budget) -> StageOutput:
     test = split_tasks(
         ctx.dataset, "test", world, budget.evaluation.test_games, ctx.seed_for(NAME, keys.HELDOUT)
     )
-    sets["test"] = (as_task(test), None)
+    test_task = as_task(test)
+    # Each game's goal in its row, as the ADaPT rows have theirs: two runs' rows can then
+    # be checked to be the same games before they are compared game by game.
+    goals = [{"goal": book.items[int(g)]} for g in np.asarray(test_task.goal)]
+    sets["test"] = (test_task, goals)
     load_errors = {}
     path = adapt_path(budget.evaluation.adapt_file)
     if path is not None:
