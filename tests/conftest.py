@@ -65,14 +65,64 @@ def adapt_path():
 
 
 @pytest.fixture(scope="session")
-def smoke_run(tmp_path_factory):
+def smoke_run(request, tmp_path_factory):
     """A finished `scope-jax run --preset smoke` folder, built once per session for every
-    module that reads one (tests copy it before changing anything in it)."""
-    from scope_jax.cli import main
+    module that reads one (tests copy it before changing anything in it).
 
-    out = str(tmp_path_factory.mktemp("run") / "smoke")
-    assert main(["run", "--preset", "smoke", "--out", out, "--quiet"]) == 0
+    Built by a `scope-jax run` in its own process, started when collection selects a
+    test that needs it (`pytest_collection_finish`): it runs on the core the rest of the
+    suite leaves idle, and the tests that read it run last (`pytest_collection_
+    modifyitems`).  Its XLA cache is the session's, so what it compiled is not compiled
+    again here."""
+    started = getattr(request.config, "_smoke_run", None)
+    if started is None:  # selected in a way the hooks did not see: run it now
+        from scope_jax.cli import main
+
+        out = str(tmp_path_factory.mktemp("run") / "smoke")
+        assert main(["run", "--preset", "smoke", "--out", out, "--quiet"]) == 0
+        return out
+    process, out = started
+    process.wait(timeout=1800)
+    with open(out + ".stderr", errors="replace") as fp:
+        assert process.returncode == 0, fp.read()[-3000:]
     return out
+
+
+def _uses_smoke_run(item) -> bool:
+    return "smoke_run" in getattr(item, "fixturenames", ())
+
+
+def pytest_collection_modifyitems(session, config, items):
+    # The smoke run's readers last (order otherwise kept), so that its process has the
+    # rest of the suite's time to finish in.
+    items.sort(key=_uses_smoke_run)
+
+
+def _start_smoke_run() -> tuple[subprocess.Popen, str]:
+    out = os.path.join(tempfile.mkdtemp(prefix="scope-jax-smoke-"), "smoke")
+    atexit.register(shutil.rmtree, os.path.dirname(out), True)
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(
+        os.environ,
+        PYTHONPATH=root + os.pathsep + os.environ.get("PYTHONPATH", ""),
+        JAX_COMPILATION_CACHE_DIR=_XLA_CACHE,
+        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+        JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="-1",
+    )
+    command = [sys.executable, "-m", "scope_jax.cli", "run", "--preset", "smoke", "--out", out,
+               "--quiet"]  # fmt: skip
+    # stderr to a file, not a pipe: a pipe nobody reads until the end could fill and stall it.
+    with open(out + ".stderr", "w") as err:
+        process = subprocess.Popen(command, env=env, cwd=root, stdout=subprocess.DEVNULL,
+                                   stderr=err)  # fmt: skip
+    atexit.register(_stop, process)  # a session cut short leaves no run behind
+    return process, out
+
+
+def _stop(process: subprocess.Popen) -> None:
+    if process.poll() is None:
+        process.kill()
+        process.wait()
 
 
 # The 4-device check of tests/test_parallel.py runs in its own process (the device count
@@ -89,8 +139,12 @@ def _start_sharded_check() -> subprocess.Popen:
 
 
 def pytest_collection_finish(session):
+    if session.config.option.collectonly:  # nothing will run: start nothing
+        return
     if any(item.nodeid.startswith("tests/test_parallel.py") for item in session.items):
         session.config._sharded_check = _start_sharded_check()
+    if any(_uses_smoke_run(item) for item in session.items):
+        session.config._smoke_run = _start_smoke_run()
 
 
 @pytest.fixture(scope="session")

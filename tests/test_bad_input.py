@@ -470,19 +470,33 @@ def test_sigint_inside_a_training_stage_exits_130_and_resumes_to_the_same_result
 # ----------------------------------------------------------------------------------------
 
 
+def _default_sigint():
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_play_ends_on_ctrl_c_without_a_traceback():
     env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    # SIGINT at its default in the game, as in a terminal: a runner started in the
+    # background (`pytest &`) ignores SIGINT, a child inherits that, and Python then
+    # keeps ignoring it (measured: the game ran on for the whole 60 s).
     process = subprocess.Popen([sys.executable, "-m", "scope_jax.cli", "play", "--seed", "3"],
                                stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                               stderr=subprocess.PIPE, env=env, cwd=ROOT)  # fmt: skip
+                               stderr=subprocess.PIPE, env=env, cwd=ROOT,
+                               preexec_fn=_default_sigint)  # fmt: skip
     out = b""
     deadline = time.monotonic() + 120
-    while b"Ctrl-D ends." not in out and time.monotonic() < deadline:
+    # Wait for the prompt itself (input() writes it just before reading), not a fixed
+    # pause: on a loaded machine the game may not be reading yet.
+    while b"Ctrl-D ends.\n> " not in out and time.monotonic() < deadline:
         out += process.stdout.read1(4096)
-    assert b"Ctrl-D ends." in out
-    time.sleep(0.2)  # at the prompt
+    assert b"Ctrl-D ends.\n> " in out
     process.send_signal(signal.SIGINT)
-    rest, err = process.communicate(timeout=60)
+    # stdin stays open until the process has ended: an end of input would also end the
+    # game (status 0), so only the signal can end it here.
+    try:
+        process.wait(timeout=60)
+    finally:
+        rest, err = process.communicate(timeout=60)
     assert process.returncode == 130
     assert b"Traceback" not in err, err.decode()
 

@@ -67,8 +67,9 @@ def test_random_agent_is_a_floor_and_the_planner_a_ceiling(world, tokenizer):
 
 def test_each_baseline_row_says_which_games_it_solved(world, tokenizer, monkeypatch):
     # Table 1's claims are tested game by game (experiments/common.paired_bootstrap): every
-    # row keeps its per-game outcomes, one '0'/'1' a game in the games' order.
-    batch = _games(world, 4)
+    # row keeps its per-game outcomes, one '0'/'1' a game in the games' order.  The shapes
+    # are those of the tests above (8 games, 4 subgoals), so their programs are reused.
+    batch = _games(world)
     n = batch.goal.shape[0]
     floor = baselines.random_agent_success(MODELS, world, tokenizer.tables, batch,
                                            jax.random.key(1), 4, 8)  # fmt: skip
@@ -80,7 +81,7 @@ def test_each_baseline_row_says_which_games_it_solved(world, tokenizer, monkeypa
     goal_first = goal_first.at[0].set(0)  # game 0 gets no proposal: it cannot be solved
     fixed = baselines.fixed_sequence_success(MODELS, None, world, tokenizer.tables, batch,
                                              goal_first, jax.random.key(0), 4, 40)  # fmt: skip
-    assert ceiling["solved"] == "1111" and fixed["solved"] == "0111"
+    assert ceiling["solved"] == "1" * n and fixed["solved"] == "0" + "1" * (n - 1)
     for row in (floor, ceiling, fixed):
         assert len(row["solved"]) == row["games"] == n and set(row["solved"]) <= {"0", "1"}
         assert row["solved"].count("1") / n == row["success"]
