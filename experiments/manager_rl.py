@@ -189,7 +189,10 @@ def main(argv=None) -> int:
     from scope_jax.presets import get_preset
     from scope_jax.provenance import provenance
 
-    made_by, started = provenance(), datetime.datetime.now(datetime.UTC).isoformat("seconds")
+    made_by, started = (
+        provenance(),
+        datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+    )
     run = read_run(args.run)
     if run is None or not os.path.exists(os.path.join(args.run, "manager_cem", "result.json")):
         parser.error(f"{args.run} holds no finished run (run.json and manager_cem/result.json)")
