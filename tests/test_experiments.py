@@ -611,3 +611,51 @@ def test_the_readmes_are_up_to_date_with_the_result_files():
     # Every marked section of README.md and experiments/README.md is what the committed
     # result files give (`python experiments/readme_tables.py` regenerates them).
     assert readme_tables.main(["--check"]) == 0
+
+
+def _manager_cem_result(folder, before, after, solved_before=None, solved_after=None):
+    os.makedirs(os.path.join(folder, "manager_cem"), exist_ok=True)
+
+    def held(success, solved):
+        out = {"games": 4, "success": success, "subgoal_success": 0.5, "mwm_success": success}
+        return out if solved is None else out | {"solved": solved, "mwm_solved": solved}
+
+    metrics = {"heldout_true_env_before": held(before, solved_before),
+               "heldout_true_env_after": held(after, solved_after), "iterations": 2}  # fmt: skip
+    with open(os.path.join(folder, "manager_cem", "result.json"), "w") as fp:
+        json.dump({"metrics": metrics, "wall_s": 60.0}, fp)
+    with open(os.path.join(folder, "manager_cem", "metrics.jsonl"), "w") as fp:
+        fp.write('{"iteration": 1, "success": 0.5}\n{"iteration": 2, "success": 0.75}\n')
+
+
+def test_manager_rl_main_tabulates_the_base_and_each_variant(tmp_path, monkeypatch):
+    base = tmp_path / "run"
+    for part in ("data", "autoencoder"):
+        (base / part).mkdir(parents=True)
+    (base / "run.json").write_text(json.dumps({"preset": "smoke", "seed": 0, "subgoals": "llm"}))
+    _manager_cem_result(str(base), 0.5, 0.25)  # made before per-game outcomes existed
+    import scope_jax.data.storage as storage
+    import scope_jax.pipeline.stages as stages
+
+    trained = []
+
+    def fake_run_stages(models, dataset, out, seed, budget, wanted, progress=True):
+        trained.append((out, budget.manager_cem.cem.kept_failure_weight, wanted))
+        _manager_cem_result(out, 0.5, 0.75, "0101", "1101")
+
+    monkeypatch.setattr(storage, "load_dataset", lambda path: None)
+    monkeypatch.setattr(stages, "run_stages", fake_run_stages)
+    results = tmp_path / "results"
+    results.mkdir()
+    monkeypatch.setattr(manager_rl, "RESULTS", str(results))
+    assert manager_rl.main(["--run", str(base), "--variants", "kept0", "--quiet"]) == 0
+    assert trained == [(str(base) + "-mrl-kept0", 0.0, ("manager_cem",))]
+    data = json.loads((results / "manager_rl_smoke_seed0.json").read_text())
+    rows = data["variants"]
+    assert rows["base"]["gain"] == -0.25 and rows["base"].get("sign_test_after_vs_before") is None
+    test = rows["kept0"]["sign_test_after_vs_before"]
+    assert (test["wins"], test["losses"], test["p_two_sided"]) == (1, 0, 1.0)
+    assert set(data["provenance"]) >= {"commit", "dirty"}
+    text = (results / "manager_rl_smoke_seed0.md").read_text()
+    assert "| kept0 |" in text and "0.500 -> 0.750 (+0.250)" in text and "1 / 0, 1" in text
+    assert (results / "manager_rl_smoke_seed0.png").stat().st_size > 0
