@@ -46,14 +46,14 @@ def result_file(name: str, results: str = common.RESULTS) -> str:
 
 
 def section_body(name: str, readme_dir: str, results: str = common.RESULTS) -> str:
-    """What goes between the markers of `name`: the result file's table, title left out."""
+    """What goes between the markers of `name`: the result file's table, its title (a
+    top-level `# ` heading, wherever it is) left out: the README has its own headings."""
     path = result_file(name, results)
     if not os.path.exists(path):
         raise SectionError(f"no result file {path} for the section {name!r}")
     with open(path) as fp:
         lines = fp.read().strip("\n").split("\n")
-    if lines and lines[0].startswith("# "):
-        lines = lines[1:]
+    lines = [line for line in lines if not line.startswith("# ")]
     while lines and not lines[0].strip():
         lines = lines[1:]
     source = os.path.relpath(path, readme_dir)

@@ -53,6 +53,9 @@ class DataSizes:
 #   * the EWM trains on the demonstrations' own transitions, its classes weighed to
 #     balance, its threshold calibrated on held-out ones (<= 2% valid actions rejected),
 #     and an accepted action the rules cannot apply counts as invalid (so it is retried).
+#   * the manager's CEM at Appendix B's rate, 1e-4: at 1e-3 (the quick and cpu presets'
+#     rate until 2026-12-17) cpu seed 0's held-out success fell 0.379 -> 0.219, at 1e-4
+#     it went 0.379 -> 0.391 (experiments/results/manager_rl_cpu_seed0.md).
 ACTING = {"sampled_retry": True, "resample_proposals": True}
 EWM_METHOD = {"random_actions": False, "invalid_weight": "balanced", "calibrate": True}
 EMPLOYEE_CEM_METHOD = {"sampled_retry": True, "imitation_loss": True, "ewm_valid_if_applied": True}
@@ -127,7 +130,7 @@ PRESETS: dict[str, Preset] = {
         ),
         Preset(
             "quick",
-            "the README's first command: the whole pipeline in <= 10 min on 2 CPU cores",
+            "the README's first command: the whole pipeline, about 15 min on 2 CPU cores",
             DataSizes(8_000, 1_000, 1_000, DemoConfig(n_trajectories=8192)),
             "quick",
             Budget(
@@ -144,7 +147,7 @@ PRESETS: dict[str, Preset] = {
                 ),
                 manager=ManagerBudget(examples=8_000),
                 manager_cem=ManagerCEMBudget(
-                    cem=manager_cem(learning_rate=1e-3),
+                    cem=manager_cem(),
                     iterations=10,
                     tasks=2048,
                     eval_games=64,
@@ -168,9 +171,7 @@ PRESETS: dict[str, Preset] = {
                     iterations=40,
                 ),
                 manager=ManagerBudget(examples=24_000),
-                manager_cem=ManagerCEMBudget(
-                    cem=manager_cem(learning_rate=1e-3), iterations=20, starts="phi0"
-                ),
+                manager_cem=ManagerCEMBudget(cem=manager_cem(), iterations=20, starts="phi0"),
             ),
         ),
         Preset(
