@@ -39,7 +39,7 @@ VARIANTS = {
                {"kept_failure_weight": 0.0}, {"iterations": 60}),
     "wider": ("4x the rollouts per iteration (64) and batch (64), kept failures at 0",
               {"kept_failure_weight": 0.0, "n_rollouts": 64, "batch_size": 64}, {}),
-    "lr1e-4": ("Appendix B's learning rate, 1e-4 (the presets use 1e-3)",
+    "lr1e-4": ("Appendix B's learning rate, 1e-4 (the presets' since 2026-12-17, 1e-3 before)",
                {"learning_rate": 1e-4}, {}),
     "no-explore": ("no random subgoals in the rollouts (exploration 0, not 0.1)",
                    {"exploration": 0.0}, {}),
