@@ -35,9 +35,10 @@ VARIANTS = {
               {"kept_failure_weight": 0.0}, {}),
     "kept0.25": ("a kept failure weighs a quarter of a success",
                  {"kept_failure_weight": 0.25}, {}),
-    "longer": ("3x the iterations (60), kept failures at 0",
+    "longer": ("3x the iterations (60), kept failures at 0, the preset's rate",
                {"kept_failure_weight": 0.0}, {"iterations": 60}),
-    "wider": ("4x the rollouts per iteration (64) and batch (64), kept failures at 0",
+    "wider": ("4x the rollouts per iteration (64) and batch (64), kept failures at 0, the "
+              "preset's rate",
               {"kept_failure_weight": 0.0, "n_rollouts": 64, "batch_size": 64}, {}),
     "lr1e-4": ("Appendix B's learning rate, 1e-4 (the presets' since 2026-12-17, 1e-3 before)",
                {"learning_rate": 1e-4}, {}),
@@ -181,6 +182,12 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--run", required=True, help="a finished `scope-jax run` folder")
     parser.add_argument("--variants", nargs="+", default=["kept0"], choices=sorted(VARIANTS))
+    parser.add_argument(
+        "--tag",
+        default="",
+        help="appended to the result files' name (manager_rl_<preset>_seed<k>_<tag>.*), so "
+        "that another set of variants does not write over an earlier one",
+    )
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
     from scope_jax.data.storage import load_dataset
@@ -212,6 +219,7 @@ def main(argv=None) -> int:
         print(table(rows, args.run), flush=True)
     command = "python experiments/manager_rl.py " + " ".join(map(shlex.quote, argv or sys.argv[1:]))
     stem = os.path.join(RESULTS, f"manager_rl_{run['preset']}_seed{run['seed']}")
+    stem += f"_{args.tag}" if args.tag else ""
     with open(stem + ".json", "w") as fp:
         json.dump({"command": command, "started": started, "run": run, "provenance": made_by,
                    "variants": rows}, fp, indent=2, sort_keys=True)  # fmt: skip

@@ -659,3 +659,8 @@ def test_manager_rl_main_tabulates_the_base_and_each_variant(tmp_path, monkeypat
     text = (results / "manager_rl_smoke_seed0.md").read_text()
     assert "| kept0 |" in text and "0.500 -> 0.750 (+0.250)" in text and "1 / 0, 1" in text
     assert (results / "manager_rl_smoke_seed0.png").stat().st_size > 0
+    # A tagged set of variants writes its own files and leaves the first set's alone.
+    tagged = ["--run", str(base), "--variants", "kept0", "--quiet", "--tag", "b"]
+    assert manager_rl.main(tagged) == 0
+    assert (results / "manager_rl_smoke_seed0_b.json").exists()
+    assert json.loads((results / "manager_rl_smoke_seed0.json").read_text()) == data
