@@ -6,10 +6,15 @@ Forms, each `jit(lax.scan(vmap(...)))` over T steps of a batch of B envs:
 * `core`: `core.step` on structured actions (the discrete stream decoded beforehand, as
   benchmarks/env_throughput.py's "structured" form: no decoding in the timed loop);
 * `decode_core`: the wrapper's own work per step: `TextCraft.decode` + `core.step`;
-* `gymnax`: the whole gymnax `step`: decode, `core.step`, reward and done, the
-  observation vector, gymnax's auto-reset (a reset computed every step and selected where
-  done) and `info["action_mask"]`. The scan carries the observation and the mask, as a
-  training loop that reads them does (otherwise XLA would drop them).
+* `gymnax`: the whole `TextCraft.step`: decode, `core.step`, reward and done, the
+  auto-reset (cleared in place where done), the observation vector and
+  `info["action_mask"]`. The scan carries the observation and the mask, as a training
+  loop that reads them does (otherwise XLA would drop them);
+* `gymnax_no_mask`: the same step, the mask not read (XLA then drops its computation: what
+  a library that ignores `info`, such as rejax's PPO, pays);
+* `gymnax_base`: what gymnax's own `Environment.step` costs on the same env (a whole reset
+  state and observation built every step and selected where done), with the mask read:
+  the plain subclass, and this wrapper before it overrode `step`.
 
 Actions: uniformly random over the `Discrete(K)` space (episodes end at the 80-step limit,
 so auto-resets happen). Timing: compiled ahead of time, best of `--repeats` calls (at
@@ -31,6 +36,8 @@ import jax
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from gymnax.environments import environment  # noqa: E402
 
 from benchmarks.common import finish, run_header  # noqa: E402
 from scope_jax.env import core  # noqa: E402
@@ -108,7 +115,37 @@ def forms(env: TextCraft, params):
         (final, o, m), out = jax.lax.scan(body, (state, obs, mask), (keys, actions))
         return final.core.counts.sum() + o.sum() + m.sum() + out.sum()
 
-    return run_core, run_decode_core, run_gymnax
+    def run_gymnax_no_mask(state, obs, mask, keys, actions):
+        def body(carry, xs):
+            s, _ = carry
+            k, a = xs
+            o, s, r, d, _ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(k, s, a, params)
+            return (s, o), r.sum() + d.sum()
+
+        (final, o), out = jax.lax.scan(body, (state, obs), (keys, actions))
+        return final.core.counts.sum() + o.sum() + out.sum()
+
+    def base_step(k, s, a):
+        o, s, r, d, info = environment.Environment.step(env, k, s, a, params)
+        return o, s, r, d, info | {"action_mask": env.action_mask(s)}
+
+    def run_gymnax_base(state, obs, mask, keys, actions):
+        def body(carry, xs):
+            s, _, _ = carry
+            k, a = xs
+            o, s, r, d, info = jax.vmap(base_step)(k, s, a)
+            return (s, o, info["action_mask"]), r.sum() + d.sum()
+
+        (final, o, m), out = jax.lax.scan(body, (state, obs, mask), (keys, actions))
+        return final.core.counts.sum() + o.sum() + m.sum() + out.sum()
+
+    return {
+        "core": run_core,
+        "decode_core": run_decode_core,
+        "gymnax": run_gymnax,
+        "gymnax_no_mask": run_gymnax_no_mask,
+        "gymnax_base": run_gymnax_base,
+    }
 
 
 def main(argv=None) -> dict:
@@ -117,7 +154,7 @@ def main(argv=None) -> dict:
     result = run_header("gymnax_throughput") | {"steps": args.steps, "tasks": args.tasks}
     env = TextCraft()
     params = make_params(env, n_tasks=args.tasks)
-    run_core, run_decode_core, run_gymnax = forms(env, params)
+    runs = forms(env, params)
     rows = {}
     for batch in args.batch_sizes:
         key = jax.random.key(batch)
@@ -143,43 +180,36 @@ def main(argv=None) -> dict:
                 acts,
             )[1]
         )(state, actions)
-        row = {
-            "core": timed(
-                run_core, state, structured, repeats=args.repeats, min_time=args.min_time
-            ),
-            "decode_core": timed(
-                run_decode_core, state, actions, repeats=args.repeats, min_time=args.min_time
-            ),
-            "gymnax": timed(
-                run_gymnax,
-                state,
-                obs,
-                mask,
-                keys,
-                actions,
-                repeats=args.repeats,
-                min_time=args.min_time,
-            ),
+        inputs = {
+            "core": (state, structured),
+            "decode_core": (state, actions),
         }
-        for form in row.values():
-            form["steps_per_s"] = args.steps * batch / form["best_s"]
-        row["ratio_gymnax_to_core"] = row["gymnax"]["steps_per_s"] / row["core"]["steps_per_s"]
-        row["ratio_decode_core_to_core"] = (
-            row["decode_core"]["steps_per_s"] / row["core"]["steps_per_s"]
+        row = {}
+        for name, fn in runs.items():
+            args_ = inputs.get(name, (state, obs, mask, keys, actions))
+            row[name] = timed(fn, *args_, repeats=args.repeats, min_time=args.min_time)
+            row[name]["steps_per_s"] = args.steps * batch / row[name]["best_s"]
+        for name in runs:
+            if name != "core":
+                row[f"ratio_{name}_to_core"] = row[name]["steps_per_s"] / row["core"]["steps_per_s"]
+        print(
+            f"B={batch:6d}  core {row['core']['steps_per_s']:12,.0f}  "
+            + "  ".join(
+                f"{name} {row[name]['steps_per_s']:10,.0f} ({row[f'ratio_{name}_to_core']:.3f})"
+                for name in runs
+                if name != "core"
+            )
+            + " steps/s (ratio to core)"
         )
         rows[str(batch)] = row
-        print(
-            f"B={batch:6d}  core {row['core']['steps_per_s']:12,.0f}  decode+core "
-            f"{row['decode_core']['steps_per_s']:12,.0f}  gymnax "
-            f"{row['gymnax']['steps_per_s']:12,.0f} steps/s  gymnax/core "
-            f"{row['ratio_gymnax_to_core']:.3f}"
-        )
     result["forms"] = rows
-    big = [r["ratio_gymnax_to_core"] for b, r in rows.items() if int(b) >= 1024]
+    big = [r for b, r in rows.items() if int(b) >= 1024]
     result["target"] = {
         "wrapper_cost_at_most": 0.10,
         "batches": [b for b in rows if int(b) >= 1024],
-        "met": bool(big) and min(big) >= 0.9,
+        "met": bool(big) and min(r["ratio_gymnax_to_core"] for r in big) >= 0.9,
+        "met_without_mask": bool(big)
+        and min(r["ratio_gymnax_no_mask_to_core"] for r in big) >= 0.9,
     }
     return finish(result, began, args.output)
 

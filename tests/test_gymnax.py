@@ -125,6 +125,58 @@ def test_random_streams_equal_core_step_and_mask_says_success(env_all):
     assert (outcome == Outcome.CRAFTED).any() and (outcome == Outcome.MISSING_ITEMS).any()
 
 
+def test_step_equals_gymnax_base_step_bit_for_bit(env_all):
+    """`TextCraft.step` (reset in place, observation once) returns exactly what gymnax's
+    own `Environment.step` (a whole reset built and selected every step) returns, on
+    random streams long enough for many auto-resets with non-empty inventories, the
+    planner's actions mixed in so that goals are crafted and episodes end early too."""
+    plain, params = env_all
+    params = params.replace(max_steps_in_episode=24)
+    for env in (plain, TextCraft(mask_in_obs=True)):  # the mask in the observation too
+        _check_step_equals_base_step(env, params)
+
+
+def _check_step_equals_base_step(env, params):
+    from gymnax.environments import environment
+
+    def body(carry, key):
+        state, base_state = carry
+        k_act, k_step, k_coin = jax.random.split(key, 3)
+        plan = prepare_plan(env.world, state.core.task)
+        wanted = plan_action(env.world, plan, state.core)
+        slot = jnp.argmax(
+            state.core.task.commands
+            == env.world.recipe_command[
+                jnp.maximum(env.world.output_recipes[jnp.maximum(wanted.item, 0), 0], 0)
+            ]
+        )
+        planned = jnp.where(
+            wanted.kind == ActionKind.CRAFT,
+            slot,
+            env.n_slots + jnp.argmax(state.get_item == wanted.item),
+        )
+        action = jnp.where(
+            jax.random.bernoulli(k_coin, 0.5),
+            planned,
+            jax.random.randint(k_act, (), 0, env.num_actions),
+        )
+        mine = env.step(k_step, state, action, params)
+        theirs = environment.Environment.step(env, k_step, base_state, action, params)
+        same = _same(mine[:4], theirs[:4]) & _same({k: mine[4][k] for k in theirs[4]}, theirs[4])
+        return (mine[1], theirs[1]), (same, mine[3], mine[4]["solved"])
+
+    def run(key):
+        k0, k1 = jax.random.split(key)
+        _, state = env.reset(k0, params)
+        return jax.lax.scan(body, (state, state), jax.random.split(k1, 100))[1]
+
+    same, done, solved = (
+        np.asarray(x) for x in jax.jit(jax.vmap(run))(jax.random.split(jax.random.key(7), 32))
+    )
+    assert same.all(), np.argwhere(~same)[:5]
+    assert done.sum() > 32 and solved.any()  # resets by the time limit and by crafting
+
+
 def test_planner_episode_replayed_as_text_has_the_same_outcome(env_all, planner_streams):
     """The discrete actions of planner episodes, written out as action strings, played
     through `TextCraftEnv`: same rewards, the goal crafted at the same step, same
@@ -232,8 +284,9 @@ def test_throughput_benchmark_runs_and_reports_the_ratio(tmp_path, capsys):
     gymnax_throughput.main(["--batch-sizes", "4", "--steps", "3", "--repeats", "1",
                             "--min-time", "0", "--tasks", "16", "--output", str(out)])  # fmt: skip
     row = json.loads(out.read_text())["forms"]["4"]
-    for form in ("core", "decode_core", "gymnax"):
+    for form in ("core", "decode_core", "gymnax", "gymnax_no_mask", "gymnax_base"):
         assert row[form]["steps_per_s"] == pytest.approx(3 * 4 / row[form]["best_s"])
-    assert row["ratio_gymnax_to_core"] == pytest.approx(
-        row["gymnax"]["steps_per_s"] / row["core"]["steps_per_s"]
-    )
+    for form in ("gymnax", "gymnax_no_mask", "gymnax_base"):
+        assert row[f"ratio_{form}_to_core"] == pytest.approx(
+            row[form]["steps_per_s"] / row["core"]["steps_per_s"]
+        )

@@ -22,8 +22,16 @@ Actions are `Discrete(M + G)`:
   held, and filled get slots.
 
 Resets draw a task uniformly from `params.pool` (`make_params`: the reference's
-`reset(seed=s)` tasks for a range of seeds, or a task file), so a reset is a gather and
-gymnax's auto-reset, which computes a reset every step, stays cheap.
+`reset(seed=s)` tasks for a range of seeds, or a task file), so a reset is a gather.
+`step` is gymnax's (transition, auto-reset on `done`, the same keys and results bit for
+bit) but clears the inventory in place instead of building and selecting a whole reset
+state and observation every step, and computes the observation and mask once.
+
+Cost (benchmarks/gymnax_throughput.py, CPU): a step with its observation and mask costs
+several `core.step`s. `core.step` touches only the few inventory entries an action names;
+the observation writes all 2I + 2M + 2G floats of every env every step, and the mask reads
+every command slot's inputs. A loop that never reads `info["action_mask"]` does not pay
+for it (XLA drops the unused computation).
 """
 
 from __future__ import annotations
@@ -151,23 +159,58 @@ class TextCraft(environment.Environment):
     @functools.partial(jax.jit, static_argnames=("self",))
     def step(self, key, state, action, params=None):
         """gymnax's step (transition, then auto-reset on `done`), with the action mask of
-        the state it returns (after an auto-reset: the new episode's) in `info`."""
-        obs, state, reward, done, info = super().step(key, state, action, params)
+        the state it returns (after an auto-reset: the new episode's) in `info`.
+
+        The same transition, state, observation and key use as gymnax's
+        `Environment.step` (tested bit for bit), computed more cheaply: gymnax builds a
+        whole reset state and observation every step and selects between them; here the
+        reset is applied where it lies (`_reset_where`) and the observation and mask are
+        computed once, from the state returned."""
+        if params is None:
+            params = self.default_params
+        _, key_reset = jax.random.split(key)  # gymnax's split; the transition is deterministic
+        stepped, reward, done, info = self._transition(state, action, params)
+        state = self._reset_where(key_reset, stepped, done, params)
+        obs = jax.lax.stop_gradient(self.get_obs(state))
         return obs, state, reward, done, info | {"action_mask": self.action_mask(state)}
 
-    def reset_env(self, key, params: EnvParams):
+    def _pick_task(self, key, params: EnvParams):
+        """The pool entry a reset with `key` draws: (task, get items, get counts)."""
         pool = params.pool
         pick = jax.random.randint(key, (), 0, pool.get_item.shape[0])
-        task = jax.tree.map(lambda x: x[pick], pool.task)
-        state = EnvState(
-            core=core.reset(self.world, task),
-            get_item=pool.get_item[pick],
-            get_count=pool.get_count[pick],
-            time=jnp.int32(0),
-        )
+        return (jax.tree.map(lambda x: x[pick], pool.task), pool.get_item[pick],
+                pool.get_count[pick])  # fmt: skip
+
+    def reset_env(self, key, params: EnvParams):
+        task, get_item, get_count = self._pick_task(key, params)
+        state = EnvState(core=core.reset(self.world, task), get_item=get_item,
+                         get_count=get_count, time=jnp.int32(0))  # fmt: skip
         return self.get_obs(state), state
 
-    def step_env(self, key, state: EnvState, action, params: EnvParams):
+    def _reset_where(self, key, state: EnvState, done, params: EnvParams) -> EnvState:
+        """`state`, or where `done` the state `reset_env(key)` returns, without building
+        that state and its observation: the inventory arrays are cleared where they lie
+        (one select over each, which XLA does in place inside `lax.scan`; measured faster
+        than scattering zeros into the few entries an episode can touch) and only the
+        task's fields are drawn from the pool."""
+        task, get_item, get_count = self._pick_task(key, params)
+        s = state.core
+        pick = lambda new, old: jax.tree.map(lambda a, b: jnp.where(done, a, b), new, old)  # noqa: E731
+        new_core = s.replace(
+            counts=jnp.where(done, 0, s.counts).astype(s.counts.dtype),
+            present=s.present & ~done,
+            stamp=jnp.where(done, 0, s.stamp),
+            clock=jnp.where(done, 0, s.clock),
+            task=pick(task, s.task),
+            steps=jnp.where(done, 0, s.steps),
+            done=s.done & ~done,
+        )
+        return EnvState(core=new_core, get_item=pick(get_item, state.get_item),
+                        get_count=pick(get_count, state.get_count),
+                        time=jnp.where(done, 0, state.time))  # fmt: skip
+
+    def _transition(self, state: EnvState, action, params: EnvParams):
+        """One transition without the observation: (state, reward, done, info)."""
         new_core, result = core.step(self.world, state.core, self.decode(state, action))
         crafted = result.outcome == Outcome.CRAFTED
         reward = result.reward + params.craft_bonus * (crafted & ~result.terminated)
@@ -175,6 +218,10 @@ class TextCraft(environment.Environment):
         done = result.terminated | (state.time >= params.max_steps_in_episode)
         info = {"outcome": result.outcome, "solved": result.terminated,
                 "discount": self.discount(state, params)}  # fmt: skip
+        return state, reward, done, info
+
+    def step_env(self, key, state: EnvState, action, params: EnvParams):
+        state, reward, done, info = self._transition(state, action, params)
         return jax.lax.stop_gradient(self.get_obs(state)), state, reward, done, info
 
     def is_terminal(self, state: EnvState, params: EnvParams):
