@@ -26,7 +26,6 @@ actions on 128 training-pool episodes).
 from __future__ import annotations
 
 import argparse
-import functools
 import os
 import subprocess
 import sys
@@ -38,8 +37,14 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import common  # noqa: E402
 
+# rejax's running observation normalisation is on: the observation holds raw counts and
+# item / command ids (up to ~700), and on them rejax's initial MLP policy is all but
+# deterministic (entropy ~0 on most starts), which measured 0.02-0.09 sampled success
+# on training tasks where a uniform choice over the same allowed actions gets most games.
+NORMALIZE = dict(normalize_observations=True)
 PRESETS = {  # total_timesteps per seed and the PPO settings that differ from rejax's
     "smoke": dict(
+        **NORMALIZE,
         total_timesteps=8192,
         num_envs=16,
         num_steps=64,
@@ -48,6 +53,7 @@ PRESETS = {  # total_timesteps per seed and the PPO settings that differ from re
         num_minibatches=4,
     ),
     "cpu": dict(
+        **NORMALIZE,
         total_timesteps=524_288,
         num_envs=64,
         num_steps=64,
@@ -83,27 +89,30 @@ def masked_ppo():
             agent["actor"] = MaskedPolicy(a.action_dim, a.hidden_layer_sizes, a.activation)
             return agent
 
+        def normalize_obs(self, rms_state, x):  # the mask tail stays 0 / 1
+            k = self.env.action_space(self.env_params).n
+            return super().normalize_obs(rms_state, x).at[..., -k:].set(x[..., -k:])
+
     return MaskedPPO
 
 
-def greedy_rollouts(env, algo, actor_params, pool, budget: int):
-    """Greedy episodes of one policy on every task of `pool`: (solved, steps, invalid)."""
+def policy_rollouts(env, choose, pool, budget: int, key):
+    """Episodes of one policy on every task of `pool`: (solved, steps, invalid).
+
+    `choose(key, obs, state) -> action`; game i draws its keys from `fold_in(key, i)`."""
     import jax
     import jax.numpy as jnp
 
     from scope_jax.env import core
     from scope_jax.gymnax import EnvState
 
-    def logits(obs):
-        return algo.actor.apply(actor_params, obs[None], method=lambda m, o: m._action_dist(o))
-
-    def episode(task, get_item, get_count):
+    def episode(game_key, task, get_item, get_count):
         state = EnvState(core.reset(env.world, task), get_item, get_count, jnp.int32(0))
 
-        def body(carry, _):
+        def body(carry, step_key):
             state, steps, invalid = carry
             live = ~state.core.done
-            action = jnp.argmax(logits(env.get_obs(state)).logits[0])
+            action = choose(step_key, env.get_obs(state), state)
             new, result = core.step(env.world, state.core, env.decode(state, action))
             state = state.replace(
                 core=jax.tree.map(lambda a, b: jnp.where(live, a, b), new, state.core)
@@ -111,11 +120,45 @@ def greedy_rollouts(env, algo, actor_params, pool, budget: int):
             return (state, steps + live, invalid + (live & ~result.valid)), None
 
         (state, steps, invalid), _ = jax.lax.scan(
-            body, (state, jnp.int32(0), jnp.int32(0)), None, length=budget
+            body, (state, jnp.int32(0), jnp.int32(0)), jax.random.split(game_key, budget)
         )
         return state.core.done, steps, invalid
 
-    return jax.vmap(episode)(pool.task, pool.get_item, pool.get_count)
+    n = pool.get_item.shape[0]
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n))
+    return jax.vmap(episode)(keys, pool.task, pool.get_item, pool.get_count)
+
+
+def ppo_chooser(algo, trained, sample: bool):
+    """The trained policy's action: the argmax of its (possibly masked) logits, or a
+    sample from them. `trained`: (actor params, observation statistics), the observation
+    normalised as in training."""
+    import jax
+
+    actor_params, obs_rms_state = trained
+
+    def choose(key, obs, state):
+        if algo.normalize_observations:
+            obs = algo.normalize_obs(obs_rms_state, obs)
+        dist = algo.actor.apply(actor_params, obs[None], method=lambda m, o: m._action_dist(o))
+        logits = dist.logits[0]
+        return jax.random.categorical(key, logits) if sample else logits.argmax()
+
+    return choose
+
+
+def random_chooser(env, masked: bool):
+    """The floor at the same budget over the same `Discrete(K)` actions: uniform over all
+    K, or over those the action mask allows (the mask's actions all succeed, so this agent
+    never makes an invalid move)."""
+    import jax
+    import jax.numpy as jnp
+
+    def choose(key, obs, state):
+        allowed = env.action_mask(state) if masked else jnp.ones(env.num_actions, bool)
+        return jax.random.categorical(key, jnp.where(allowed, 0.0, -jnp.inf))
+
+    return choose
 
 
 def summary(solved, steps, invalid, plan_length) -> dict:
@@ -168,6 +211,20 @@ def eval_sets(env, root: str, test_games: int):
     plans = jax.jit(jax.vmap(lambda t: rollout_plan(world, t, BUDGET).length))
     out = {name: (pool_from_tasks(env, t), np.asarray(plans(t))) for name, t in sets.items()}
     return out, source
+
+
+def evaluate(run, policy_params, sets) -> dict:
+    """{seed: {set: summary}}: `run(policy_params, pool, keys [S])` on every set, game keys
+    from each seed's key."""
+    import jax
+
+    keys = jax.vmap(lambda seed: jax.random.fold_in(jax.random.key(seed), 1))(np.asarray(SEEDS))
+    rows = {str(seed): {} for seed in SEEDS}
+    for name, (pool, lengths) in sets.items():
+        out = [np.asarray(x) for x in run(policy_params, pool, keys)]
+        for s, seed in enumerate(SEEDS):
+            rows[str(seed)][name] = summary(*(x[s] for x in out), lengths)
+    return rows
 
 
 def git_state() -> dict:
@@ -239,6 +296,24 @@ def plot(curves: dict, path: str) -> None:
     plt.close(fig)
 
 
+def table_rows(data: dict) -> list[tuple[str, str, dict, str]]:
+    """(label, short name, {seed: {set: summary}}, training env steps/s) of every row."""
+    rows = []
+    for variant in VARIANTS:
+        row = data["variants"][variant]
+        mask = "with" if variant == "masked" else "without"
+        speed = f"{row['timing']['env_steps_per_s']:,.0f}"
+        rows.append((f"PPO {mask} action mask, greedy", variant, row["per_seed"], speed))
+        if "per_seed_sampled" in row:  # files made before the sampled evaluation have none
+            rows.append((f"PPO {mask} action mask, sampled", f"{variant}, sampled",
+                         row["per_seed_sampled"], speed))  # fmt: skip
+    labels = {"random": "random action (uniform over the K actions)",
+              "random-masked": "random allowed action (uniform over the mask)"}  # fmt: skip
+    for name, row in data.get("floors", {}).items():
+        rows.append((labels.get(name, name), name, row["per_seed"], "-"))
+    return rows
+
+
 def markdown(data: dict, meta: dict) -> str:
     lines = [
         f"# Flat PPO (rejax) on TextCraft, `{data['preset']}` preset, seeds "
@@ -247,16 +322,13 @@ def markdown(data: dict, meta: dict) -> str:
         "| setting | test split | ADaPT 200 | env steps/s (training) |",
         "|---|---|---|---|",
     ]
-    for variant in VARIANTS:
-        row = data["variants"][variant]
+    rows = table_rows(data)
+    for label, _, per_seed, speed in rows:
         cells = []
         for name in ("test", "adapt"):
-            values = [s[name]["success"] for s in row["per_seed"].values() if name in s]
+            values = [s[name]["success"] for s in per_seed.values() if name in s]
             cells.append(common.spread_text(common.spread(values)) if values else "-")
-        label = f"PPO {'with' if variant == 'masked' else 'without'} action mask"
-        lines.append(
-            f"| {label} | {cells[0]} | {cells[1]} | {row['timing']['env_steps_per_s']:,.0f} |"
-        )
+        lines.append(f"| {label} | {cells[0]} | {cells[1]} | {speed} |")
     lines += [
         "",
         "Success by the planner's plan length (mean over seeds; games per bin):",
@@ -264,9 +336,9 @@ def markdown(data: dict, meta: dict) -> str:
         "| setting | set | " + " | ".join(f"{lo}-{hi} steps" for lo, hi in PLAN_BINS) + " |",
         "|---|---|" + "---|" * len(PLAN_BINS),
     ]
-    for variant in VARIANTS:
+    for _, short, per_seed, _ in rows:
         for name in ("test", "adapt"):
-            seeds = [s[name] for s in data["variants"][variant]["per_seed"].values() if name in s]
+            seeds = [s[name] for s in per_seed.values() if name in s]
             if not seeds:
                 continue
             cells = []
@@ -275,11 +347,14 @@ def markdown(data: dict, meta: dict) -> str:
                 games = seeds[0]["by_plan_length"][b]["games"]
                 vals = [s["by_plan_length"][b]["success"] for s in seeds]
                 cells.append("-" if games == 0 else f"{np.mean(vals):.3f} ({games})")
-            lines.append(f"| {variant} | {name} | " + " | ".join(cells) + " |")
+            lines.append(f"| {short} | {name} | " + " | ".join(cells) + " |")
     lines += [
         "",
-        f"Test split: {data['test_source']}. Settings: {data['settings']}; "
-        f"step budget {BUDGET}; training tasks: reference seeds {data['train_seeds']}.",
+        "Greedy: the argmax of the policy's (masked) logits; sampled: actions drawn from "
+        "them; the random rows are the floor at the same budget over the same actions "
+        f"(per seed, game keys from the seed). Test split: {data['test_source']}. "
+        f"Settings: {data['settings']}; step budget {BUDGET}; training tasks: reference "
+        f"seeds {data['train_seeds']}.",
         f"Git {data['git']['commit'][:10]} ({'dirty' if data['git']['dirty'] else 'clean'}), "
         f"{data['date']}.",
         "",
@@ -312,24 +387,43 @@ def main(argv=None) -> int:
         env, algo, ts, curve, timing = train_variant(variant, settings, params)
         if sets is None:
             sets, source = eval_sets(env, args.root, args.test_games)
-        per_seed = {str(seed): {} for seed in SEEDS}
         # The pools are arguments, not constants: XLA would constant-fold them.
-        run = jax.jit(
-            jax.vmap(
-                functools.partial(greedy_rollouts, env, algo, budget=BUDGET), in_axes=(0, None)
+        params_all = (ts.actor_ts.params, ts.obs_rms_state)
+        per_seed, per_seed_sampled = {}, {}
+        for sample, out_rows in ((False, per_seed), (True, per_seed_sampled)):
+            run = jax.jit(
+                jax.vmap(
+                    lambda p, pool, key, sample=sample, env=env, algo=algo: policy_rollouts(
+                        env, ppo_chooser(algo, p, sample), pool, BUDGET, key
+                    ),
+                    in_axes=(0, None, 0),
+                )
             )
-        )
-        for name, (pool, lengths) in sets.items():
-            out = [np.asarray(x) for x in run(ts.actor_ts.params, pool)]
-            for s, seed in enumerate(SEEDS):
-                per_seed[str(seed)][name] = summary(*(x[s] for x in out), lengths)
-        variants[variant] = {"per_seed": per_seed, "timing": timing}
+            out_rows |= evaluate(run, params_all, sets)
+        variants[variant] = {
+            "per_seed": per_seed,
+            "per_seed_sampled": per_seed_sampled,
+            "timing": timing,
+        }
         curves[variant] = curve
         print(
             f"{variant}: {timing['env_steps_per_s']:,.0f} env steps/s, "
             f"{timing['train_s']:.0f} s training",
             file=sys.stderr,
         )
+    # The floor at the same budget over the same discrete actions, per seed.
+    floors = {}
+    for name, masked in (("random", False), ("random-masked", True)):
+        env = TextCraft()
+        run = jax.jit(
+            jax.vmap(
+                lambda p, pool, key, masked=masked, env=env: policy_rollouts(
+                    env, random_chooser(env, masked), pool, BUDGET, key
+                ),
+                in_axes=(None, None, 0),
+            )
+        )
+        floors[name] = {"per_seed": evaluate(run, None, sets)}
     meta = common.provenance(argv, started, began)
     data = {
         "preset": args.preset,
@@ -339,6 +433,7 @@ def main(argv=None) -> int:
         "train_seeds": f"{first_seed}..{first_seed + args.train_tasks - 1}",
         "test_source": source,
         "variants": variants,
+        "floors": floors,
         "curves": curves,
         "git": git_state(),
         "date": started,

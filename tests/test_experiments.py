@@ -520,8 +520,16 @@ def test_ppo_flat_table_gives_the_sample_std_and_none_for_one_seed():
                                           ("masked", seeds(0.4)))}}  # fmt: skip
     meta = common.provenance([], common.now(), 0.0)
     table = ppo_flat.markdown(data, meta)
-    assert "| PPO without action mask | 0.200 ± 0.100 (n=3) | - |" in table
-    assert "| PPO with action mask | 0.400 (n=1) | - |" in table
+    assert "| PPO without action mask, greedy | 0.200 ± 0.100 (n=3) | - |" in table
+    assert "| PPO with action mask, greedy | 0.400 (n=1) | - |" in table
+    assert "sampled |" not in table  # a file made before the sampled evaluation
+    data["variants"]["masked"]["per_seed_sampled"] = seeds(0.5, 0.7)
+    data["floors"] = {"random-masked": {"per_seed": seeds(0.3, 0.3, 0.3)}}
+    table = ppo_flat.markdown(data, meta)
+    assert "| PPO with action mask, sampled | 0.600 ± 0.141 (n=2) | - |" in table
+    assert (
+        "| random allowed action (uniform over the mask) | 0.300 ± 0.000 (n=3) | - | - |" in table
+    )
 
 
 def test_manager_rl_sign_test_counts_the_differing_games():
@@ -664,3 +672,25 @@ def test_manager_rl_main_tabulates_the_base_and_each_variant(tmp_path, monkeypat
     assert manager_rl.main(tagged) == 0
     assert (results / "manager_rl_smoke_seed0_b.json").exists()
     assert json.loads((results / "manager_rl_smoke_seed0.json").read_text()) == data
+
+
+def test_ppo_flat_random_floor_over_the_mask_never_moves_invalidly():
+    """The floor rows: uniform over the mask only takes actions that succeed (so its
+    invalid rate is 0 and it gets items), uniform over all K actions does not."""
+    import jax
+
+    from scope_jax.gymnax import TextCraft, make_params
+
+    env = TextCraft()
+    pool = make_params(env, n_tasks=8).pool
+    runs = {
+        masked: jax.jit(
+            lambda pool, key, masked=masked: ppo_flat.policy_rollouts(
+                env, ppo_flat.random_chooser(env, masked), pool, 12, key
+            )
+        )(pool, jax.random.key(0))
+        for masked in (False, True)
+    }
+    solved, steps, invalid = (np.asarray(x) for x in runs[True])
+    assert (invalid == 0).all() and (steps == np.where(solved, steps, 12)).all()
+    assert np.asarray(runs[False][2]).sum() > 0
