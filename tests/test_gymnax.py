@@ -130,10 +130,11 @@ def test_step_equals_gymnax_base_step_bit_for_bit(env_all):
     own `Environment.step` (a whole reset built and selected every step) returns, on
     random streams long enough for many auto-resets with non-empty inventories, the
     planner's actions mixed in so that goals are crafted and episodes end early too."""
-    plain, params = env_all
+    _, params = env_all
     params = params.replace(max_steps_in_episode=24)
-    for env in (plain, TextCraft(mask_in_obs=True)):  # the mask in the observation too
-        _check_step_equals_base_step(env, params)
+    # The mask in the observation: the plain observation is its head, and the mask is
+    # then computed in the step as well as read from `info`.
+    _check_step_equals_base_step(TextCraft(mask_in_obs=True), params)
 
 
 def _check_step_equals_base_step(env, params):
