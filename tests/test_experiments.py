@@ -694,3 +694,25 @@ def test_ppo_flat_random_floor_over_the_mask_never_moves_invalidly():
     solved, steps, invalid = (np.asarray(x) for x in runs[True])
     assert (invalid == 0).all() and (steps == np.where(solved, steps, 12)).all()
     assert np.asarray(runs[False][2]).sum() > 0
+
+
+def test_ewm_agreement_tabulates_both_decisions_and_the_valid_rejected_share():
+    import ewm_agreement
+
+    def metrics(n, true_invalid, missed, false_invalid):
+        return {"n": n, "true_invalid": true_invalid, "missed_invalid": missed,
+                "false_invalid": false_invalid, "accuracy": (n - missed - false_invalid) / n,
+                "invalid_share": (true_invalid + missed) / n,
+                "invalid_recall": true_invalid / max(true_invalid + missed, 1)}  # fmt: skip
+
+    # 100 actions, 20 invalid: the network misses 15 and rejects 4 of the 80 valid ones.
+    alone, gated = metrics(100, 5, 15, 4), metrics(100, 18, 2, 6)
+    entry = {"ewm_vs_true_env": alone, "ewm_gated_vs_true_env": gated,
+             "ewm_vs_strict_env": alone, "ewm_replay_divergence": 0.25,
+             "subgoal_success": 0.5}  # fmt: skip
+    rows = ewm_agreement.rows_of({"employee_sampled": entry}, -3.0, "calibrated")
+    (row,) = rows
+    assert row["valid_rejected"] == 4 / 80 and row["gated_valid_rejected"] == 6 / 80
+    assert row["accuracy"] == 0.81 and row["gated_accuracy"] == 0.92
+    text = ewm_agreement.table(rows, "run")
+    assert "| -3.00 (calibrated) | sampled | 100 | 0.200 | 0.810 | 0.050 | 0.250 | 0.920 " in text

@@ -93,6 +93,12 @@ def test_every_stage_writes_its_checkpoint_and_metrics(pipeline):
     assert 0.0 <= sampled["ewm_replay_divergence"] <= 1.0
     # The EWM is judged at the threshold the world models roll out with (calibrated).
     assert sampled["ewm_threshold"] == results["ewm"].outputs["threshold"]
+    # The world model as run (network and strict rules) can only reject more: never more
+    # invalid actions missed, never fewer valid ones rejected, on the same actions.
+    alone, gated = sampled["ewm_vs_true_env"], sampled["ewm_gated_vs_true_env"]
+    assert gated["n"] == alone["n"]
+    assert gated["missed_invalid"] <= alone["missed_invalid"]
+    assert gated["false_invalid"] >= alone["false_invalid"]
 
 
 def test_the_cached_state_latent_is_the_encoders(pipeline, tiny_dataset, tiny_config):

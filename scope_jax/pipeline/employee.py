@@ -130,6 +130,11 @@ def employee_milestones(
         predicted = _ewm_on_views(models, params, tables, trace, active, ewm_threshold)
         entry["ewm_vs_strict_env"] = M.validity_metrics(predicted, strict)
         entry["ewm_vs_true_env"] = M.validity_metrics(predicted, np.asarray(trace.valid)[active])
+        # The world model as the presets roll it out (`ewm_valid_if_applied`): an action is
+        # valid when the network accepts it and the strict rules can apply it.
+        entry["ewm_gated_vs_true_env"] = M.validity_metrics(
+            predicted & strict, np.asarray(trace.valid)[active]
+        )
         replay = M.ewm_replay(models, params, tables, world, prev, state, trace, ewm_threshold)
         entry["ewm_replay_divergence"] = float(replay["diverged"].mean())
         entry["ewm_threshold"] = float(ewm_threshold)
