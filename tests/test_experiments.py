@@ -716,3 +716,25 @@ def test_ewm_agreement_tabulates_both_decisions_and_the_valid_rejected_share():
     assert row["accuracy"] == 0.81 and row["gated_accuracy"] == 0.92
     text = ewm_agreement.table(rows, "run")
     assert "| -3.00 (calibrated) | sampled | 100 | 0.200 | 0.810 | 0.050 | 0.250 | 0.920 " in text
+
+
+def test_employee_budget_folder_links_only_what_the_employee_needs(tmp_path):
+    import employee_budget
+
+    run = tmp_path / "run"
+    for part in ("data", "autoencoder", "latents", "ewm", "employee", "manager_cem"):
+        (run / part).mkdir(parents=True)
+    (run / "run.json").write_text('{"preset": "smoke"}')
+    out = employee_budget.employee_folder(str(run), 500)
+    assert out == str(run) + "-emp500"
+    assert sorted(os.listdir(out)) == ["autoencoder", "data", "ewm", "latents", "run.json"]
+    assert os.path.realpath(os.path.join(out, "ewm")) == os.path.realpath(run / "ewm")
+    assert employee_budget.employee_folder(str(run), 500) == out  # again: nothing changes
+    row = {"examples": 500, "success": 0.5, "subgoal_success": 0.25, "invalid_action_rate": 0.1,
+           "heldout_exact_match": None, "phi0_subgoal_success_greedy": 0.75,
+           "sign_test": {"wins": 3, "losses": 1, "p_two_sided": 0.625}}  # fmt: skip
+    text = employee_budget.table({"imitation, 500 examples": row}, "run")
+    assert (
+        "| imitation, 500 examples | 500 | 0.500 | 3 / 1, 0.62 | 0.250 | 0.100 | - | 0.750 |"
+        in text
+    )
