@@ -413,8 +413,8 @@ def main(argv=None) -> int:
         )
     # The floor at the same budget over the same discrete actions, per seed.
     floors = {}
+    env = TextCraft()  # the plain env: the floors read the mask from the state, not the obs
     for name, masked in (("random", False), ("random-masked", True)):
-        env = TextCraft()
         run = jax.jit(
             jax.vmap(
                 lambda p, pool, key, masked=masked, env=env: policy_rollouts(
