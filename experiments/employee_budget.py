@@ -74,6 +74,49 @@ def table(rows: dict, run: str) -> str:
     return "\n".join(lines)
 
 
+def play_adapt(run, employees: dict) -> dict | None:
+    """Each employee of `employees` ({name: (examples, params, stage metrics or None)})
+    under `run`'s manager on ADaPT's 200 games, as the evaluation stage plays them, with
+    the same evaluation key: {name: row}. None when ADaPT's file is not found."""
+    import numpy as np
+
+    from scope_jax import keys
+    from scope_jax.evaluation.games import adapt_path, evaluate_games, load_games
+    from scope_jax.evaluation.hierarchical import solved_string
+    from scope_jax.pipeline.budget import acting
+    from scope_jax.pipeline.setup import rollout_models, rollout_width
+    from scope_jax.text.tokenizer import default_tokenizer
+    from scope_jax.world.compiled import default_book, default_world
+
+    budget = run.budget
+    tokenizer, world, book = default_tokenizer(), default_world(), default_book()
+    path = adapt_path("default")
+    if path is None:
+        return None
+    task, _, _ = load_games(path, book, world)
+    models = rollout_models(run.config, rollout_width(run.config, task.commands))
+    key = keys.key_for(0, "evaluation", keys.MEASURE)
+    rows = {}
+    for name, (examples, params, metrics) in employees.items():
+        summary, trace = evaluate_games(
+            models, run.agent.replace(employee=params), world, tokenizer.tables, task, key,
+            budget.subgoal_budget, budget.rollout_steps, single_games=0,
+            decomposition=budget.decomposition, **acting(budget),
+        )  # fmt: skip
+        rows[name] = {
+            "examples": examples,
+            "success": summary["success"],
+            "subgoal_success": summary["subgoal_success"],
+            "invalid_action_rate": summary["invalid_action_rate"],
+            "solved": solved_string(np.asarray(trace.success)),
+            "heldout_exact_match": (metrics or {}).get("heldout_phi", {}).get("exact_match"),
+            "phi0_subgoal_success_greedy": (metrics or {})
+            .get("employee_greedy", {})
+            .get("subgoal_success"),
+        }
+    return rows
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--run", required=True, help="a finished run whose agent loads")
@@ -82,19 +125,11 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if any(n < 1 for n in args.examples):
         parser.error(f"--examples must all be >= 1, got {args.examples}")
-    import numpy as np
     from manager_rl import sign_test
 
-    from scope_jax import keys
-    from scope_jax.evaluation.games import adapt_path, evaluate_games, load_games
-    from scope_jax.evaluation.hierarchical import solved_string
-    from scope_jax.pipeline.budget import acting
-    from scope_jax.pipeline.setup import rollout_models, rollout_width
     from scope_jax.pipeline.stages import run_stages
     from scope_jax.pipeline.trained import load_run, stage_outputs
     from scope_jax.provenance import provenance
-    from scope_jax.text.tokenizer import default_tokenizer
-    from scope_jax.world.compiled import default_book, default_world
 
     made_by = provenance()
     started = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
@@ -127,31 +162,9 @@ def main(argv=None) -> int:
         # The split may hold fewer examples than asked for: the stage uses them all.
         used = done.metrics.get("train_examples", n)
         employees[f"imitation, {used} examples"] = (used, done.outputs, done.metrics)
-    tokenizer, world, book = default_tokenizer(), default_world(), default_book()
-    path = adapt_path("default")
-    if path is None:
+    rows = play_adapt(run, employees)
+    if rows is None:
         parser.error("ADaPT's task file is not where the evaluation stage looks for it")
-    task, _, _ = load_games(path, book, world)
-    models = rollout_models(run.config, rollout_width(run.config, task.commands))
-    key = keys.key_for(0, "evaluation", keys.MEASURE)
-    rows = {}
-    for name, (examples, params, metrics) in employees.items():
-        summary, trace = evaluate_games(
-            models, run.agent.replace(employee=params), world, tokenizer.tables, task, key,
-            budget.subgoal_budget, budget.rollout_steps, single_games=0,
-            decomposition=budget.decomposition, **acting(budget),
-        )  # fmt: skip
-        rows[name] = {
-            "examples": examples,
-            "success": summary["success"],
-            "subgoal_success": summary["subgoal_success"],
-            "invalid_action_rate": summary["invalid_action_rate"],
-            "solved": solved_string(np.asarray(trace.success)),
-            "heldout_exact_match": (metrics or {}).get("heldout_phi", {}).get("exact_match"),
-            "phi0_subgoal_success_greedy": (metrics or {})
-            .get("employee_greedy", {})
-            .get("subgoal_success"),
-        }
     base = rows["imitation (the run's)"]["solved"]
     for name, r in rows.items():
         if name != "imitation (the run's)":

@@ -269,3 +269,24 @@ def test_each_stage_identity_covers_its_own_part_and_those_it_needs():
             if graph.budget_identity(STAGE_GRAPH, s.name, base)
             == graph.budget_identity(STAGE_GRAPH, s.name, other_subgoals)]  # fmt: skip
     assert same == ["autoencoder", "ewm"]  # what variants of one dataset share
+
+
+def test_an_option_added_later_is_out_of_the_identity_only_at_its_default():
+    """Runs made before `learn_invalid_steps` existed behaved as its default: they load."""
+    import dataclasses as dc
+
+    from scope_jax.pipeline import budget as B
+    from scope_jax.pipeline import graph
+    from scope_jax.pipeline.stages import STAGE_GRAPH
+    from scope_jax.presets import PRESETS
+
+    base = PRESETS["quick"].budget
+    ident = graph.budget_identity(STAGE_GRAPH, "employee_cem", base)
+    assert "learn_invalid_steps" not in ident["employee_cem"]["cem"]
+    assert "kept_failure_weight" in ident["employee_cem"]["cem"]  # an ordinary field stays
+    off = dc.replace(base.employee_cem.cem, learn_invalid_steps=False)
+    changed = B.replace(base, employee_cem={"cem": off})
+    ident = graph.budget_identity(STAGE_GRAPH, "employee_cem", changed)
+    assert ident["employee_cem"]["cem"]["learn_invalid_steps"] is False
+    # The preset as printed keeps every field.
+    assert "learn_invalid_steps" in B.jsonable(base)["employee_cem"]["cem"]

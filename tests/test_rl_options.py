@@ -217,6 +217,43 @@ def test_the_learning_step_buffers_kept_failures_at_their_weight(small, world):
         [0.25, 0.25, 0.5, 0.5]  # fmt: skip
 
 
+def test_without_learn_invalid_steps_a_success_teaches_only_its_valid_steps():
+    # Two successes of three steps; the first's opening action failed (and so did its
+    # retry), the second's steps were all valid; a failure is never taught.
+    traces = _trace(active=[[1, 1, 1, 0], [1, 1, 1, 0], [1, 1, 0, 0]],
+                    valid=[[0, 1, 1, 0], [1, 1, 1, 0], [0, 0, 0, 0]])  # fmt: skip
+    success, kept = jnp.array([True, True, False]), jnp.zeros(3, bool)
+    weights = {
+        learn: np.asarray(cem.learning_weights(
+            jnp.asarray(cem.learnt_steps(traces, learn), bool), success, kept, 1.0))
+        for learn in (True, False)
+    }  # fmt: skip
+    third = 1 / 3
+    np.testing.assert_allclose(weights[True][0], [third, third, third, 0])  # the default
+    np.testing.assert_allclose(weights[False][0], [0, 0.5, 0.5, 0])  # 1/|valid steps|
+    np.testing.assert_allclose(weights[False][1], weights[True][1])
+    np.testing.assert_allclose(weights[False][2], 0)
+
+
+def test_the_true_env_world_model_applies_what_the_ewm_rejects(small, world, stick):
+    models, agent, _, _, tables = small
+    task, ids, get_log, _ = stick
+    state = core.reset(world, task.replace(commands=task.commands[:16]))
+    tokens = render_action(tables, get_log, models.length)
+
+    def step(world_model):
+        config = cem.CEMConfig(ewm_threshold=1e9, world_model=world_model)  # rejects all
+        transition = cem.world_transition(models, agent, world, tables, config)
+        return jax.jit(transition)(jax.random.key(0), state, state, get_log, tokens)
+
+    new, valid = step("learned")
+    assert not bool(valid) and int(new.counts[ids["oak_logs"]]) == 0
+    new, valid = step("true_env")
+    assert bool(valid) and int(new.counts[ids["oak_logs"]]) == 1
+    with pytest.raises(ValueError, match="world_model"):
+        cem.CEMConfig(world_model="dreams")
+
+
 # -- 5. The CEM objective --------------------------------------------------------------
 
 

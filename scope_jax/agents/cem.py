@@ -43,6 +43,10 @@ numbers of the defaults are those from before the options existed); see
     its target the autoencoder's latent of the tuple's tokens, as in imitation);
   * `ewm_threshold`, `ewm_valid_if_applied`: the EWM's acceptance (`policies.
     ewm_transition`);
+  * `learn_invalid_steps` (employee): off, a success's steps whose action was invalid
+    get no weight, and the success's 1/|traj| counts its valid steps only;
+  * `world_model="true_env"`: the rollouts step the true env's rules instead of the EWM
+    (not the method: a diagnostic of what the EWM's errors cost the CEM);
   * manager starts from given inventories (`TaskStarts.counts`, e.g. Φ0 states).
 """
 
@@ -66,6 +70,13 @@ from scope_jax.text.render import render_counts, render_goal
 from scope_jax.text.tokenizer import Tables
 from scope_jax.training.steps import policy_loss
 from scope_jax.world.compiled import World
+
+# The world CEM rolls out in: the learned one (the EWM, and the MWM built on it), as the
+# paper does, or the true env's rules, to measure what the EWM's errors cost.
+WORLD_MODELS = ("learned", "true_env")
+# `pipeline.budget.identity_jsonable` leaves such a field out of a stage's identity while
+# it holds its default (the behaviour of the runs made before it existed).
+_ADDED_LATER = {"added_later": True}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,6 +104,9 @@ class CEMConfig:
     imitation_loss: bool = False  # CEM step on the imitation objective (else the NLL alone)
     ewm_threshold: float = 0.0  # the EWM accepts an action when its logit exceeds this
     ewm_valid_if_applied: bool = False  # EWM: valid = accepted and applicable
+    # Added after runs were made: at their defaults a stage's identity leaves them out.
+    learn_invalid_steps: bool = dataclasses.field(default=True, metadata=_ADDED_LATER)
+    world_model: str = dataclasses.field(default="learned", metadata=_ADDED_LATER)
 
     def __post_init__(self):
         checks = {
@@ -104,6 +118,7 @@ class CEMConfig:
             "replay_share": 0.0 <= self.replay_share <= 1.0,
             "keep_failed": 0.0 <= self.keep_failed <= 1.0,
             "kept_failure_weight": self.kept_failure_weight >= 0.0,
+            "world_model": self.world_model in WORLD_MODELS,
         }  # fmt: skip
         bad = [name for name, ok in checks.items() if not ok]
         if bad:
@@ -307,13 +322,17 @@ def employee_episode(models, world, tables, config: CEMConfig, agent, key, start
     act = exploring_employee(policies.employee_fn(models, agent, tables), world, tables,
                              config.exploration)  # fmt: skip
     return rollout.employee_rollout(
-        key, act, _ewm(models, agent, world, tables, config), state, prev,
+        key, act, world_transition(models, agent, world, tables, config), state, prev,
         start.seen, start.true, config.max_steps, config.retry,
         sampled_retry=config.sampled_retry,
     )  # fmt: skip
 
 
-def _ewm(models, agent, world, tables, config: CEMConfig):
+def world_transition(models, agent, world, tables, config: CEMConfig) -> rollout.Transition:
+    """The world the rollouts step: the EWM (with the config's acceptance options), or the
+    true env's rules under `world_model="true_env"`."""
+    if config.world_model == "true_env":
+        return rollout.env_transition(world)
     return policies.ewm_transition(models, agent, world, tables, config.ewm_threshold,
                                    config.ewm_valid_if_applied)  # fmt: skip
 
@@ -335,7 +354,7 @@ def manager_episode(models, world, tables, config: CEMConfig, agent, key, start:
                                 shown_to_true)  # fmt: skip
     employee = policies.employee_fn(models, agent, tables, greedy=config.greedy_employee)
     return rollout.manager_rollout(
-        key, propose, employee, _ewm(models, agent, world, tables, config), state,
+        key, propose, employee, world_transition(models, agent, world, tables, config), state,
         config.subgoal_budget, config.max_steps, config.retry,
         sampled_retry=config.sampled_retry, resample_proposals=config.resample_proposals,
         revert_unreached=config.revert_unreached, prev_state=prev,
@@ -366,6 +385,13 @@ def _tuples_of_views(models, agent, tables, views, tokens, weights, goal_latent)
     )
 
 
+def learnt_steps(traces: rollout.EmployeeTrace, learn_invalid_steps: bool) -> jnp.ndarray:
+    """[B, T]: the steps a trajectory teaches: every step it took, or (`learn_invalid_steps`
+    off) only those whose executed action was valid, so that a success does not also
+    teach the failed actions it recovered from."""
+    return traces.active if learn_invalid_steps else traces.active & traces.valid
+
+
 def employee_collector(models, world: World, tables: Tables, config: CEMConfig):
     """(agent, key, starts [B]) -> (traces, success [B], active [B, T], tuples builder)."""
 
@@ -385,7 +411,7 @@ def employee_collector(models, world: World, tables: Tables, config: CEMConfig):
             return _tuples_of_views(models, agent, tables, traces.view, traces.tokens, weights,
                                     lambda v: encode(v.target))  # fmt: skip
 
-        return traces.reached, traces.active, tuples, metrics
+        return traces.reached, learnt_steps(traces, config.learn_invalid_steps), tuples, metrics
 
     return collect
 

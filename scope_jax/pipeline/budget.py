@@ -155,6 +155,22 @@ def jsonable(value):
     return value
 
 
+def identity_jsonable(value):
+    """`jsonable` as a stage's identity reads it: less the fields marked
+    `metadata={"added_later": True}` that hold their default. Such a field is an option
+    added after runs were made; at its default it behaves as those runs did, so they
+    still load."""
+    if dataclasses.is_dataclass(value):
+        return {
+            f.name: identity_jsonable(getattr(value, f.name))
+            for f in dataclasses.fields(value)
+            if not (f.metadata.get("added_later") and getattr(value, f.name) == f.default)
+        }
+    if isinstance(value, tuple):
+        return [identity_jsonable(v) for v in value]
+    return value
+
+
 def replace(budget: Budget, **parts) -> Budget:
     """`budget` with stage parts given as dicts of overrides (or whole values) and shared
     fields replaced: `replace(b, ewm={"examples": 128}, rollout_steps=3)`."""
