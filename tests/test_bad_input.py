@@ -17,6 +17,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import jax
@@ -490,15 +491,27 @@ def test_play_ends_on_ctrl_c_without_a_traceback():
     while b"Ctrl-D ends.\n> " not in out and time.monotonic() < deadline:
         out += process.stdout.read1(4096)
     assert b"Ctrl-D ends.\n> " in out
+    # Its output is drained while it is waited for: a child that fills a pipe nobody
+    # reads blocks on the write and never exits (a CI run timed out so, status 130 set
+    # only once `communicate` had read the pipes).
+    drained = {}
+    readers = [threading.Thread(target=lambda n=n, f=f: drained.update({n: f.read()}))
+               for n, f in (("out", process.stdout), ("err", process.stderr))]  # fmt: skip
+    for reader in readers:
+        reader.start()
     process.send_signal(signal.SIGINT)
     # stdin stays open until the process has ended: an end of input would also end the
     # game (status 0), so only the signal can end it here.
     try:
-        process.wait(timeout=60)
+        process.wait(timeout=120)
     finally:
-        rest, err = process.communicate(timeout=60)
+        if process.returncode is None:
+            process.kill()
+        for reader in readers:
+            reader.join(timeout=60)
+        process.stdin.close()
     assert process.returncode == 130
-    assert b"Traceback" not in err, err.decode()
+    assert b"Traceback" not in drained["err"], drained["err"].decode()
 
 
 # ----------------------------------------------------------------------------------------
