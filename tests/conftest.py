@@ -5,6 +5,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import threading
 
 import jax
 import pytest
@@ -81,25 +82,76 @@ def smoke_run(request, tmp_path_factory):
         out = str(tmp_path_factory.mktemp("run") / "smoke")
         assert main(["run", "--preset", "smoke", "--out", out, "--quiet"]) == 0
         return out
-    process, out = started
+    return _finished_run(*started)
+
+
+@pytest.fixture(scope="session")
+def second_smoke_run(request, smoke_run, tmp_path_factory):
+    """Another `scope-jax run --preset smoke` from scratch (the data too), in a process of
+    its own, started when the first has finished: what a same-seed determinism test
+    compares with `smoke_run`. It runs on the core the suite leaves idle, from the
+    session's XLA cache."""
+    started = getattr(request.config, "_second_smoke_run", None)
+    if started is None:
+        from scope_jax.cli import main
+
+        out = str(tmp_path_factory.mktemp("run") / "smoke-again")
+        assert main(["run", "--preset", "smoke", "--out", out, "--quiet"]) == 0
+        return out
+    return _finished_run(*started)
+
+
+def _finished_run(process, out: str) -> str:
     process.wait(timeout=1800)
     with open(out + ".stderr", errors="replace") as fp:
         assert process.returncode == 0, fp.read()[-3000:]
     return out
 
 
-def _uses_smoke_run(item) -> bool:
-    return "smoke_run" in getattr(item, "fixturenames", ())
+def _uses_smoke_run(item) -> int:
+    names = getattr(item, "fixturenames", ())
+    return 2 if "second_smoke_run" in names else int("smoke_run" in names)
 
 
 def pytest_collection_modifyitems(session, config, items):
-    # The smoke run's readers last (order otherwise kept), so that its process has the
-    # rest of the suite's time to finish in.
+    # The smoke runs' readers last (order otherwise kept), so that their processes have
+    # the rest of the suite's time to finish in.
     items.sort(key=_uses_smoke_run)
 
 
-def _start_smoke_run() -> tuple[subprocess.Popen, str]:
-    out = os.path.join(tempfile.mkdtemp(prefix="scope-jax-smoke-"), "smoke")
+class _After:
+    """A process started by `start()` once `first` has ended (from a thread), so that two
+    background runs take turns on the idle core instead of sharing it with the suite."""
+
+    def __init__(self, first: subprocess.Popen, start):
+        self.process = None
+        self._cancelled = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(first, start), daemon=True)
+        self._thread.start()
+
+    def _run(self, first, start):
+        first.wait()
+        if not self._cancelled.is_set():
+            self.process = start()
+
+    def wait(self, timeout=None):
+        self._thread.join(timeout)
+        return self.process.wait(timeout)
+
+    @property
+    def returncode(self):
+        return None if self.process is None else self.process.returncode
+
+    def stop(self):
+        """At exit: start nothing more and end what was started (`first` is ended by its
+        own handler)."""
+        self._cancelled.set()
+        if self.process is not None:
+            _stop(self.process)
+
+
+def _start_smoke_run(out: str | None = None) -> tuple[subprocess.Popen, str]:
+    out = out or os.path.join(tempfile.mkdtemp(prefix="scope-jax-smoke-"), "smoke")
     atexit.register(shutil.rmtree, os.path.dirname(out), True)
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env = dict(
@@ -143,8 +195,15 @@ def pytest_collection_finish(session):
         return
     if any(item.nodeid.startswith("tests/test_parallel.py") for item in session.items):
         session.config._sharded_check = _start_sharded_check()
-    if any(_uses_smoke_run(item) for item in session.items):
+    uses = {_uses_smoke_run(item) for item in session.items}
+    if uses & {1, 2}:
         session.config._smoke_run = _start_smoke_run()
+    if 2 in uses:
+        first = session.config._smoke_run[0]
+        out = os.path.join(tempfile.mkdtemp(prefix="scope-jax-smoke-"), "smoke-again")
+        later = _After(first, lambda: _start_smoke_run(out)[0])
+        atexit.register(later.stop)
+        session.config._second_smoke_run = (later, out)
 
 
 @pytest.fixture(scope="session")

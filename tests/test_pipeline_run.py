@@ -69,11 +69,11 @@ def test_rerun_skips_every_stage_and_gives_the_same_results(finished):
     assert _read(os.path.join(finished, R.RESULTS_FILE)) == first
 
 
-def test_same_seed_same_results_json_bit_for_bit(finished, tmp_path):
-    """A second run from scratch (the data too) writes the same results.json."""
-    out = str(tmp_path / "again")
-    R.run_pipeline("smoke", out, 0, progress=False)
-    assert _read(os.path.join(out, R.RESULTS_FILE)) == _read(os.path.join(finished, R.RESULTS_FILE))
+def test_same_seed_same_results_json_bit_for_bit(finished, second_smoke_run):
+    """A second run from scratch (the data too), in another process, writes the same
+    results.json."""
+    again = _read(os.path.join(second_smoke_run, R.RESULTS_FILE))
+    assert again == _read(os.path.join(finished, R.RESULTS_FILE))
 
 
 def test_an_interrupted_stage_needs_resume(finished, tmp_path, capsys):
