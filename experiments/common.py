@@ -30,6 +30,7 @@ import json
 import os
 import platform
 import shlex
+import shutil
 import sys
 
 import numpy as np
@@ -69,6 +70,23 @@ def variant_run(root: str, preset: str, seed: int, variant: str, progress: bool 
         progress=progress, dataset_subgoals=DATASET_SUBGOALS,
         share_from=None if variant == BASE_VARIANT else base,
     )  # fmt: skip
+
+
+def linked_folder(run: str, suffix: str, parts) -> str:
+    """`<run>-<suffix>`: a run folder whose `parts` (the data, finished stages) are links to
+    `run`'s and whose run.json is a copy of it, so that redoing one stage there trains that
+    stage alone. Calling it again changes nothing."""
+    from scope_jax.pipeline.run import RUN_FILE
+
+    out = f"{run.rstrip('/')}-{suffix}"
+    os.makedirs(out, exist_ok=True)
+    for part in parts:
+        target = os.path.join(out, part)
+        if not os.path.lexists(target):
+            os.symlink(os.path.relpath(os.path.realpath(os.path.join(run, part)), out), target)
+    if not os.path.exists(os.path.join(out, RUN_FILE)):
+        shutil.copyfile(os.path.join(run, RUN_FILE), os.path.join(out, RUN_FILE))
+    return out
 
 
 def provenance(argv, started: str, began: float, preset: str | None = None) -> dict:

@@ -32,17 +32,9 @@ LINKED = ("data", "autoencoder", "latents", "ewm")
 
 def employee_folder(run: str, examples: int) -> str:
     """`<run>-emp<N>`: links to the run's data and the stages the employee needs."""
-    out = f"{run.rstrip('/')}-emp{examples}"
-    os.makedirs(out, exist_ok=True)
-    for part in LINKED:
-        target = os.path.join(out, part)
-        if not os.path.lexists(target):
-            os.symlink(os.path.relpath(os.path.realpath(os.path.join(run, part)), out), target)
-    for name in ("run.json",):
-        if not os.path.exists(os.path.join(out, name)):
-            with open(os.path.join(run, name)) as src, open(os.path.join(out, name), "w") as dst:
-                dst.write(src.read())
-    return out
+    from common import linked_folder
+
+    return linked_folder(run, f"emp{examples}", LINKED)
 
 
 def table(rows: dict, run: str) -> str:

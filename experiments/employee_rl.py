@@ -58,19 +58,9 @@ def variant_budget(budget, variant: str):
 
 def variant_folder(run: str, variant: str) -> str:
     """`<run>-erl-<variant>`: links to the run's data and the stages employee_cem needs."""
-    out = f"{run.rstrip('/')}-erl-{variant}"
-    os.makedirs(out, exist_ok=True)
-    for part in LINKED:
-        target = os.path.join(out, part)
-        if not os.path.lexists(target):
-            os.symlink(os.path.relpath(os.path.realpath(os.path.join(run, part)), out), target)
-    if not os.path.exists(os.path.join(out, "run.json")):
-        with (
-            open(os.path.join(run, "run.json")) as src,
-            open(os.path.join(out, "run.json"), "w") as dst,
-        ):
-            dst.write(src.read())
-    return out
+    from common import linked_folder
+
+    return linked_folder(run, f"erl-{variant}", LINKED)
 
 
 def stage_figures(metrics: dict) -> dict:

@@ -60,23 +60,12 @@ def variant_budget(budget, variant: str):
 
 def variant_folder(base: str, variant: str) -> str:
     """`<base>-mrl-<variant>`: links to every stage of `base` but manager_cem and evaluation."""
-    from scope_jax.pipeline.run import RUN_FILE
+    from common import linked_folder
+
     from scope_jax.pipeline.stages import STAGES
 
-    out = f"{base.rstrip('/')}-mrl-{variant}"
-    os.makedirs(out, exist_ok=True)
-    for part in ("data", *STAGES):
-        if part in ("manager_cem", "evaluation"):
-            continue
-        target = os.path.join(out, part)
-        if not os.path.lexists(target):
-            os.symlink(os.path.relpath(os.path.join(base, part), out), target)
-    if not os.path.exists(os.path.join(out, RUN_FILE)):
-        with open(os.path.join(base, RUN_FILE)) as fp:
-            run = fp.read()
-        with open(os.path.join(out, RUN_FILE), "w") as fp:
-            fp.write(run)
-    return out
+    parts = [p for p in ("data", *STAGES) if p not in ("manager_cem", "evaluation")]
+    return linked_folder(base, f"mrl-{variant}", parts)
 
 
 def stage_figures(folder: str) -> dict:

@@ -738,3 +738,32 @@ def test_employee_budget_folder_links_only_what_the_employee_needs(tmp_path):
         "| imitation, 500 examples | 500 | 0.500 | 3 / 1, 0.62 | 0.250 | 0.100 | - | 0.750 |"
         in text
     )
+
+
+def test_employee_rl_variants_change_only_the_employee_cem_and_link_its_inputs(tmp_path):
+    import dataclasses
+
+    import employee_rl
+
+    from scope_jax.presets import get_preset
+
+    budget = get_preset("cpu").budget
+    valid = employee_rl.variant_budget(budget, "valid-steps")
+    assert valid.employee_cem.cem.learn_invalid_steps is False
+    assert dataclasses.replace(valid, employee_cem=budget.employee_cem) == budget
+    assert employee_rl.variant_budget(budget, "true-env").employee_cem.cem.world_model == "true_env"
+    assert employee_rl.variant_budget(budget, "preset") == budget
+    run = tmp_path / "run"
+    for part in ("data", "autoencoder", "latents", "ewm", "employee", "employee_cem", "manager"):
+        (run / part).mkdir(parents=True)
+    (run / "run.json").write_text('{"preset": "cpu"}')
+    out = employee_rl.variant_folder(str(run), "valid-steps")
+    assert out == str(run) + "-erl-valid-steps"
+    assert sorted(os.listdir(out)) == sorted([*employee_rl.LINKED, "run.json"])
+    row = {"about": "x", "heldout_before": 0.852, "heldout_after": 0.8, "heldout_invalid_before":
+           0.3, "heldout_invalid_after": 0.4, "ewm_first": 0.81, "ewm_last": None,
+           "success": 0.5, "sign_test": {"wins": 1, "losses": 3, "p_two_sided": 0.625},
+           "wall_s": 120.0}  # fmt: skip
+    text = employee_rl.table({"valid-steps": row}, "run")
+    assert "| valid-steps | x | 0.852 -> 0.800 | 0.300 -> 0.400 | 0.810 -> - | 0.500 " in text
+    assert "| 1 / 3, 0.62 | 2.0 min |" in text
