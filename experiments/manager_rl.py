@@ -11,6 +11,10 @@ only by its options, so the rows are paired on the same held-out games.
 
 Writes `experiments/results/manager_rl_<preset>_seed<k>.{json,md}` and, per variant, the
 MWM success per iteration (`..._seed<k>.png`).
+
+`--employee-cem V`: the run's employee comes from `employee_rl.py`'s variant V (e.g. a
+`<run>-erl-V` folder, with the run's `manager` linked into it): the budget is the
+preset's with that variant's employee CEM, so the stages load.
 """
 
 from __future__ import annotations
@@ -46,6 +50,8 @@ VARIANTS = {
                    {"exploration": 0.0}, {}),
     "tasks": ("starts from the empty inventories of train tasks, not Φ0 states",
               {}, {"starts": "tasks"}),
+    "reached": ("a success teaches only its reached subgoals (not the proposals the "
+                "employee failed on)", {"learn_unreached_subgoals": False}, {}),
 }  # fmt: skip
 
 
@@ -177,8 +183,19 @@ def main(argv=None) -> int:
         help="appended to the result files' name (manager_rl_<preset>_seed<k>_<tag>.*), so "
         "that another set of variants does not write over an earlier one",
     )
+    parser.add_argument(
+        "--employee-cem",
+        default="preset",
+        help="the employee_cem variant of experiments/employee_rl.py the run's employee was "
+        "made with (its folder's employee_cem stage; `preset`: the preset's)",
+    )
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
+    import employee_rl
+
+    if args.employee_cem not in employee_rl.VARIANTS:
+        parser.error(f"--employee-cem: unknown variant {args.employee_cem!r}; choose one of "
+                     f"{', '.join(sorted(employee_rl.VARIANTS))}")  # fmt: skip
     from scope_jax.data.storage import load_dataset
     from scope_jax.pipeline.run import read_run, run_budget
     from scope_jax.pipeline.stages import run_stages
@@ -190,12 +207,18 @@ def main(argv=None) -> int:
         datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
     )
     run = read_run(args.run)
-    if run is None or not os.path.exists(os.path.join(args.run, "manager_cem", "result.json")):
-        parser.error(f"{args.run} holds no finished run (run.json and manager_cem/result.json)")
+    if run is None:
+        parser.error(f"{args.run} holds no run (run.json)")
+    # A base whose manager_cem has not run (e.g. one made of linked stages, with another
+    # employee) has no base row: ask for the `preset` variant instead.
+    has_base = os.path.exists(os.path.join(args.run, "manager_cem", "result.json"))
     spec = get_preset(run["preset"])
-    budget = run_budget(run["preset"], run["subgoals"])
+    budget = employee_rl.variant_budget(run_budget(run["preset"], run["subgoals"]),
+                                        args.employee_cem)  # fmt: skip
     dataset = load_dataset(os.path.join(args.run, "data"))
-    rows = {"base": {"about": "the base run's own stage", **stage_figures(args.run)}}
+    rows = {}
+    if has_base:
+        rows["base"] = {"about": "the base run's own stage", **stage_figures(args.run)}
     for variant in args.variants:
         out = variant_folder(args.run, variant)
         began = time.perf_counter()

@@ -235,6 +235,18 @@ def test_without_learn_invalid_steps_a_success_teaches_only_its_valid_steps():
     np.testing.assert_allclose(weights[False][2], 0)
 
 
+def test_without_learn_unreached_subgoals_a_manager_success_teaches_its_reached_ones():
+    # A manager success of three proposals whose first was not reached (the employee
+    # failed on it): only the two reached proposals are taught, at 1/2 each.
+    traces = rollout.ManagerTrace(**{f: None for f in rollout.ManagerTrace.__dataclass_fields__})
+    traces = traces.replace(active=jnp.array([[1, 1, 1, 0]], bool),
+                            reached=jnp.array([[0, 1, 1, 0]], bool))  # fmt: skip
+    success, kept = jnp.array([True]), jnp.zeros(1, bool)
+    for learn, expected in ((True, [1 / 3] * 3 + [0]), (False, [0, 0.5, 0.5, 0])):
+        mask = cem.learnt_steps(traces, learn)
+        np.testing.assert_allclose(cem.learning_weights(mask, success, kept, 1.0)[0], expected)
+
+
 def test_the_true_env_world_model_applies_what_the_ewm_rejects(small, world, stick):
     models, agent, _, _, tables = small
     task, ids, get_log, _ = stick

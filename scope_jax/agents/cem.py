@@ -43,8 +43,9 @@ numbers of the defaults are those from before the options existed); see
     its target the autoencoder's latent of the tuple's tokens, as in imitation);
   * `ewm_threshold`, `ewm_valid_if_applied`: the EWM's acceptance (`policies.
     ewm_transition`);
-  * `learn_invalid_steps` (employee): off, a success's steps whose action was invalid
-    get no weight, and the success's 1/|traj| counts its valid steps only;
+  * `learn_invalid_steps` (employee) / `learn_unreached_subgoals` (manager): off, a
+    success's steps whose action was invalid (whose subgoal was not reached) get no
+    weight, and the success's 1/|traj| counts the other steps only;
   * `world_model="true_env"`: the rollouts step the true env's rules instead of the EWM
     (not the method: a diagnostic of what the EWM's errors cost the CEM);
   * manager starts from given inventories (`TaskStarts.counts`, e.g. Φ0 states).
@@ -106,6 +107,7 @@ class CEMConfig:
     ewm_valid_if_applied: bool = False  # EWM: valid = accepted and applicable
     # Added after runs were made: at their defaults a stage's identity leaves them out.
     learn_invalid_steps: bool = dataclasses.field(default=True, metadata=_ADDED_LATER)
+    learn_unreached_subgoals: bool = dataclasses.field(default=True, metadata=_ADDED_LATER)
     world_model: str = dataclasses.field(default="learned", metadata=_ADDED_LATER)
 
     def __post_init__(self):
@@ -385,11 +387,15 @@ def _tuples_of_views(models, agent, tables, views, tokens, weights, goal_latent)
     )
 
 
-def learnt_steps(traces: rollout.EmployeeTrace, learn_invalid_steps: bool) -> jnp.ndarray:
-    """[B, T]: the steps a trajectory teaches: every step it took, or (`learn_invalid_steps`
-    off) only those whose executed action was valid, so that a success does not also
-    teach the failed actions it recovered from."""
-    return traces.active if learn_invalid_steps else traces.active & traces.valid
+def learnt_steps(traces, learn_failed: bool) -> jnp.ndarray:
+    """[B, T]: the steps a trajectory teaches: every step it took, or (`learn_failed` off)
+    only those that did what they were for, so that a success does not also teach the
+    failures it recovered from: an employee's (`EmployeeTrace`) valid actions, a manager's
+    (`ManagerTrace`) reached subgoals."""
+    if learn_failed:
+        return traces.active
+    done = traces.reached if isinstance(traces, rollout.ManagerTrace) else traces.valid
+    return traces.active & done
 
 
 def employee_collector(models, world: World, tables: Tables, config: CEMConfig):
@@ -437,7 +443,8 @@ def manager_collector(models, world: World, tables: Tables, config: CEMConfig,
             return _tuples_of_views(models, agent, tables, traces.view, traces.tokens, weights,
                                     goal_latent)  # fmt: skip
 
-        return traces.success, traces.active, tuples, metrics
+        learnt = learnt_steps(traces, config.learn_unreached_subgoals)
+        return traces.success, learnt, tuples, metrics
 
     return collect
 
