@@ -47,6 +47,9 @@ VARIANTS = {
                    {"exploration": 0.0}),
     "nll": ("the CEM step on the NLL alone, not the imitation objective",
             {"imitation_loss": False}),
+    "clean": ("valid steps only, no random actions, kept failures at 0: only what "
+              "succeeded, as the employee did it", {"learn_invalid_steps": False,
+              "exploration": 0.0, "kept_failure_weight": 0.0}),
 }  # fmt: skip
 
 
