@@ -47,6 +47,7 @@ VARIANTS = {
                    {"exploration": 0.0}),
     "nll": ("the CEM step on the NLL alone, not the imitation objective",
             {"imitation_loss": False}),
+    "lr1e-5": ("a tenth of the learning rate (1e-5, not 1e-4)", {"learning_rate": 1e-5}),
     "clean": ("valid steps only, no random actions, kept failures at 0: only what "
               "succeeded, as the employee did it", {"learn_invalid_steps": False,
               "exploration": 0.0, "kept_failure_weight": 0.0}),
