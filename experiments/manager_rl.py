@@ -50,6 +50,8 @@ VARIANTS = {
                    {"exploration": 0.0}, {}),
     "tasks": ("starts from the empty inventories of train tasks, not Φ0 states",
               {}, {"starts": "tasks"}),
+    "x10": ("10x the iterations (200), the preset's options otherwise (does a lift come "
+            "with budget?)", {}, {"iterations": 200}),
     "reached": ("a success teaches only its reached subgoals (not the proposals the "
                 "employee failed on)", {"learn_unreached_subgoals": False}, {}),
 }  # fmt: skip
