@@ -48,6 +48,9 @@ VARIANTS = {
     "nll": ("the CEM step on the NLL alone, not the imitation objective",
             {"imitation_loss": False}),
     "lr1e-5": ("a tenth of the learning rate (1e-5, not 1e-4)", {"learning_rate": 1e-5}),
+    "replay-early": ("replay from 256 buffered tuples, not 4,096 (the paper's 256 rollouts "
+                     "an iteration fill 4,096 in two; the preset's 64 take ~40)",
+                     {"replay_after": 256}),
     "clean": ("valid steps only, no random actions, kept failures at 0: only what "
               "succeeded, as the employee did it", {"learn_invalid_steps": False,
               "exploration": 0.0, "kept_failure_weight": 0.0}),

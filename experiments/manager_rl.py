@@ -52,6 +52,9 @@ VARIANTS = {
               {}, {"starts": "tasks"}),
     "x10": ("10x the iterations (200), the preset's options otherwise (does a lift come "
             "with budget?)", {}, {"iterations": 200}),
+    "replay-early": ("replay from 64 buffered tuples, not 4,096 (never reached in 20 "
+                     "iterations of 16 rollouts: every update learns from one rollout alone)",
+                     {"replay_after": 64}, {}),
     "reached": ("a success teaches only its reached subgoals (not the proposals the "
                 "employee failed on)", {"learn_unreached_subgoals": False}, {}),
 }  # fmt: skip
