@@ -38,6 +38,8 @@ def employee_folder(run: str, examples: int) -> str:
 
 
 def table(rows: dict, run: str) -> str:
+    from manager_rl import sign_test_cell
+
     lines = [
         f"The agent of `{run}` (its manager after CEM) with other employees, ADaPT's 200 "
         "games, true env",
@@ -48,8 +50,7 @@ def table(rows: dict, run: str) -> str:
         "|---|---|---|---|---|---|---|---|",
     ]
     for name, r in rows.items():
-        test = r.get("sign_test")
-        test = f"{test['wins']} / {test['losses']}, {test['p_two_sided']:.2g}" if test else "-"
+        test = sign_test_cell(r.get("sign_test"))
         exact = r.get("heldout_exact_match")
         phi0 = r.get("phi0_subgoal_success_greedy")
         lines.append(

@@ -87,6 +87,8 @@ def stage_figures(metrics: dict) -> dict:
 
 
 def table(rows: dict, run: str) -> str:
+    from manager_rl import sign_test_cell
+
     def f(x):
         return "-" if x is None else f"{x:.3f}"
 
@@ -101,8 +103,7 @@ def table(rows: dict, run: str) -> str:
         "|---|---|---|---|---|---|---|---|",
     ]
     for name, r in rows.items():
-        test = r.get("sign_test")
-        test = f"{test['wins']} / {test['losses']}, {test['p_two_sided']:.2g}" if test else "-"
+        test = sign_test_cell(r.get("sign_test"))
         wall = r.get("wall_s")
         lines.append(
             f"| {name} | {r['about']} | {f(r.get('heldout_before'))} -> "

@@ -128,6 +128,11 @@ def sign_test(base: str | None, new: str | None) -> dict | None:
     return {"wins": wins, "losses": losses, "p_two_sided": min(1.0, 2 * tail)}
 
 
+def sign_test_cell(test: dict | None) -> str:
+    """A sign test as a table cell: "won / lost, p" ("-" when there is none)."""
+    return f"{test['wins']} / {test['losses']}, {test['p_two_sided']:.2g}" if test else "-"
+
+
 def table(rows: dict, base: str) -> str:
     lines = [
         f"Manager RL variants on `{base}` (only `manager_cem` redone; the same held-out games)",
@@ -143,8 +148,7 @@ def table(rows: dict, base: str) -> str:
             if r.get("mwm_before") is not None
             else "-"
         )
-        test = r.get("sign_test_after_vs_before")
-        test = f"{test['wins']} / {test['losses']}, {test['p_two_sided']:.2g}" if test else "-"
+        test = sign_test_cell(r.get("sign_test_after_vs_before"))
         lines.append(
             f"| {name} | {r['about']} | {r['iterations']} | {r['true_env_before']:.3f} -> "
             f"{r['true_env_after']:.3f} ({r['gain']:+.3f}) | {test} | {mwm} "
