@@ -75,7 +75,7 @@ from scope_jax.world.compiled import World
 # The world CEM rolls out in: the learned one (the EWM, and the MWM built on it), as the
 # paper does, or the true env's rules, to measure what the EWM's errors cost.
 WORLD_MODELS = ("learned", "true_env")
-# `pipeline.budget.identity_jsonable` leaves such a field out of a stage's identity while
+# `pipeline.budget.jsonable(..., identity=True)` leaves such a field out of a stage's identity while
 # it holds its default (the behaviour of the runs made before it existed).
 _ADDED_LATER = {"added_later": True}
 

@@ -146,28 +146,22 @@ def acting(budget: Budget) -> dict:
     return {"sampled_retry": budget.sampled_retry, "resample_proposals": budget.resample_proposals}
 
 
-def jsonable(value):
-    """A budget value as JSON (dataclasses as dicts, tuples as lists)."""
-    if dataclasses.is_dataclass(value):
-        return {k: jsonable(v) for k, v in dataclasses.asdict(value).items()}
-    if isinstance(value, tuple):
-        return [jsonable(v) for v in value]
-    return value
+def jsonable(value, identity: bool = False):
+    """A budget value as JSON (dataclasses as dicts, tuples as lists).
 
-
-def identity_jsonable(value):
-    """`jsonable` as a stage's identity reads it: less the fields marked
+    `identity`: as a stage's identity reads it, less the fields marked
     `metadata={"added_later": True}` that hold their default. Such a field is an option
     added after runs were made; at its default it behaves as those runs did, so they
     still load."""
     if dataclasses.is_dataclass(value):
         return {
-            f.name: identity_jsonable(getattr(value, f.name))
+            f.name: jsonable(getattr(value, f.name), identity)
             for f in dataclasses.fields(value)
-            if not (f.metadata.get("added_later") and getattr(value, f.name) == f.default)
-        }
+            if not (identity and f.metadata.get("added_later")
+                    and getattr(value, f.name) == f.default)
+        }  # fmt: skip
     if isinstance(value, tuple):
-        return [identity_jsonable(v) for v in value]
+        return [jsonable(v, identity) for v in value]
     return value
 
 

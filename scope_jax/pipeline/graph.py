@@ -37,7 +37,7 @@ import numpy as np
 from scope_jax import keys
 from scope_jax.errors import ConfigError
 from scope_jax.models.config import ModelsConfig, config_to_dict
-from scope_jax.pipeline.budget import Budget, identity_jsonable
+from scope_jax.pipeline.budget import Budget, jsonable
 
 RESULT = "result.json"
 
@@ -127,12 +127,12 @@ def budget_identity(stages: Sequence[Stage], name: str, budget: Budget) -> dict:
     out: dict = {}
     for stage_name in ancestors(stages, name):
         stage = by_name[stage_name]
-        part = identity_jsonable(getattr(budget, stage.part))
+        part = jsonable(getattr(budget, stage.part), identity=True)
         if part:
             out[stage.part] = part
         for field in stage.reads:
             if field not in dropped:
-                out[field] = identity_jsonable(getattr(budget, field))
+                out[field] = jsonable(getattr(budget, field), identity=True)
     return out
 
 
