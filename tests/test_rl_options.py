@@ -225,7 +225,8 @@ def test_without_learn_invalid_steps_a_success_teaches_only_its_valid_steps():
     success, kept = jnp.array([True, True, False]), jnp.zeros(3, bool)
     weights = {
         learn: np.asarray(cem.learning_weights(
-            jnp.asarray(cem.learnt_steps(traces, learn), bool), success, kept, 1.0))
+            jnp.asarray(cem.learnt_steps(traces.active, traces.valid, learn), bool), success,
+            kept, 1.0))
         for learn in (True, False)
     }  # fmt: skip
     third = 1 / 3
@@ -238,12 +239,11 @@ def test_without_learn_invalid_steps_a_success_teaches_only_its_valid_steps():
 def test_without_learn_unreached_subgoals_a_manager_success_teaches_its_reached_ones():
     # A manager success of three proposals whose first was not reached (the employee
     # failed on it): only the two reached proposals are taught, at 1/2 each.
-    traces = rollout.ManagerTrace(**{f: None for f in rollout.ManagerTrace.__dataclass_fields__})
-    traces = traces.replace(active=jnp.array([[1, 1, 1, 0]], bool),
-                            reached=jnp.array([[0, 1, 1, 0]], bool))  # fmt: skip
+    active = jnp.array([[1, 1, 1, 0]], bool)
+    reached = jnp.array([[0, 1, 1, 0]], bool)
     success, kept = jnp.array([True]), jnp.zeros(1, bool)
     for learn, expected in ((True, [1 / 3] * 3 + [0]), (False, [0, 0.5, 0.5, 0])):
-        mask = cem.learnt_steps(traces, learn)
+        mask = cem.learnt_steps(active, reached, learn)
         np.testing.assert_allclose(cem.learning_weights(mask, success, kept, 1.0)[0], expected)
 
 

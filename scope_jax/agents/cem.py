@@ -387,15 +387,11 @@ def _tuples_of_views(models, agent, tables, views, tokens, weights, goal_latent)
     )
 
 
-def learnt_steps(traces, learn_failed: bool) -> jnp.ndarray:
-    """[B, T]: the steps a trajectory teaches: every step it took, or (`learn_failed` off)
-    only those that did what they were for, so that a success does not also teach the
-    failures it recovered from: an employee's (`EmployeeTrace`) valid actions, a manager's
-    (`ManagerTrace`) reached subgoals."""
-    if learn_failed:
-        return traces.active
-    done = traces.reached if isinstance(traces, rollout.ManagerTrace) else traces.valid
-    return traces.active & done
+def learnt_steps(active, did_its_job, learn_failed: bool) -> jnp.ndarray:
+    """[B, T]: the steps a trajectory teaches: every `active` step, or (`learn_failed` off)
+    only those that `did_its_job` (an employee's valid actions, a manager's reached
+    subgoals), so that a success does not also teach the failures it recovered from."""
+    return active if learn_failed else active & did_its_job
 
 
 def employee_collector(models, world: World, tables: Tables, config: CEMConfig):
@@ -417,7 +413,8 @@ def employee_collector(models, world: World, tables: Tables, config: CEMConfig):
             return _tuples_of_views(models, agent, tables, traces.view, traces.tokens, weights,
                                     lambda v: encode(v.target))  # fmt: skip
 
-        return traces.reached, learnt_steps(traces, config.learn_invalid_steps), tuples, metrics
+        learnt = learnt_steps(traces.active, traces.valid, config.learn_invalid_steps)
+        return traces.reached, learnt, tuples, metrics
 
     return collect
 
@@ -443,7 +440,7 @@ def manager_collector(models, world: World, tables: Tables, config: CEMConfig,
             return _tuples_of_views(models, agent, tables, traces.view, traces.tokens, weights,
                                     goal_latent)  # fmt: skip
 
-        learnt = learnt_steps(traces, config.learn_unreached_subgoals)
+        learnt = learnt_steps(traces.active, traces.reached, config.learn_unreached_subgoals)
         return traces.success, learnt, tuples, metrics
 
     return collect
