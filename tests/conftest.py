@@ -77,11 +77,7 @@ def smoke_run(request, tmp_path_factory):
     again here."""
     started = getattr(request.config, "_smoke_run", None)
     if started is None:  # selected in a way the hooks did not see: run it now
-        from scope_jax.cli import main
-
-        out = str(tmp_path_factory.mktemp("run") / "smoke")
-        assert main(["run", "--preset", "smoke", "--out", out, "--quiet"]) == 0
-        return out
+        return _run_here(tmp_path_factory, "smoke")
     return _finished_run(*started)
 
 
@@ -93,12 +89,17 @@ def second_smoke_run(request, smoke_run, tmp_path_factory):
     session's XLA cache."""
     started = getattr(request.config, "_second_smoke_run", None)
     if started is None:
-        from scope_jax.cli import main
-
-        out = str(tmp_path_factory.mktemp("run") / "smoke-again")
-        assert main(["run", "--preset", "smoke", "--out", out, "--quiet"]) == 0
-        return out
+        return _run_here(tmp_path_factory, "smoke-again")
     return _finished_run(*started)
+
+
+def _run_here(tmp_path_factory, name: str) -> str:
+    """A smoke run in this process (when the collection hooks started none)."""
+    from scope_jax.cli import main
+
+    out = str(tmp_path_factory.mktemp("run") / name)
+    assert main(["run", "--preset", "smoke", "--out", out, "--quiet"]) == 0
+    return out
 
 
 def _finished_run(process, out: str) -> str:
