@@ -192,19 +192,17 @@ def main(argv=None) -> int:
         help="appended to the result files' name (manager_rl_<preset>_seed<k>_<tag>.*), so "
         "that another set of variants does not write over an earlier one",
     )
+    import employee_rl
+
     parser.add_argument(
         "--employee-cem",
         default="preset",
+        choices=sorted(employee_rl.VARIANTS),
         help="the employee_cem variant of experiments/employee_rl.py the run's employee was "
         "made with (its folder's employee_cem stage; `preset`: the preset's)",
     )
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
-    import employee_rl
-
-    if args.employee_cem not in employee_rl.VARIANTS:
-        parser.error(f"--employee-cem: unknown variant {args.employee_cem!r}; choose one of "
-                     f"{', '.join(sorted(employee_rl.VARIANTS))}")  # fmt: skip
     from scope_jax.data.storage import load_dataset
     from scope_jax.pipeline.run import read_run, run_budget
     from scope_jax.pipeline.stages import run_stages
