@@ -54,6 +54,11 @@ VARIANTS = {
     "clean": ("valid steps only, no random actions, kept failures at 0: only what "
               "succeeded, as the employee did it", {"learn_invalid_steps": False,
               "exploration": 0.0, "kept_failure_weight": 0.0}),
+    "demos": ("the control: the same CEM steps, every batch drawn from the imitation "
+              "employee's own train rows instead of its rollouts (does the update itself "
+              "harm?)", {"demonstration_share": 1.0}),
+    "demos-half": ("half of every batch from the imitation rows, half from the rollouts "
+                   "(a regulariser towards imitation)", {"demonstration_share": 0.5}),
 }  # fmt: skip
 
 

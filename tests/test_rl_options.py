@@ -303,6 +303,97 @@ def test_the_cem_loss_option_is_the_imitation_loss_on_the_same_batch(small, worl
     assert abs(cem_loss(True) - cem_loss(False)) > 1e-3
 
 
+# -- Imitation tuples in the CEM batch (a measured regulariser, off in the presets) -----
+
+
+def _rows(models, starts, n, first_token, weight):
+    """n tuples of the small setup's first task, their target tokens starting at
+    `first_token` (so that two sets teach different texts)."""
+    d, length = models.employee.config.latent_dim, models.employee.config.max_len
+    text = jnp.zeros(length, jnp.int32).at[:6].set(first_token + jnp.arange(6))
+    return cem.Tuples(goal=jnp.full((n, d), 0.1), state_prev=jnp.zeros((n, d)),
+                      state=jnp.full((n, d), -0.1),
+                      commands=cem._command_ids(models, jnp.repeat(starts.commands[:1], n, 0)),
+                      tokens=jnp.tile(text, (n, 1)), weight=jnp.full((n,), weight))  # fmt: skip
+
+
+def _learner(small, world, share):
+    """(own_token, demos, any_success) -> the employee's parameters after one CEM learning
+    step whose rollouts taught tuples of `own_token` texts (every rollout a success, or
+    none), compiled once per share."""
+    models, agent, starts, _, tables = small
+    config = cem.CEMConfig(n_rollouts=4, max_steps=2, updates_per_rollout=2, batch_size=4,
+                           keep_failed=0.0, demonstration_share=share)  # fmt: skip
+    init, iteration = cem.make_iteration(models, world, tables, config, "employee")
+    active = jnp.ones((4, 2), bool)
+
+    @jax.jit
+    def learn(own_token, demos, any_success):
+        def tuples_fn(weights):
+            own = _rows(models, starts, 8, own_token, 1.0)
+            return own.replace(weight=weights.reshape(-1))
+
+        success = jnp.full(4, any_success)
+        state, _ = iteration.learn(init(agent.employee), agent, jax.random.key(0), success,
+                                   active, tuples_fn, demos)  # fmt: skip
+        return state.params
+
+    return lambda own_token, demos, any_success=True: jax.tree_util.tree_leaves(
+        learn(own_token, demos, any_success)
+    )
+
+
+def _same(a, b) -> bool:
+    return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(a, b, strict=True))
+
+
+def test_demonstration_share_decides_which_tuples_the_cem_step_learns(small, world):
+    models, _, starts, _, _ = small
+    demos_a, demos_b = _rows(models, starts, 6, 20, 1.0), _rows(models, starts, 6, 40, 1.0)
+    # 0 (the default, the paper's CEM): the imitation tuples are not read at all.
+    off = _learner(small, world, 0.0)
+    none = off(5, None)
+    assert _same(none, off(5, demos_a)) and _same(none, off(5, demos_b))
+    assert not _same(none, off(9, None))  # the rollouts' texts count
+    # 1: only the imitation tuples are learnt; what the rollouts taught does not matter,
+    # and a step whose rollouts all failed still learns from them.
+    full = _learner(small, world, 1.0)
+    only = full(5, demos_a)
+    assert _same(only, full(9, demos_a)) and _same(only, full(5, demos_a, False))
+    assert not _same(only, full(5, demos_b))
+    # A half: both sources move the step.
+    half_of = _learner(small, world, 0.5)
+    half = half_of(5, demos_a)
+    assert not _same(half, half_of(9, demos_a)) and not _same(half, half_of(5, demos_b))
+    with pytest.raises(ValueError, match="demonstration_share = 0.5 needs the imitation"):
+        half_of(5, None)
+    with pytest.raises(ValueError, match="demonstration_share"):
+        cem.CEMConfig(demonstration_share=1.5)
+
+
+def test_imitation_tuples_are_the_imitation_rows():
+    from scope_jax.pipeline.batches import Commands, Gather
+    from scope_jax.pipeline.cem_loop import imitation_tuples
+
+    table = np.arange(12, dtype=np.float32).reshape(4, 3)  # 4 texts, latent width 3
+    command_table = -np.arange(15, dtype=np.float32).reshape(5, 3)
+    ids = np.array([[2, 0, -1], [4, -1, -1]])
+    data = {"goal": Gather(table, np.array([1, 3])), "state_prev": Gather(table, np.array([0, -1])),
+            "state": Gather(table, np.array([2, 2])), "tokens": np.array([[5, 6, 0], [7, 0, 0]]),
+            "commands": Commands(command_table, ids, 4),
+            "command_mask": Commands(command_table, ids, 4, mask=True)}  # fmt: skip
+    t = imitation_tuples(data, 4)
+    np.testing.assert_array_equal(t.goal, table[[1, 3]])
+    np.testing.assert_array_equal(t.state_prev, [table[0], np.zeros(3)])  # id -1: zeros
+    np.testing.assert_array_equal(t.state, table[[2, 2]])
+    np.testing.assert_array_equal(t.commands, [[2, 0, -1, -1], [4, -1, -1, -1]])
+    np.testing.assert_array_equal(t.tokens, data["tokens"])
+    np.testing.assert_array_equal(t.weight, [1.0, 1.0])
+    # Read through the policy's command table, they are the rows imitation trained on.
+    inputs = t.inputs(jnp.asarray(command_table))
+    np.testing.assert_array_equal(inputs.commands[:, :3], data["commands"][np.arange(2)])
+
+
 # -- 6. The EWM's acceptance -----------------------------------------------------------
 
 

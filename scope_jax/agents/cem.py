@@ -109,6 +109,10 @@ class CEMConfig:
     learn_invalid_steps: bool = dataclasses.field(default=True, metadata=_ADDED_LATER)
     learn_unreached_subgoals: bool = dataclasses.field(default=True, metadata=_ADDED_LATER)
     world_model: str = dataclasses.field(default="learned", metadata=_ADDED_LATER)
+    # Share of each gradient batch drawn from the policy's imitation data (`demos` of the
+    # iteration) instead of its own rollouts: a measured regulariser, not the paper's
+    # method (0, the default, is its CEM: the rollouts' tuples alone).
+    demonstration_share: float = dataclasses.field(default=0.0, metadata=_ADDED_LATER)
 
     def __post_init__(self):
         checks = {
@@ -121,6 +125,7 @@ class CEMConfig:
             "keep_failed": 0.0 <= self.keep_failed <= 1.0,
             "kept_failure_weight": self.kept_failure_weight >= 0.0,
             "world_model": self.world_model in WORLD_MODELS,
+            "demonstration_share": 0.0 <= self.demonstration_share <= 1.0,
         }  # fmt: skip
         bad = [name for name, ok in checks.items() if not ok]
         if bad:
@@ -455,10 +460,12 @@ def make_iteration(models, world: World, tables: Tables, config: CEMConfig, role
                    mesh=None, shown_to_true=None):  # fmt: skip
     """`(init, iteration)` for `role` "employee" (CEM in the EWM) or "manager" (in the MWM).
 
-    `init(policy_params) -> CEMState`; `iteration(state, agent, key, starts) -> (state,
-    metrics)`, pure and jittable, `agent` the `AgentParams` whose other members are frozen.
-    `iteration.learn(state, agent, key, success, active, tuples_fn)` is steps 2-5 alone
-    (the Python-loop reference implementation in the tests calls it).
+    `init(policy_params) -> CEMState`; `iteration(state, agent, key, starts, demos=None)
+    -> (state, metrics)`, pure and jittable, `agent` the `AgentParams` whose other members
+    are frozen, `demos` the policy's imitation tuples (`Tuples`, needed when
+    `demonstration_share` > 0). `iteration.learn(state, agent, key, success, active,
+    tuples_fn, demos=None)` is steps 2-5 alone (the Python-loop reference implementation in
+    the tests calls it).
 
     With a `mesh` (`scope_jax.parallel`), the rollouts and each update's drawn rows are
     split over its devices along the batch axis and everything else is replicated: the
@@ -476,7 +483,8 @@ def make_iteration(models, world: World, tables: Tables, config: CEMConfig, role
         collect = employee_collector(models, world, tables, config)
     else:
         collect = manager_collector(models, world, tables, config, shown_to_true)
-    n_replay = int(round(config.replay_share * config.batch_size))
+    n_demos = int(round(config.demonstration_share * config.batch_size))
+    n_replay = int(round(config.replay_share * (config.batch_size - n_demos)))
 
     def init(policy_params) -> CEMState:
         buffer = empty_tuples(config.buffer_size, policy.config.latent_dim, models.max_commands,
@@ -497,7 +505,12 @@ def make_iteration(models, world: World, tables: Tables, config: CEMConfig, role
         logp = policy.forward(params, key, inputs, tokens, train=True)["log_prob"]
         return -jnp.sum(row_weight * logp) / jnp.maximum(jnp.sum(row_weight), 1.0)
 
-    def learn(state: CEMState, agent, key, success, active, tuples_fn):
+    def learn(state: CEMState, agent, key, success, active, tuples_fn, demos=None):
+        if n_demos and demos is None:
+            raise ValueError(
+                f"demonstration_share = {config.demonstration_share} needs the imitation "
+                "tuples: pass `demos` (cem.Tuples) to the iteration"
+            )
         k_keep, k_add, k_updates = jax.random.split(key, 3)
         kept = jax.random.bernoulli(k_keep, config.keep_failed, success.shape) & ~success
         weights = learning_weights(active, success, kept, config.kept_failure_weight)
@@ -510,13 +523,24 @@ def make_iteration(models, world: World, tables: Tables, config: CEMConfig, role
             k_buf, k_fresh, k_loss = jax.random.split(step_key, 3)
             i_buf, buf_ok = _draw(k_buf, buffer, config.batch_size)
             i_fresh, fresh_ok = _draw(k_fresh, fresh, config.batch_size)
-            from_buffer = replaying & (jnp.arange(config.batch_size) < n_replay)
-            rows = jax.tree.map(
-                lambda b, f: jnp.where(
-                    from_buffer.reshape((-1,) + (1,) * (b.ndim - 1)), b[i_buf], f[i_fresh]
-                ), buffer, fresh,
-            )  # fmt: skip
+            # Rows [0, n_demos) are imitation tuples; of the rest, the first n_replay are
+            # replayed once the buffer is full enough, the others fresh.
+            row = jnp.arange(config.batch_size)
+            from_buffer = replaying & (row >= n_demos) & (row < n_demos + n_replay)
+
+            def pick(mask, a, b):  # per row: a where mask, else b
+                return jnp.where(mask.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
+
+            rows = jax.tree.map(lambda b, f: pick(from_buffer, b[i_buf], f[i_fresh]),
+                                buffer, fresh)  # fmt: skip
             row_weight = jnp.where(from_buffer, buf_ok, fresh_ok).astype(jnp.float32)
+            if n_demos:
+                # (a key of its own: the default's draws stay those of the runs before it)
+                k_demo = jax.random.fold_in(step_key, 1)
+                i_demo, demo_ok = _draw(k_demo, demos, config.batch_size)
+                from_demos = row < n_demos
+                rows = jax.tree.map(lambda d, r: pick(from_demos, d[i_demo], r), demos, rows)
+                row_weight = jnp.where(from_demos, demo_ok.astype(jnp.float32), row_weight)
             rows, row_weight = parallel.constrain_batch((rows, row_weight), mesh)
             inputs = rows.inputs(agent.command_latents)
             loss, grads = jax.value_and_grad(loss_fn)(params, agent, inputs, rows.tokens,
@@ -547,13 +571,13 @@ def make_iteration(models, world: World, tables: Tables, config: CEMConfig, role
         }
         return new_state, metrics
 
-    def iteration(state: CEMState, agent, key, starts):
+    def iteration(state: CEMState, agent, key, starts, demos=None):
         k_pick, k_roll, k_learn = jax.random.split(key, 3)
         pick = jax.random.randint(k_pick, (config.n_rollouts,), 0, starts.goal.shape[0])
         batch = parallel.constrain_batch(jax.tree.map(lambda x: x[pick], starts), mesh)
         rollout_agent = agent.replace(**{role: state.ema})
         success, active, tuples_fn, roll_metrics = collect(rollout_agent, k_roll, batch)
-        state, metrics = learn(state, agent, k_learn, success, active, tuples_fn)
+        state, metrics = learn(state, agent, k_learn, success, active, tuples_fn, demos)
         return state, {**roll_metrics, **metrics}
 
     iteration.learn = learn

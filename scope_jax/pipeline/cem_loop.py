@@ -14,6 +14,7 @@ import os
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
@@ -41,6 +42,7 @@ def run_cem(
     desc: str,
     progress: bool = True,
     on_iteration=None,
+    demos: cem.Tuples | None = None,
 ):
     """`iterations` CEM iterations (iteration i with key `fold_in(base_key, i)`), resuming
     from `<folder>/checkpoints` if one is there; returns (state, per-iteration records)."""
@@ -62,7 +64,7 @@ def run_cem(
     # On a mesh (`parallel.use_mesh`) the state, agent and start table are replicated and
     # the iteration splits its rollouts over the devices itself.
     mesh = parallel.current_mesh()
-    state, agent, starts = parallel.replicate((state, agent, starts), mesh)
+    state, agent, starts, demos = parallel.replicate((state, agent, starts, demos), mesh)
     step = jax.jit(iteration)
     history = _read_records(metrics_path)
     bar = tqdm(total=iterations, initial=int(state.iteration), disable=not progress, desc=desc)
@@ -76,7 +78,7 @@ def run_cem(
 
     try:
         for i in interrupts.steps(range(int(state.iteration), iterations), save_reached):
-            state, metrics = step(state, agent, jax.random.fold_in(base_key, i), starts)
+            state, metrics = step(state, agent, jax.random.fold_in(base_key, i), starts, demos)
             record = {"iteration": i + 1, **{k: _scalar(v) for k, v in metrics.items()}}
             record["elapsed_s"] = time.perf_counter() - began
             if on_iteration is not None:
@@ -120,6 +122,23 @@ def restore_cem(folder: str, state: cem.CEMState, policy_config, vocabulary) -> 
     return restored
 
 
+def imitation_tuples(data: dict, max_commands: int) -> cem.Tuples:
+    """An imitation stage's train rows (`employee.imitation_set` / `manager.imitation_set`)
+    as CEM tuples of weight 1: what `CEMConfig.demonstration_share` draws from."""
+    every = np.arange(len(data["tokens"]))
+    ids = data["commands"].ids
+    commands = np.full((len(ids), max_commands), -1, np.int32)
+    commands[:, : min(ids.shape[1], max_commands)] = ids[:, :max_commands]
+    return cem.Tuples(
+        goal=jnp.asarray(data["goal"][every], jnp.float32),
+        state_prev=jnp.asarray(data["state_prev"][every], jnp.float32),
+        state=jnp.asarray(data["state"][every], jnp.float32),
+        commands=jnp.asarray(commands),
+        tokens=jnp.asarray(data["tokens"], jnp.int32),
+        weight=jnp.ones(len(every), jnp.float32),
+    )
+
+
 def cem_identity(config: cem.CEMConfig, iterations: int, seed: int) -> dict:
     return {"config": dataclasses.asdict(config), "iterations": iterations, "seed": seed}
 
@@ -139,7 +158,8 @@ class CEMRun:
     budget: Budget
     progress: bool
 
-    def train(self, iteration, start_state, agent, starts, measure, figure: str, world: str):
+    def train(self, iteration, start_state, agent, starts, measure, figure: str, world: str,
+              demos: cem.Tuples | None = None):  # fmt: skip
         t0 = time.perf_counter()
         before = measure(agent)
         eval_s = time.perf_counter() - t0
@@ -158,6 +178,7 @@ class CEMRun:
             cem_identity(self.cem_config, self.iterations, self.seed),
             self.name,
             self.progress,
+            demos=demos,
         )
         train_s = time.perf_counter() - t0
         t0 = time.perf_counter()

@@ -55,6 +55,12 @@ def employee_data(cache: dict, split: str, max_commands: int, action_length: int
     }
 
 
+def imitation_set(config: ModelsConfig, cache: dict, budget: Budget, stage_seed: int) -> dict:
+    """The train rows the imitation employee learns from (the budget's seeded subset)."""
+    train = employee_data(cache, "train", config.employee.max_commands, config.employee.max_len)
+    return select(train, subset(len(train["tokens"]), budget.employee.examples, stage_seed))
+
+
 def employee_milestones(
     config: ModelsConfig,
     dataset: Dataset,
@@ -171,8 +177,7 @@ def run(ctx, inputs, budget) -> StageOutput:
     held_seed = ctx.seed_for(NAME, keys.HELDOUT)
     max_commands = config.employee.max_commands
     part = budget.employee
-    train = employee_data(cache, "train", max_commands, config.employee.max_len)
-    train = select(train, subset(len(train["tokens"]), part.examples, stage_seed))
+    train = imitation_set(config, cache, budget, stage_seed)
     heldout = employee_data(cache, HELDOUT, max_commands, config.employee.max_len)
     heldout = select(heldout, subset(len(heldout["tokens"]), budget.eval_examples, held_seed))
     fresh = training.model.init(init_key(stage_seed))

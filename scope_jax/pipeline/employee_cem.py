@@ -10,7 +10,8 @@ from __future__ import annotations
 
 from scope_jax import keys, parallel
 from scope_jax.agents import cem
-from scope_jax.pipeline.cem_loop import CEMRun, restore_cem
+from scope_jax.pipeline.cem_loop import CEMRun, imitation_tuples, restore_cem
+from scope_jax.pipeline.employee import imitation_set
 from scope_jax.pipeline.graph import Stage, StageOutput
 from scope_jax.pipeline.setup import (
     agent_params,
@@ -49,21 +50,27 @@ def _setup(ctx, inputs, budget):
         )
     )
     held_starts = heldout_employee_starts(ctx.dataset, world, ctx.seed, budget)
-    width = rollout_width(ctx.config, train_starts.commands, held_starts.commands)
+    config = cem_config(budget, inputs)
+    demo_rows = None
+    if config.demonstration_share > 0:  # the imitation employee's own train rows
+        demo_rows = imitation_set(ctx.config, inputs["latents"], budget, ctx.seed_for("employee"))
+    more = () if demo_rows is None else (demo_rows["commands"].ids,)
+    width = rollout_width(ctx.config, train_starts.commands, held_starts.commands, *more)
     models = rollout_models(ctx.config, width)
+    demos = None if demo_rows is None else imitation_tuples(demo_rows, models.max_commands)
     init, iteration = cem.make_iteration(
         models,
         world,
         default_tokenizer().tables,
-        cem_config(budget, inputs),
+        config,
         "employee",
         mesh=parallel.current_mesh(),
     )
-    return models, train_starts, held_starts, init(inputs["employee"]), iteration
+    return models, train_starts, held_starts, init(inputs["employee"]), iteration, demos
 
 
 def run(ctx, inputs, budget) -> StageOutput:
-    models, train_starts, held_starts, start_state, iteration = _setup(ctx, inputs, budget)
+    models, train_starts, held_starts, start_state, iteration, demos = _setup(ctx, inputs, budget)
     tables, world = default_tokenizer().tables, default_world()
     agent = agent_params(
         inputs["autoencoder"],
@@ -99,7 +106,7 @@ def run(ctx, inputs, budget) -> StageOutput:
         ctx.progress,
     )
     state, metrics = loop.train(
-        iteration, start_state, agent, train_starts, measure, "subgoal_success", "ewm"
+        iteration, start_state, agent, train_starts, measure, "subgoal_success", "ewm", demos
     )
     metrics["train_starts"] = int(train_starts.goal.shape[0])
     return StageOutput(state.ema, metrics)

@@ -59,14 +59,20 @@ def manager_data(cache: dict, split: str, world, max_commands: int, length: int)
     }
 
 
+def imitation_set(config, cache: dict, world, budget, stage_seed: int) -> dict:
+    """The train rows the imitation manager learns from (the budget's seeded subset)."""
+    c = config.manager
+    train = manager_data(cache, "train", world, c.max_commands, c.max_len)
+    return select(train, subset(len(train["tokens"]), budget.manager.examples, stage_seed))
+
+
 def run(ctx, inputs, budget) -> StageOutput:
     ae, cache = inputs["autoencoder"], inputs["latents"]
     config, world = ctx.config, default_world()
     training = make_training(config.manager)
     stage_seed = ctx.seed_for(NAME)
     c, part = config.manager, budget.manager
-    train = manager_data(cache, "train", world, c.max_commands, c.max_len)
-    train = select(train, subset(len(train["tokens"]), part.examples, stage_seed))
+    train = imitation_set(config, cache, world, budget, stage_seed)
     heldout = manager_data(cache, HELDOUT, world, c.max_commands, c.max_len)
     heldout = select(
         heldout,

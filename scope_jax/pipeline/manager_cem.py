@@ -13,8 +13,9 @@ from scope_jax import keys, parallel
 from scope_jax.agents import cem
 from scope_jax.agents.rollout import held
 from scope_jax.data.subgoals import shown_to_true
-from scope_jax.pipeline.cem_loop import CEMRun, restore_cem
+from scope_jax.pipeline.cem_loop import CEMRun, imitation_tuples, restore_cem
 from scope_jax.pipeline.graph import Stage, StageOutput
+from scope_jax.pipeline.manager import imitation_set
 from scope_jax.pipeline.setup import (
     agent_params,
     rollout_models,
@@ -63,23 +64,30 @@ def _setup(ctx, inputs, budget):
     world = default_world()
     train_tasks = train_starts(ctx, world, budget)
     held_tasks = heldout_games(ctx.dataset, world, ctx.seed, budget)
+    config = cem_config(budget, inputs)
+    demo_rows = None
+    if config.demonstration_share > 0:  # the imitation manager's own train rows
+        demo_rows = imitation_set(ctx.config, inputs["latents"], world, budget,
+                                  ctx.seed_for("manager"))  # fmt: skip
+    more = () if demo_rows is None else (demo_rows["commands"].ids,)
     models = rollout_models(
-        ctx.config, rollout_width(ctx.config, train_tasks.commands, held_tasks.commands)
+        ctx.config, rollout_width(ctx.config, train_tasks.commands, held_tasks.commands, *more)
     )
+    demos = None if demo_rows is None else imitation_tuples(demo_rows, models.max_commands)
     init, iteration = cem.make_iteration(
         models,
         world,
         default_tokenizer().tables,
-        cem_config(budget, inputs),
+        config,
         "manager",
         mesh=parallel.current_mesh(),
         shown_to_true=shown_to_true(budget.decomposition, world.n_items),
     )
-    return models, train_tasks, held_tasks, init(inputs["manager"]), iteration
+    return models, train_tasks, held_tasks, init(inputs["manager"]), iteration, demos
 
 
 def run(ctx, inputs, budget) -> StageOutput:
-    models, train_tasks, held_tasks, start_state, iteration = _setup(ctx, inputs, budget)
+    models, train_tasks, held_tasks, start_state, iteration, demos = _setup(ctx, inputs, budget)
     tables, world = default_tokenizer().tables, default_world()
     agent = agent_params(
         inputs["autoencoder"],
@@ -117,7 +125,7 @@ def run(ctx, inputs, budget) -> StageOutput:
         ctx.progress,
     )
     state, metrics = loop.train(
-        iteration, start_state, agent, train_tasks, measure, "success", "mwm"
+        iteration, start_state, agent, train_tasks, measure, "success", "mwm", demos
     )
     metrics["train_tasks"] = int(train_tasks.goal.shape[0])
     return StageOutput(state.ema, metrics)
