@@ -767,3 +767,24 @@ def test_employee_rl_variants_change_only_the_employee_cem_and_link_its_inputs(t
     text = employee_rl.table({"valid-steps": row}, "run")
     assert "| valid-steps | x | 0.852 -> 0.800 | 0.300 -> 0.400 | 0.810 -> - | 0.500 " in text
     assert "| 1 / 3, 0.62 | 2.0 min |" in text
+
+
+def test_cem_data_probe_arms_and_table():
+    import cem_data_probe
+    import employee_rl
+
+    from scope_jax.presets import get_preset
+
+    assert set(cem_data_probe.SHARE) == set(cem_data_probe.ARMS)
+    assert cem_data_probe.SHARE["demos-all"] == 1.0 and cem_data_probe.SHARE["own"] == 0.0
+    budget = get_preset("cpu").budget
+    assert budget.employee_cem.cem.demonstration_share == 0.0  # the presets: the paper's CEM
+    demos = employee_rl.variant_budget(budget, "demos").employee_cem.cem
+    assert demos.demonstration_share == 1.0
+    rows = {"imitation": {"about": "no CEM", "success": 0.545},
+            "own": {"about": "preset", "heldout_before": 0.852, "heldout_after": 0.842,
+                    "ewm_first5": 0.8, "ewm_last5": 0.7, "success": 0.45,
+                    "sign_test": {"wins": 13, "losses": 32, "p_two_sided": 0.0066}}}  # fmt: skip
+    text = cem_data_probe.table(rows, "run")
+    assert "| imitation | no CEM | - | - | 0.545 | - |" in text
+    assert "| own | preset | 0.852 -> 0.842 | 0.800 / 0.700 | 0.450 | 13 / 32, 0.0066 |" in text
