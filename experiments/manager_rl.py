@@ -57,6 +57,11 @@ VARIANTS = {
                      {"replay_after": 64}, {}),
     "reached": ("a success teaches only its reached subgoals (not the proposals the "
                 "employee failed on)", {"learn_unreached_subgoals": False}, {}),
+    "demos": ("the control: the same CEM steps, every batch drawn from the imitation "
+              "manager's own train rows instead of its rollouts", {"demonstration_share": 1.0},
+              {}),
+    "demos-half": ("half of every batch from the imitation rows, half from the rollouts",
+                   {"demonstration_share": 0.5}, {}),
 }  # fmt: skip
 
 
