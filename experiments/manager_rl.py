@@ -57,6 +57,9 @@ VARIANTS = {
                      {"replay_after": 64}, {}),
     "reached": ("a success teaches only its reached subgoals (not the proposals the "
                 "employee failed on)", {"learn_unreached_subgoals": False}, {}),
+    "nll": ("the CEM step on the NLL alone, not the imitation objective (whose latent-match "
+            "term, on the policy's own sampled texts, turned the employee's CEM harmful)",
+            {"imitation_loss": False}, {}),
     "demos": ("the control: the same CEM steps, every batch drawn from the imitation "
               "manager's own train rows instead of its rollouts", {"demonstration_share": 1.0},
               {}),
