@@ -49,7 +49,12 @@ class DataSizes:
 #     the manager redraws a proposal that does not parse or is already held;
 #   * the MWM returns the start state when a subgoal is not reached;
 #   * the manager's CEM starts from Φ0 states, as the paper samples (s, g~, g, I) ∈ Φ0;
-#   * CEM fine-tunes on the imitation objective (the latent-match term included);
+#   * CEM's step is the paper's weighted NLL alone (`imitation_loss` off). The imitation
+#     objective's latent-match term, applied to the policy's own sampled texts, turned the
+#     employee's CEM harmful on cpu seed 0: held-out Φ0 subgoal success 0.852 -> 0.818 and
+#     the agent on ADaPT 0.545 -> 0.435, where the NLL alone gave 0.885 and 0.515 (26 / 10
+#     games against the former, p 0.011; experiments/results/employee_rl_cpu_seed0_e.md).
+#     The manager's CEM likewise: the paper's equation for both roles;
 #   * the EWM trains on the demonstrations' own transitions, its classes weighed to
 #     balance, its threshold calibrated on held-out ones (<= 2% valid actions rejected),
 #     and an accepted action the rules cannot apply counts as invalid (so it is retried).
@@ -58,7 +63,7 @@ class DataSizes:
 #     it went 0.379 -> 0.391 (experiments/results/manager_rl_cpu_seed0.md).
 ACTING = {"sampled_retry": True, "resample_proposals": True}
 EWM_METHOD = {"random_actions": False, "invalid_weight": "balanced", "calibrate": True}
-EMPLOYEE_CEM_METHOD = {"sampled_retry": True, "imitation_loss": True, "ewm_valid_if_applied": True}
+EMPLOYEE_CEM_METHOD = {"sampled_retry": True, "imitation_loss": False, "ewm_valid_if_applied": True}
 MANAGER_CEM_METHOD = {**EMPLOYEE_CEM_METHOD, "resample_proposals": True, "revert_unreached": True}
 
 
