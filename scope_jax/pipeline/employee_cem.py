@@ -11,6 +11,7 @@ from __future__ import annotations
 from scope_jax import keys, parallel
 from scope_jax.agents import cem
 from scope_jax.pipeline.cem_loop import CEMRun, imitation_tuples, restore_cem
+from scope_jax.pipeline.employee import NAME as IMITATION_STAGE
 from scope_jax.pipeline.employee import imitation_set
 from scope_jax.pipeline.graph import Stage, StageOutput
 from scope_jax.pipeline.setup import (
@@ -53,7 +54,9 @@ def _setup(ctx, inputs, budget):
     config = cem_config(budget, inputs)
     demo_rows = None
     if config.demonstration_share > 0:  # the imitation employee's own train rows
-        demo_rows = imitation_set(ctx.config, inputs["latents"], budget, ctx.seed_for("employee"))
+        demo_rows = imitation_set(
+            ctx.config, inputs["latents"], budget, ctx.seed_for(IMITATION_STAGE)
+        )
     more = () if demo_rows is None else (demo_rows["commands"].ids,)
     width = rollout_width(ctx.config, train_starts.commands, held_starts.commands, *more)
     models = rollout_models(ctx.config, width)

@@ -15,6 +15,7 @@ from scope_jax.agents.rollout import held
 from scope_jax.data.subgoals import shown_to_true
 from scope_jax.pipeline.cem_loop import CEMRun, imitation_tuples, restore_cem
 from scope_jax.pipeline.graph import Stage, StageOutput
+from scope_jax.pipeline.manager import NAME as IMITATION_STAGE
 from scope_jax.pipeline.manager import imitation_set
 from scope_jax.pipeline.setup import (
     agent_params,
@@ -68,7 +69,7 @@ def _setup(ctx, inputs, budget):
     demo_rows = None
     if config.demonstration_share > 0:  # the imitation manager's own train rows
         demo_rows = imitation_set(ctx.config, inputs["latents"], world, budget,
-                                  ctx.seed_for("manager"))  # fmt: skip
+                                  ctx.seed_for(IMITATION_STAGE))  # fmt: skip
     more = () if demo_rows is None else (demo_rows["commands"].ids,)
     models = rollout_models(
         ctx.config, rollout_width(ctx.config, train_tasks.commands, held_tasks.commands, *more)
