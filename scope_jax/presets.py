@@ -168,9 +168,15 @@ PRESETS: dict[str, Preset] = {
             "cpu",
             Budget(
                 **ACTING,
-                autoencoder=AutoencoderBudget(epochs=10),
+                # 6 epochs: seed 0's held-out exact match was 0.852 after epoch 6 and
+                # 0.848 after epoch 10 of the 10-epoch run; the 4 saved epochs (~10 min)
+                # pay for the employee's larger set.
+                autoencoder=AutoencoderBudget(epochs=6),
                 ewm=EWMBudget(examples=36_000, **EWM_METHOD),
-                employee=EmployeeBudget(examples=60_000),
+                # Every train Φ row (~152K): with 60K the cpu seed-0 agent scored 0.545
+                # on ADaPT, with all of them 0.670 under the same manager (37 / 12
+                # games, p 0.0005; experiments/results/employee_budget_cpu_seed0.md).
+                employee=EmployeeBudget(examples=10**9),
                 employee_cem=EmployeeCEMBudget(
                     cem=employee_cem(n_rollouts=64, batch_size=64),
                     iterations=40,
