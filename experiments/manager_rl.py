@@ -65,6 +65,11 @@ VARIANTS = {
               {}),
     "demos-half": ("half of every batch from the imitation rows, half from the rollouts",
                    {"demonstration_share": 0.5}, {}),
+    "lr1e-3": ("10x Appendix B's rate (1e-3) on the NLL alone: at 1e-4, 20 iterations changed "
+               "7 of 256 held-out outcomes; at 1e-3 under the imitation objective success "
+               "fell 0.379 -> 0.219", {"learning_rate": 1e-3}, {}),
+    "lr1e-3-longer": ("1e-3 on the NLL alone for 3x the iterations (60)",
+                      {"learning_rate": 1e-3}, {"iterations": 60}),
 }  # fmt: skip
 
 
