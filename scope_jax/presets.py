@@ -144,7 +144,8 @@ PRESETS: dict[str, Preset] = {
                 eval_starts=256,
                 autoencoder=AutoencoderBudget(epochs=8),
                 ewm=EWMBudget(examples=16_000, **EWM_METHOD),
-                employee=EmployeeBudget(examples=32_000, rollout_modes=()),
+                # every train Φ row, as the cpu preset (why: there)
+                employee=EmployeeBudget(examples=10**9, rollout_modes=()),
                 employee_cem=EmployeeCEMBudget(
                     cem=employee_cem(n_rollouts=64, batch_size=32),
                     iterations=10,
