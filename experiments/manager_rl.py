@@ -70,6 +70,12 @@ VARIANTS = {
                "fell 0.379 -> 0.219", {"learning_rate": 1e-3}, {}),
     "lr1e-3-longer": ("1e-3 on the NLL alone for 3x the iterations (60)",
                       {"learning_rate": 1e-3}, {"iterations": 60}),
+    "lr1e-3-tasks": ("1e-3 on the NLL alone, the rollouts from train tasks' empty "
+                     "inventories (as the held-out games start) instead of Φ0 states",
+                     {"learning_rate": 1e-3}, {"starts": "tasks"}),
+    "lr1e-3-demos-half": ("1e-3 on the NLL alone, half of every batch from the imitation "
+                          "manager's own train rows", {"learning_rate": 1e-3,
+                                                       "demonstration_share": 0.5}, {}),
 }  # fmt: skip
 
 
