@@ -15,10 +15,30 @@ SMALL = cem.CEMConfig(n_rollouts=3, max_steps=2, updates_per_rollout=2, batch_si
                       buffer_size=16, replay_after=8, retry=False)  # fmt: skip
 
 
+# Every trajectory a tuple source: the setting of the tests that run the employee's iteration.
+KEEP_ALL = dataclasses.replace(SMALL, keep_failed=1.0)
+
+
 @pytest.fixture(scope="module")
 def setup(tokenizer, world):
-    models, agent, starts, task_starts = small_setup(tokenizer, world, "quick", 5)
+    models, agent, starts, task_starts = small_setup(tokenizer, world, "smoke", 5)
     return models, agent, starts, task_starts, tokenizer.tables, world
+
+
+@pytest.fixture(scope="module")
+def keep_all(setup):
+    """`(init, iteration, jitted iteration)` for KEEP_ALL, made once for the module: the
+    tests that run it share one trace and one compile (the suite is compile-bound)."""
+    models, _, _, _, tables, world = setup
+    init, iteration = cem.make_iteration(models, world, tables, KEEP_ALL, "employee")
+    jitted = jax.jit(iteration)
+    # Called as `pipeline.cem_loop.run_cem` calls it (`demos` given, None), so that the
+    # tests of that loop reuse this trace too.
+    return (
+        init,
+        iteration,
+        lambda state, agent, key, starts: jitted(state, agent, key, starts, None),
+    )
 
 
 def _equal(a, b):
@@ -27,13 +47,13 @@ def _equal(a, b):
     )
 
 
-def test_one_program_equals_the_python_loop(setup):
+def test_one_program_equals_the_python_loop(setup, keep_all):
     models, agent, starts, _, tables, world = setup
-    config = dataclasses.replace(SMALL, keep_failed=1.0)  # every trajectory is a tuple source
-    init, iteration = cem.make_iteration(models, world, tables, config, "employee")
+    config = KEEP_ALL
+    init, iteration, run = keep_all
     state = init(agent.employee)
     key = jax.random.key(7)
-    new_state, metrics = jax.jit(iteration)(state, agent, key, starts)
+    new_state, metrics = run(state, agent, key, starts)
 
     # The same iteration, one episode at a time from Python, then the same learning step.
     k_pick, k_roll, k_learn = jax.random.split(key, 3)
@@ -93,21 +113,23 @@ def test_trajectory_weights_are_reciprocal_lengths():
     assert np.all(weights[2] == 0)
 
 
-def test_replay_mix_starts_after_the_threshold_and_ema_smooths(setup):
-    models, agent, starts, _, tables, world = setup
-    config = dataclasses.replace(SMALL, keep_failed=1.0, ema_tau=0.5)
-    init, iteration = cem.make_iteration(models, world, tables, config, "employee")
-    run = jax.jit(iteration)
+def test_replay_mix_starts_after_the_threshold_and_ema_smooths(setup, keep_all):
+    _, agent, starts, _, _, _ = setup
+    config = KEEP_ALL
+    init, _, run = keep_all
+    tau = config.ema_tau  # 0.1: unlike 0.5, a formula with tau and 1 - tau swapped fails
     state = init(agent.employee)
     replaying = []
     for i in range(4):
         previous = state
         state, metrics = run(state, agent, jax.random.key(10 + i), starts)
         replaying.append(bool(metrics["replaying"]))
-        # ema = 0.5 * old ema + 0.5 * new params, leaf by leaf.
+        # ema = (1 - tau) * old ema + tau * new params, leaf by leaf.
         leaf = lambda t: jax.tree.leaves(t)[0]  # noqa: E731
         np.testing.assert_allclose(
-            leaf(state.ema), 0.5 * leaf(previous.ema) + 0.5 * leaf(state.params), rtol=1e-6
+            leaf(state.ema),
+            (1 - tau) * leaf(previous.ema) + tau * leaf(state.params),
+            rtol=1e-6,
         )
     filled = int(state.filled)
     assert filled == min(16, filled) and filled >= config.replay_after
@@ -162,13 +184,12 @@ def test_bad_config_names_the_field():
         cem.make_iteration(None, None, None, SMALL, "boss")
 
 
-def test_an_interrupted_cem_run_resumes_bit_for_bit(setup, tmp_path, tokenizer):
+def test_an_interrupted_cem_run_resumes_bit_for_bit(setup, keep_all, tmp_path, tokenizer):
     """3 iterations straight == 1 iteration, a crash, then a resumed run to 3."""
     from scope_jax.pipeline.cem_loop import run_cem
 
-    models, agent, starts, _, tables, world = setup
-    config = dataclasses.replace(SMALL, keep_failed=1.0)
-    init, iteration = cem.make_iteration(models, world, tables, config, "employee")
+    models, agent, starts, _, _, _ = setup
+    init, iteration, _ = keep_all
     identity = {"test": 1}
 
     def run(folder, iterations, crash_after=None):
@@ -193,8 +214,9 @@ def test_an_interrupted_cem_run_resumes_bit_for_bit(setup, tmp_path, tokenizer):
                    progress=False)  # fmt: skip
 
 
-def test_a_stop_request_ends_cem_between_iterations_and_resumes_bit_for_bit(setup, tmp_path,
-                                                                           tokenizer):  # fmt: skip
+def test_a_stop_request_ends_cem_between_iterations_and_resumes_bit_for_bit(
+    setup, keep_all, tmp_path, tokenizer
+):
     """Ctrl-C's flag (`interrupts.request`) after iteration 1 of 3, checkpoints every 2: the
     loop checkpoints iteration 1 (not on the schedule) and stops; resumed, it ends as the
     uninterrupted run does."""
@@ -202,9 +224,8 @@ def test_a_stop_request_ends_cem_between_iterations_and_resumes_bit_for_bit(setu
     from scope_jax.pipeline.cem_loop import run_cem
     from scope_jax.training.checkpoint import checkpoint_steps
 
-    models, agent, starts, _, tables, world = setup
-    config = dataclasses.replace(SMALL, keep_failed=1.0)
-    init, iteration = cem.make_iteration(models, world, tables, config, "employee")
+    models, agent, starts, _, _, _ = setup
+    init, iteration, _ = keep_all
 
     def run(folder, hook=None):
         return run_cem(str(folder), iteration, init(agent.employee), agent, starts, 3,
