@@ -31,14 +31,7 @@ def keep_all(setup):
     tests that run it share one trace and one compile (the suite is compile-bound)."""
     models, _, _, _, tables, world = setup
     init, iteration = cem.make_iteration(models, world, tables, KEEP_ALL, "employee")
-    jitted = jax.jit(iteration)
-    # Called as `pipeline.cem_loop.run_cem` calls it (`demos` given, None), so that the
-    # tests of that loop reuse this trace too.
-    return (
-        init,
-        iteration,
-        lambda state, agent, key, starts: jitted(state, agent, key, starts, None),
-    )
+    return init, iteration, jax.jit(iteration)
 
 
 def _equal(a, b):
