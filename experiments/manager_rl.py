@@ -76,6 +76,16 @@ VARIANTS = {
     "lr1e-3-demos-half": ("1e-3 on the NLL alone, half of every batch from the imitation "
                           "manager's own train rows", {"learning_rate": 1e-3,
                                                        "demonstration_share": 0.5}, {}),
+    "lr1e-3-demos": ("the control at 1e-3: the same CEM steps, every batch from the imitation "
+                     "manager's own train rows (does the step itself harm, or the rollouts' "
+                     "tuples?)", {"learning_rate": 1e-3, "demonstration_share": 1.0}, {}),
+    "lr1e-3-true-env": ("1e-3 with the rollouts in the true env's rules instead of the MWM "
+                        "(a diagnostic, not the method: does the CEM harm where its world "
+                        "is right?)", {"learning_rate": 1e-3, "world_model": "true_env"}, {}),
+    "lr1e-3-tasks-demos-half": ("1e-3, empty-inventory starts and half of every batch from "
+                                "the imitation rows (the two that each removed part of the "
+                                "harm)", {"learning_rate": 1e-3, "demonstration_share": 0.5},
+                                {"starts": "tasks"}),
 }  # fmt: skip
 
 
