@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from scope_jax import interrupts, parallel
+from scope_jax import interrupts, keys, parallel
 from scope_jax.agents import cem
 from scope_jax.pipeline.budget import Budget
 from scope_jax.text.tokenizer import default_tokenizer
@@ -157,6 +157,14 @@ class CEMRun:
     cem_config: cem.CEMConfig
     budget: Budget
     progress: bool
+
+    @classmethod
+    def for_stage(cls, ctx, name: str, role: str, iterations: int, policy_config,
+                  cem_config: cem.CEMConfig, budget: Budget) -> CEMRun:  # fmt: skip
+        """The loop of stage `name` in the run `ctx`: its folder, seed and iteration key."""
+        return cls(name, role, ctx.folder(name), iterations, ctx.seed_for(name),
+                   ctx.key_for(name, keys.CEM_ITERATIONS), policy_config, cem_config, budget,
+                   ctx.progress)  # fmt: skip
 
     def train(self, iteration, start_state, agent, starts, measure, figure: str, world: str,
               demos: cem.Tuples | None = None):  # fmt: skip

@@ -95,19 +95,8 @@ def run(ctx, inputs, budget) -> StageOutput:
             budget.sampled_retry,
         )
 
-    part = budget.employee_cem
-    loop = CEMRun(
-        NAME,
-        "employee",
-        ctx.folder(NAME),
-        part.iterations,
-        ctx.seed_for(NAME),
-        ctx.key_for(NAME, keys.CEM_ITERATIONS),
-        ctx.config.employee,
-        cem_config(budget, inputs),
-        budget,
-        ctx.progress,
-    )
+    loop = CEMRun.for_stage(ctx, NAME, "employee", budget.employee_cem.iterations,
+                            ctx.config.employee, cem_config(budget, inputs), budget)  # fmt: skip
     state, metrics = loop.train(
         iteration, start_state, agent, train_starts, measure, "subgoal_success", "ewm", demos
     )

@@ -113,18 +113,8 @@ def run(ctx, inputs, budget) -> StageOutput:
             "mwm_minus_true_env": mwm - true_env["success"],
         }
 
-    loop = CEMRun(
-        NAME,
-        "manager",
-        ctx.folder(NAME),
-        budget.manager_cem.iterations,
-        ctx.seed_for(NAME),
-        ctx.key_for(NAME, keys.CEM_ITERATIONS),
-        ctx.config.manager,
-        cem_config(budget, inputs),
-        budget,
-        ctx.progress,
-    )
+    loop = CEMRun.for_stage(ctx, NAME, "manager", budget.manager_cem.iterations,
+                            ctx.config.manager, cem_config(budget, inputs), budget)  # fmt: skip
     state, metrics = loop.train(
         iteration, start_state, agent, train_tasks, measure, "success", "mwm", demos
     )
