@@ -16,6 +16,7 @@ import figures  # noqa: E402
 import manager_rl  # noqa: E402
 import ppo_flat  # noqa: E402
 import readme_tables  # noqa: E402
+import seeds  # noqa: E402
 import subgoal_quality  # noqa: E402
 import table1  # noqa: E402
 
@@ -788,3 +789,72 @@ def test_cem_data_probe_arms_and_table():
     text = cem_data_probe.table(rows, "run")
     assert "| imitation | no CEM | - | - | 0.545 | - |" in text
     assert "| own | preset | 0.852 -> 0.842 | 0.800 / 0.700 | 0.450 | 13 / 32, 0.0066 |" in text
+
+
+# -- seeds.py: one preset's whole runs over seeds ---------------------------------------------
+
+
+def _seed_run_file(results, seed, test, adapt, gain, made_by=CLEAN, preset=None):
+    """A hand-made `run_preset.py` result file (no run folder: the bootstrap is not run)."""
+    by_length = {length: {"games": 10, "success": test} for length in seeds.PLAN_LENGTHS}
+    random_by_length = {length: {"games": 10, "success": 0.1} for length in seeds.PLAN_LENGTHS}
+
+    def one_set(rate):
+        return {"success": rate, "random_agent": {"success": 0.2, "solved": _solved(0.2),
+                                                  "success_by_plan_length": random_by_length},
+                "report": {"invalid": {"invalid_per_attempt": 0.5, "invalid_per_decision": 0.4},
+                           "success_by_plan_length": by_length}}  # fmt: skip
+
+    before = _solved(0.5)
+    after = _solved(0.5 + gain)
+    stages = {
+        "evaluation": {"sets": {"test": one_set(test), "adapt": one_set(adapt)}},
+        "manager_cem": {"success_gain": gain, "heldout_true_env_before": {
+            "success": 0.5, "solved": before, "mwm_success": 0.45, "mwm_minus_true_env": -0.05},
+            "heldout_true_env_after": {"success": 0.5 + gain, "solved": after}},
+        "employee_cem": {"heldout_true_env_before": {"subgoal_success": 0.8},
+                         "heldout_true_env_after": {"subgoal_success": 0.81}},
+    }  # fmt: skip
+    record = {"run": {"preset": "cpu", "subgoals": "llm", "seed": seed}, "stages": stages,
+              "preset": preset or {"name": "cpu"}, "provenance": made_by}  # fmt: skip
+    data = {"command": "hand-made", "out": None, "results": record,
+            "timings": {"total_this_call": 60.0 * (50 + seed)}}  # fmt: skip
+    with open(seeds.run_file(str(results), "cpu", "llm", seed), "w") as fp:
+        json.dump(data, fp)
+
+
+def test_seeds_table_gives_the_sample_std_and_judges_each_target(tmp_path):
+    _seed_run_file(tmp_path, 0, 0.60, 0.70, 0.06)
+    _seed_run_file(tmp_path, 1, 0.50, 0.66, 0.02)
+    assert seeds.main(["--seeds", "0", "1", "--results", str(tmp_path)]) == 0
+    data = json.loads((tmp_path / "seeds_cpu_llm.json").read_text())
+    test = data["summary"]["test"]["success"]
+    assert test["n"] == 2 and test["mean"] == pytest.approx(0.55)
+    assert test["std"] == pytest.approx(np.std([0.60, 0.50], ddof=1))
+    assert data["summary"]["wall_min"]["values"] == [50.0, 51.0]
+    met = {t["target"]: t["met"] for t in data["targets"]}
+    assert met["SCOPE >= 0.56 on test, mean of the seeds"] is False  # 0.55
+    assert met["SCOPE >= 0.56 on adapt, mean of the seeds"] is True  # 0.68
+    assert not any(v for k, v in met.items() if k.startswith("manager CEM"))  # seed 1: +0.02
+    assert any(v for k, v in met.items() if k.startswith("MWM"))  # |-0.05| <= 0.05
+    sign = data["per_seed"]["0"]["manager_cem"]["sign_test"]
+    assert (sign["wins"], sign["losses"]) == (6, 0)  # 0.50 -> 0.56 of 100 nested games
+    assert data["beats_random"] == {"test": None, "adapt": None}  # no run folders
+    md = (tmp_path / "seeds_cpu_llm.md").read_text()
+    assert "| mean ± std (n=2) | 0.550 ± 0.071 |" in md and "not tested" in md
+
+
+def test_seeds_table_refuses_mixed_commits_other_presets_and_missing_seeds(tmp_path, capsys):
+    _seed_run_file(tmp_path, 0, 0.6, 0.7, 0.0)
+    _seed_run_file(tmp_path, 1, 0.6, 0.7, 0.0, made_by={"commit": "beef" * 10, "dirty": False})
+    argv = ["--seeds", "0", "1", "--results", str(tmp_path)]
+    assert seeds.main(argv) == 2
+    assert "seed 1: " + "beef" * 10 in capsys.readouterr().err
+    assert seeds.main([*argv, "--allow-mixed-commits"]) == 0
+    assert json.loads((tmp_path / "seeds_cpu_llm.json").read_text())["mixed_commits"] is True
+    _seed_run_file(tmp_path, 1, 0.6, 0.7, 0.0, preset={"name": "cpu", "other": 1})
+    assert seeds.main(argv) == 2
+    assert "seeds [1] ran under another preset" in capsys.readouterr().err
+    assert seeds.main(["--seeds", "0", "2", "--results", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "run_cpu_llm_seed2.json" in err and "--seed 2" in err
