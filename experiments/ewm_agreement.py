@@ -111,6 +111,10 @@ def main(argv=None) -> int:
         help="acceptance thresholds (EWM logits); default: 0 and the run's calibrated one",
     )
     parser.add_argument("--results", default=RESULTS)
+    parser.add_argument("--tag", default="", help="appended to the result files' name "
+                        "(ewm_agreement_<preset>_seed<k>_<tag>.*), so that a measurement on "
+                        "another run of the same seed does not write over an earlier "
+                        "one")  # fmt: skip
     args = parser.parse_args(argv)
     from scope_jax.data.storage import load_dataset
     from scope_jax.pipeline.employee import employee_milestones
@@ -176,6 +180,7 @@ def main(argv=None) -> int:
     }
     os.makedirs(args.results, exist_ok=True)
     stem = os.path.join(args.results, f"ewm_agreement_{run['preset']}_seed{run['seed']}")
+    stem += f"_{args.tag}" if args.tag else ""
     with open(stem + ".json", "w") as fp:
         json.dump(data, fp, indent=2, sort_keys=True)
         fp.write("\n")
