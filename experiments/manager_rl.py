@@ -79,6 +79,10 @@ VARIANTS = {
     "lr1e-3-demos": ("the control at 1e-3: the same CEM steps, every batch from the imitation "
                      "manager's own train rows (does the step itself harm, or the rollouts' "
                      "tuples?)", {"learning_rate": 1e-3, "demonstration_share": 1.0}, {}),
+    "lr1e-3-reached": ("1e-3, a success teaching only its reached subgoals: under the MWM's "
+                       "revert about half of a success's proposals failed and left the state "
+                       "as it was, and the default learns them too", {"learning_rate": 1e-3,
+                       "learn_unreached_subgoals": False}, {}),
     "lr1e-3-true-env": ("1e-3 with the rollouts in the true env's rules instead of the MWM "
                         "(a diagnostic, not the method: does the CEM harm where its world "
                         "is right?)", {"learning_rate": 1e-3, "world_model": "true_env"}, {}),
