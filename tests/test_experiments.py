@@ -858,3 +858,62 @@ def test_seeds_table_refuses_mixed_commits_other_presets_and_missing_seeds(tmp_p
     assert seeds.main(["--seeds", "0", "2", "--results", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "run_cpu_llm_seed2.json" in err and "--seed 2" in err
+
+
+# -- acting.py: the evaluation redone with other acting options --------------------------------
+
+
+def _evaluation_result(folder, test_solved, adapt_solved, repeated):
+    os.makedirs(os.path.join(folder, "evaluation"), exist_ok=True)
+    sets = {}
+    for name, solved in (("test", test_solved), ("adapt", adapt_solved)):
+        sets[name] = {"success": solved.count("1") / len(solved), "subgoals_per_game": 5.0,
+                      "random_agent": {"success": 0.25},
+                      "report": {"invalid": {"invalid_per_decision": 0.5},
+                                 "proposals": {"repeated_share": repeated},
+                                 "success_by_plan_length": {"3-4": {"games": 4, "success": 0.5},
+                                                            "17+": {"games": 0,
+                                                                    "success": None}}}}  # fmt: skip
+        with open(common.games_file(folder, name), "w") as fp:
+            fp.writelines(json.dumps({"game": g, "success": c == "1"}) + "\n"
+                          for g, c in enumerate(solved))  # fmt: skip
+    with open(os.path.join(folder, "evaluation", "result.json"), "w") as fp:
+        json.dump({"metrics": {"sets": sets}}, fp)
+
+
+def test_acting_redoes_only_the_evaluation_with_the_option_and_pairs_games(tmp_path, monkeypatch):
+    import acting
+
+    base = tmp_path / "run"
+    for part in ("data", "autoencoder", "manager_cem"):
+        (base / part).mkdir(parents=True)
+    (base / "run.json").write_text(json.dumps({"preset": "smoke", "seed": 0, "subgoals": "llm"}))
+    _evaluation_result(str(base), "0101", "0011", 0.4)
+    import scope_jax.data.storage as storage
+    import scope_jax.pipeline.stages as stages
+
+    redone = []
+
+    def fake_run_stages(models, dataset, out, seed, budget, wanted, progress=True):
+        redone.append((out, budget.resample_repeats, budget.sampled_retry, wanted))
+        _evaluation_result(out, "1101", "0011", 0.1)
+
+    monkeypatch.setattr(storage, "load_dataset", lambda path: None)
+    monkeypatch.setattr(stages, "run_stages", fake_run_stages)
+    results = tmp_path / "results"
+    argv = ["--run", str(base), "--variants", "resample-repeats", "--results", str(results),
+            "--quiet"]  # fmt: skip
+    assert acting.main(argv) == 0
+    from scope_jax.pipeline.run import run_budget
+
+    out = str(base) + "-act-resample-repeats"
+    assert redone == [(out, True, run_budget("smoke", "llm").sampled_retry, ("evaluation",))]
+    assert os.path.islink(os.path.join(out, "manager_cem"))
+    assert not os.path.islink(os.path.join(out, "evaluation"))  # redone there, not linked
+    data = json.loads((results / "acting_smoke_seed0.json").read_text())
+    test = data["variants"]["resample-repeats"]["sets"]["test"]
+    assert (test["sign_test"]["wins"], test["sign_test"]["losses"]) == (1, 0)
+    assert data["variants"]["resample-repeats"]["sets"]["adapt"]["sign_test"]["wins"] == 0
+    assert test["by_plan_length"] == {"3-4": 0.5}  # a length with no games is left out
+    md = (results / "acting_smoke_seed0.md").read_text()
+    assert "| resample-repeats |" in md and "| test | 0.750 (0.250) | 1 / 0, 1 |" in md

@@ -118,6 +118,41 @@ def test_an_already_held_proposal_is_resampled_only_when_asked(world, tokenizer,
                                 resample_proposals=True)  # fmt: skip
 
 
+def test_a_proposal_repeating_a_stalled_one_is_resampled_only_when_asked(world, tokenizer,
+                                                                        stick):  # fmt: skip
+    task, ids, get_log, craft_planks = stick
+    start = core.reset(world, task)  # empty: crafting planks fails, getting a log works
+    stick_goal = jnp.zeros(world.n_items, jnp.int32).at[ids["stick"]].set(1)
+    planks = jnp.zeros(world.n_items, jnp.int32).at[ids["oak_planks"]].set(4)
+    greedy = _manager(world, stick_goal, deterministic=True, sampler=_manager(world, planks))
+
+    def run(action, repeats):
+        employee = _scripted(tokenizer.tables, action)
+        return jax.jit(lambda k: rollout.manager_rollout(
+            k, greedy, employee, rollout.env_transition(world), start, budget=3,
+            employee_steps=1, resample_repeats=repeats))(jax.random.key(0))  # fmt: skip
+
+    proposed = lambda trace: np.asarray(trace.tokens[:, 0]).tolist()  # noqa: E731
+    stick_token, planks_token = int(stick_goal.argmax()) + 5, int(planks.argmax()) + 5
+    # Default: the stick the employee cannot make is proposed to the end of the budget.
+    default = run(craft_planks, False)
+    assert proposed(default) == [stick_token] * 3 and not np.asarray(default.resampled).any()
+    # Redrawn: the second stick repeats the first, which stalled (nothing changed), so the
+    # sampler's planks replace it; the third stick no longer repeats the last (planks).
+    redrawn = run(craft_planks, True)
+    assert proposed(redrawn) == [stick_token, planks_token, stick_token]
+    assert np.asarray(redrawn.resampled).tolist() == [False, True, False]
+    # An unreached subgoal whose episode changed the inventory (a log got) is no stall.
+    progressing = run(get_log, True)
+    assert not np.asarray(progressing.reached).any()
+    assert not np.asarray(progressing.resampled).any()
+    with pytest.raises(ValueError, match="resample_repeats: the deterministic manager"):
+        rollout.manager_rollout(jax.random.key(0), _manager(world, planks, deterministic=True),
+                                _scripted(tokenizer.tables, get_log),
+                                rollout.env_transition(world), start, budget=1,
+                                resample_repeats=True)  # fmt: skip
+
+
 # -- 2. The MWM's revert ---------------------------------------------------------------
 
 

@@ -367,6 +367,7 @@ def manager_rollout(
     resample_proposals: bool = False,
     revert_unreached: bool = False,
     prev_state: EnvState | None = None,
+    resample_repeats: bool = False,
 ) -> ManagerTrace:
     """Manager proposes, employee acts, until the goal item is held or `budget` subgoals
     have been proposed. With the true env as `transition` this is the hierarchical
@@ -380,7 +381,10 @@ def manager_rollout(
     `sampled_retry`: passed to each employee episode. `resample_proposals`: a proposal
     that is unparseable or whose true subgoal is already held is replaced by one drawn
     afresh (from `manager.sampler` when the manager is deterministic); the replacement is
-    kept whatever it is. `revert_unreached`: an episode that does not reach its subgoal
+    kept whatever it is. `resample_repeats`: likewise for a proposal whose true subgoal is
+    the one the previous episode failed to reach while leaving the inventory as it was (a
+    greedy manager shown the same view proposes the same subgoal again, to the end of the
+    budget). `revert_unreached`: an episode that does not reach its subgoal
     returns the state it started from (the MWM); its env steps still count. `prev_state`:
     the state before `state` (default `state`), what the first view shows as s_{t-1}."""
     manager = as_manager(manager)
@@ -388,17 +392,19 @@ def manager_rollout(
     scripted = proposals is not None
     if not scripted:
         proposals = jnp.zeros((budget, 0), jnp.int32)
-    if resample_proposals:
+    redraw = resample_proposals or resample_repeats
+    if redraw:
+        option = "resample_proposals" if resample_proposals else "resample_repeats"
         if scripted:
-            raise ValueError("resample_proposals: a fixed proposal sequence cannot be resampled")
+            raise ValueError(f"{option}: a fixed proposal sequence cannot be resampled")
         resampler = manager.sampler if manager.deterministic else manager
         if resampler is None:
-            raise ValueError("resample_proposals: the deterministic manager has no sampler "
+            raise ValueError(f"{option}: the deterministic manager has no sampler "
                              "(Manager.sampler) to draw a second proposal from")  # fmt: skip
 
     def body(carry, step_input):
         key, fixed = step_input
-        prev, current, done, steps, invalid = carry
+        prev, current, done, steps, invalid, stuck = carry
         k_manager, k_employee = jax.random.split(key)
         view = AgentView(
             counts=held(current),
@@ -413,8 +419,12 @@ def manager_rollout(
                 tokens, seen, true, ok = manager(k_manager, view, fixed)
             else:
                 tokens, seen, true, ok = manager(k_manager, view)
-            if resample_proposals:
-                bad = ~ok | f_sg(held(current), true)
+            if redraw:
+                bad = jnp.bool_(False)
+                if resample_proposals:
+                    bad = ~ok | f_sg(held(current), true)
+                if resample_repeats:  # `stuck`: -1 where the last episode did not stall
+                    bad = bad | (ok & jnp.all(true == stuck))
                 # A key of its own, so the first proposal's draw is the default's.
                 again = resampler(jax.random.fold_in(k_manager, 1), view)
                 pick = lambda a, b: jnp.where(bad, b, a)  # noqa: E731
@@ -426,7 +436,7 @@ def manager_rollout(
                 k_employee, employee, transition, current, prev, seen, true,
                 employee_steps, retry, skip_done, sampled_retry=sampled_retry,
             )  # fmt: skip
-            return tokens, ok, ok & f_sg(held(current), true), bad, trace
+            return tokens, ok, ok & f_sg(held(current), true), bad, true, trace
 
         def idle(view, current, prev):
             # The goal is held: no proposal, no employee episode (skipped for one game).
@@ -434,9 +444,10 @@ def manager_rollout(
             return jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
 
         if skip_done:
-            tokens, ok, already, bad, trace = jax.lax.cond(done, idle, live, view, current, prev)
+            tokens, ok, already, bad, true, trace = jax.lax.cond(done, idle, live, view, current,
+                                                                 prev)  # fmt: skip
         else:
-            tokens, ok, already, bad, trace = live(view, current, prev)
+            tokens, ok, already, bad, true, trace = live(view, current, prev)
         active = ~done
         ok = ok & active
         tokens = jnp.where(active, tokens, 0)
@@ -447,21 +458,24 @@ def manager_rollout(
         new_prev = jax.tree.map(keep, trace.final_prev, prev)
         reached = executed & trace.reached
         holds_goal = held(new_current)[goal] > 0
+        stalled = executed & ~trace.reached & jnp.all(held(new_current) == held(current))
         carry = (
             new_prev,
             new_current,
             done | holds_goal,
             steps + jnp.where(executed, trace.steps, 0),
             invalid + jnp.where(executed, trace.invalid, 0),
+            jnp.where(stalled, true, -1).astype(stuck.dtype),
         )
         steps_taken = trace.active & executed
         episode = (trace.tokens, trace.valid, trace.retried & steps_taken, steps_taken)
         return carry, (view, tokens, ok, reached, active, episode, already & active, bad & active)
 
     start_done = held(state)[goal] > 0
+    never = jnp.full(state.counts.shape, -1, jnp.int32)  # no stalled subgoal yet
     init = (state if prev_state is None else prev_state, state, start_done, jnp.int32(0),
-            jnp.int32(0))  # fmt: skip
-    (_, final, done, steps, invalid), outputs = jax.lax.scan(
+            jnp.int32(0), never)  # fmt: skip
+    (_, final, done, steps, invalid, _), outputs = jax.lax.scan(
         body, init, (jax.random.split(key, budget), proposals[:budget])
     )
     views, tokens, ok, reached, active, episode, already, resampled = outputs

@@ -70,12 +70,14 @@ def agent_evaluate(
     decomposition: str = "llm",
     sampled_retry: bool = False,
     resample_proposals: bool = False,
+    resample_repeats: bool = False,
 ):
     """Jitted `evaluate(agent, key, task) -> ManagerTrace`: greedy manager and employee in
     the true env. The agent's parameters are an argument, so evaluating other parameters
     of the same shapes (before / after a stage) reuses the compiled program.  Under a
     remap-p `decomposition` the manager's proposals are unmapped for the completion check.
-    `sampled_retry`, `resample_proposals`: as in `rollout.manager_rollout`."""
+    `sampled_retry`, `resample_proposals`, `resample_repeats`: as in
+    `rollout.manager_rollout`."""
     mapping = shown_to_true(decomposition, world.n_items)
 
     def evaluate(agent, key, task):
@@ -87,6 +89,7 @@ def agent_evaluate(
             employee_steps,
             sampled_retry=sampled_retry,
             resample_proposals=resample_proposals,
+            resample_repeats=resample_repeats,
         )
         return run(key, task)
 

@@ -23,13 +23,14 @@ from scope_jax.world.compiled import World
 
 def make_evaluate(world: World, manager, employee, budget: int = 10, employee_steps: int = 8,
                   retry: bool = True, *, sampled_retry: bool = False,
-                  resample_proposals: bool = False):  # fmt: skip
+                  resample_proposals: bool = False, resample_repeats: bool = False):  # fmt: skip
     """`evaluate(key, tasks, proposals=None) -> ManagerTrace` batched over the tasks'
     leading axis.  With `proposals` ([B, budget, I]) no manager decides: the employee is
     guided by a fixed subgoal sequence per game and `manager` is
     `policies.fixed_sequence_manager` (`rollout.manager_rollout(proposals=...)`).
-    `sampled_retry`, `resample_proposals`: as in `rollout.manager_rollout` (the second
-    only with a deciding manager). The true env keeps the state an episode reached."""
+    `sampled_retry`, `resample_proposals`, `resample_repeats`: as in
+    `rollout.manager_rollout` (the last two only with a deciding manager). The true env
+    keeps the state an episode reached."""
     transition = rollout.env_transition(world)
 
     def one(key, task: Task, proposals=None, skip_done: bool = False):
@@ -38,6 +39,7 @@ def make_evaluate(world: World, manager, employee, budget: int = 10, employee_st
             budget, employee_steps, retry, skip_done, proposals,
             sampled_retry=sampled_retry,
             resample_proposals=resample_proposals and proposals is None,
+            resample_repeats=resample_repeats and proposals is None,
         )  # fmt: skip
 
     def evaluate(key, tasks: Task, proposals=None):

@@ -117,9 +117,11 @@ class Budget:
     # models take the same from their `CEMConfig`): after a failed greedy action, retry
     # with a sampled one (App. B's one retry per failed step; otherwise a greedy agent's
     # retry repeats the same action, so it is skipped); redraw a manager proposal that is
-    # unparseable or already held.
+    # unparseable or already held; redraw one that repeats the subgoal the last episode
+    # failed on without changing the inventory (not the paper's: a measured option).
     sampled_retry: bool = False
     resample_proposals: bool = False
+    resample_repeats: bool = False
     # How often resumable checkpoints are written: in no identity, since it does not
     # change what a stage computes.
     checkpoint_every: int = 200  # training steps
@@ -143,7 +145,8 @@ UNTRACKED_FIELDS = ("checkpoint_every", "cem_checkpoint_every")
 
 def acting(budget: Budget) -> dict:
     """How the agent acts in the true env (`agent_evaluate`'s keyword arguments)."""
-    return {"sampled_retry": budget.sampled_retry, "resample_proposals": budget.resample_proposals}
+    return {"sampled_retry": budget.sampled_retry, "resample_proposals": budget.resample_proposals,
+            "resample_repeats": budget.resample_repeats}  # fmt: skip
 
 
 def jsonable(value, identity: bool = False):
