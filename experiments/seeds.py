@@ -223,8 +223,8 @@ def table(preset, subgoals, rows, summary, tests, goals, commits, meta) -> str:
         f"after {_s(s['employee_cem']['after'])} | {_s(s['wall_min'], '{:.1f}')} min |"
     )
     lines += ["", "Success by the planner's plan length (mean ± std over the "
-              f"{len(seeds)} seeds), the agent / the random agent at the same budget (games: seed "
-              f"{seeds[0]}'s count):", "",
+              f"{len(seeds)} seeds), the agent / the random agent at the same budget (games: "
+              "over all the seeds; each seed has its own test split):", "",
               "| set | " + " | ".join(PLAN_LENGTHS) + " |",
               "|---|" + "---|" * len(PLAN_LENGTHS)]  # fmt: skip
     for name in SETS:
@@ -232,7 +232,8 @@ def table(preset, subgoals, rows, summary, tests, goals, commits, meta) -> str:
         for length in PLAN_LENGTHS:
             b = s[name]["by_plan_length"][length]
             games = [rows[k][name]["by_plan_length"][length]["games"] for k in seeds]
-            cells.append(f"{_s(b['success'])} / {_s(b['random'])} ({games[0]} games)")
+            total = "-" if None in games else sum(games)
+            cells.append(f"{_s(b['success'])} / {_s(b['random'])} ({total} games)")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     lines += ["", "The agent beats the random agent (per set, pooled over the seeds):", ""]
     for name in SETS:
