@@ -83,6 +83,11 @@ VARIANTS = {
                        "revert about half of a success's proposals failed and left the state "
                        "as it was, and the default learns them too", {"learning_rate": 1e-3,
                        "learn_unreached_subgoals": False}, {}),
+    "gate-off": ("the EWM's network accepting every action, the preset's rate: the MWM is "
+                 "the strict symbolic step alone (which meets the EWM target where the "
+                 "calibrated gate rejects 9% of valid actions)", {"ewm_gate": False}, {}),
+    "lr1e-3-gate-off": ("1e-3 with the EWM's gate off", {"learning_rate": 1e-3,
+                                                         "ewm_gate": False}, {}),
     "lr1e-3-true-env": ("1e-3 with the rollouts in the true env's rules instead of the MWM "
                         "(a diagnostic, not the method: does the CEM harm where its world "
                         "is right?)", {"learning_rate": 1e-3, "world_model": "true_env"}, {}),

@@ -286,17 +286,24 @@ def test_the_true_env_world_model_applies_what_the_ewm_rejects(small, world, sti
     models, agent, _, _, tables = small
     task, ids, get_log, _ = stick
     state = core.reset(world, task.replace(commands=task.commands[:16]))
-    tokens = render_action(tables, get_log, models.length)
 
-    def step(world_model):
-        config = cem.CEMConfig(ewm_threshold=1e9, world_model=world_model)  # rejects all
+    def step(world_model, gate=True, action=get_log):
+        config = cem.CEMConfig(ewm_threshold=1e9, world_model=world_model,  # rejects all
+                               ewm_gate=gate, ewm_valid_if_applied=True)  # fmt: skip
         transition = cem.world_transition(models, agent, world, tables, config)
-        return jax.jit(transition)(jax.random.key(0), state, state, get_log, tokens)
+        tokens = render_action(tables, action, models.length)
+        return jax.jit(transition)(jax.random.key(0), state, state, action, tokens)
 
     new, valid = step("learned")
     assert not bool(valid) and int(new.counts[ids["oak_logs"]]) == 0
     new, valid = step("true_env")
     assert bool(valid) and int(new.counts[ids["oak_logs"]]) == 1
+    # The gate off: the network's verdict is ignored and the strict rules decide, so the
+    # get is applied and a craft without its ingredients is still invalid.
+    new, valid = step("learned", gate=False)
+    assert bool(valid) and int(new.counts[ids["oak_logs"]]) == 1
+    _, valid = step("learned", gate=False, action=stick[3])  # planks from no logs
+    assert not bool(valid)
     with pytest.raises(ValueError, match="world_model"):
         cem.CEMConfig(world_model="dreams")
 

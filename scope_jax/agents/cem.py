@@ -42,7 +42,8 @@ numbers of the defaults are those from before the options existed); see
     policy was pretrained on, `training.steps.policy_loss`, latent-match term included,
     its target the autoencoder's latent of the tuple's tokens, as in imitation);
   * `ewm_threshold`, `ewm_valid_if_applied`: the EWM's acceptance (`policies.
-    ewm_transition`);
+    ewm_transition`); `ewm_gate` off: the network accepts everything (the strict
+    symbolic step alone);
   * `learn_invalid_steps` (employee) / `learn_unreached_subgoals` (manager): off, a
     success's steps whose action was invalid (whose subgoal was not reached) get no
     weight, and the success's 1/|traj| counts the other steps only;
@@ -113,6 +114,11 @@ class CEMConfig:
     # iteration) instead of its own rollouts: a measured regulariser, not the paper's
     # method (0, the default, is its CEM: the rollouts' tuples alone).
     demonstration_share: float = dataclasses.field(default=0.0, metadata=_ADDED_LATER)
+    # False: the EWM's network accepts every action, so the world model is its strict
+    # symbolic step alone. Measured on cpu seed 0, that step meets the EWM target on the
+    # sampled employee's actions (0.986 accurate, 1.7% of valid ones rejected) where the
+    # calibrated gate gives 0.928 / 9.0%: the network, ANDed with the rules, only rejects.
+    ewm_gate: bool = dataclasses.field(default=True, metadata=_ADDED_LATER)
 
     def __post_init__(self):
         checks = {
@@ -340,7 +346,8 @@ def world_transition(models, agent, world, tables, config: CEMConfig) -> rollout
     true env's rules under `world_model="true_env"`."""
     if config.world_model == "true_env":
         return rollout.env_transition(world)
-    return policies.ewm_transition(models, agent, world, tables, config.ewm_threshold,
+    threshold = config.ewm_threshold if config.ewm_gate else -jnp.inf
+    return policies.ewm_transition(models, agent, world, tables, threshold,
                                    config.ewm_valid_if_applied)  # fmt: skip
 
 
