@@ -24,6 +24,8 @@ import time
 import common
 from common import RESULTS, RefusedError, spread
 
+from scope_jax.pipeline.run import nested_get as _get
+
 SETS = ("test", "adapt")
 PLAN_LENGTHS = ("3-4", "5-8", "9-16", "17+")
 PAPER_SCOPE = 0.56  # the paper's SCOPE (Table 1)
@@ -68,14 +70,6 @@ def one_preset(runs: dict[int, dict], allow: bool) -> dict:
                            f"{min(presets)} (pass {common.MIXED_FLAG} to combine "
                            "them)")  # fmt: skip
     return first
-
-
-def _get(record, *path):
-    for key in path:
-        if not isinstance(record, dict) or key not in record:
-            return None
-        record = record[key]
-    return record
 
 
 def seed_figures(data: dict) -> dict:

@@ -232,7 +232,7 @@ def run_pipeline(
     }
     timings["evaluation_sets"] = {
         name: {k: v for k, v in figures.items() if k not in strip_timings(figures)}
-        for name, figures in (_get(results["evaluation"].metrics, "sets") or {}).items()
+        for name, figures in (nested_get(results["evaluation"].metrics, "sets") or {}).items()
     }
     summary = {"run": identity, "stages": {k: strip_timings(r.metrics) for k, r in results.items()}}
     summary["dataset"] = {"sizes": dataset.manifest.get("sizes")}
@@ -269,7 +269,8 @@ def _write_json(path: str, data) -> None:
     os.replace(tmp, path)
 
 
-def _get(tree, *path):
+def nested_get(tree, *path):
+    """`tree[path[0]][path[1]]...`, or None where a key is missing or a level is no dict."""
     for key in path:
         if not isinstance(tree, dict) or key not in tree:
             return None
@@ -289,8 +290,12 @@ def results_table(summary: dict, timings: dict | None = None) -> str:
     """The markdown table a run ends with: ours beside the paper's numbers."""
     st = summary["stages"]
     run = summary["run"]
-    ev = _get(st, "evaluation", "sets") or {}
+    ev = nested_get(st, "evaluation", "sets") or {}
     test, adapt = ev.get("test", {}), ev.get("adapt", {})
+    employee_before, employee_after = (
+        nested_get(st, "employee_cem", f"heldout_true_env_{when}", "subgoal_success")
+        for when in ("before", "after")
+    )
     scope_paper = (
         PAPER["SCOPE hand-engineered subgoals"]
         if run["subgoals"] == "hand"
@@ -310,15 +315,14 @@ def results_table(summary: dict, timings: dict | None = None) -> str:
         f"| mean env steps per game, test split | {_fmt(test.get('mean_env_steps'), 2)} | - |",
         f"| invalid-action rate, test split | {_fmt(test.get('invalid_action_rate'))} | - |",
         f"| employee subgoal success, held-out Φ0, before -> after CEM | "
-        f"{_fmt(_get(st, 'employee_cem', 'heldout_true_env_before', 'subgoal_success'))} -> "
-        f"{_fmt(_get(st, 'employee_cem', 'heldout_true_env_after', 'subgoal_success'))} | - |",
+        f"{_fmt(employee_before)} -> {_fmt(employee_after)} | - |",
         f"| ultimate success, held-out games, before -> after manager CEM | "
-        f"{_fmt(_get(st, 'manager_cem', 'heldout_true_env_before', 'success'))} -> "
-        f"{_fmt(_get(st, 'manager_cem', 'heldout_true_env_after', 'success'))} | - |",
+        f"{_fmt(nested_get(st, 'manager_cem', 'heldout_true_env_before', 'success'))} -> "
+        f"{_fmt(nested_get(st, 'manager_cem', 'heldout_true_env_after', 'success'))} | - |",
         f"| autoencoder held-out exact match | "
-        f"{_fmt(_get(st, 'autoencoder', 'heldout', 'exact_match'))} | - |",
+        f"{_fmt(nested_get(st, 'autoencoder', 'heldout', 'exact_match'))} | - |",
         f"| EWM accuracy, held-out recorded transitions | "
-        f"{_fmt(_get(st, 'ewm', 'heldout_recorded', 'accuracy'))} | - |",
+        f"{_fmt(nested_get(st, 'ewm', 'heldout_recorded', 'accuracy'))} | - |",
     ]
     for name, figures in (("test split", test), ("ADaPT 200", adapt)):
         random = figures.get("random_agent") or {}
