@@ -88,6 +88,10 @@ VARIANTS = {
                  "calibrated gate rejects 9% of valid actions)", {"ewm_gate": False}, {}),
     "lr1e-3-gate-off": ("1e-3 with the EWM's gate off", {"learning_rate": 1e-3,
                                                          "ewm_gate": False}, {}),
+    "lr1e-3-wider": ("1e-3 with 4x the rollouts per iteration (64) and batch (64): does the "
+                     "harm at a rate that moves decisions come from too few samples per "
+                     "update?", {"learning_rate": 1e-3, "n_rollouts": 64, "batch_size": 64},
+                     {}),
     "lr1e-3-true-env": ("1e-3 with the rollouts in the true env's rules instead of the MWM "
                         "(a diagnostic, not the method: does the CEM harm where its world "
                         "is right?)", {"learning_rate": 1e-3, "world_model": "true_env"}, {}),
