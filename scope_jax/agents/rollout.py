@@ -458,14 +458,16 @@ def manager_rollout(
         new_prev = jax.tree.map(keep, trace.final_prev, prev)
         reached = executed & trace.reached
         holds_goal = held(new_current)[goal] > 0
-        stalled = executed & ~trace.reached & jnp.all(held(new_current) == held(current))
+        if resample_repeats:  # only then is the stalled subgoal read: skip it otherwise
+            stalled = executed & ~trace.reached & jnp.all(held(new_current) == held(current))
+            stuck = jnp.where(stalled, true, -1).astype(stuck.dtype)
         carry = (
             new_prev,
             new_current,
             done | holds_goal,
             steps + jnp.where(executed, trace.steps, 0),
             invalid + jnp.where(executed, trace.invalid, 0),
-            jnp.where(stalled, true, -1).astype(stuck.dtype),
+            stuck,
         )
         steps_taken = trace.active & executed
         episode = (trace.tokens, trace.valid, trace.retried & steps_taken, steps_taken)
