@@ -21,7 +21,6 @@ import sys
 import time
 
 import common
-from common import RESULTS
 
 SETS = ("test", "adapt")
 
@@ -103,11 +102,7 @@ def table(rows: dict, base: str) -> str:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--run", required=True, help="a finished `scope-jax run` folder")
-    parser.add_argument("--variants", nargs="+", required=True, choices=sorted(VARIANTS))
-    parser.add_argument("--tag", default="", help="appended to the result files' name")
-    parser.add_argument("--results", default=RESULTS)
-    parser.add_argument("--quiet", action="store_true")
+    common.add_variant_arguments(parser, VARIANTS, "a finished `scope-jax run` folder")
     args = parser.parse_args(argv)
     import manager_rl
 

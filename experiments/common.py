@@ -159,6 +159,16 @@ class RefusedError(Exception):
     """A tabulation refused: the runs or rows it would combine do not belong together."""
 
 
+def add_variant_arguments(parser, variants, run_help: str) -> None:
+    """The arguments every "one stage redone on a finished run" script takes: the run, the
+    variants (of `variants`), a tag for the result files, where they go, quiet."""
+    parser.add_argument("--run", required=True, help=run_help)
+    parser.add_argument("--variants", nargs="+", required=True, choices=sorted(variants))
+    parser.add_argument("--tag", default="", help="appended to the result files' name")
+    parser.add_argument("--results", default=RESULTS)
+    parser.add_argument("--quiet", action="store_true")
+
+
 def add_mixed_commits_flag(parser) -> None:
     parser.add_argument(MIXED_FLAG, action="store_true",
                         help="combine runs made by different commits, by a dirty tree, or "

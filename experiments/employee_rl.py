@@ -31,7 +31,6 @@ import sys
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-RESULTS = os.path.join(HERE, "results")
 LINKED = ("data", "autoencoder", "latents", "ewm", "employee")
 
 # Each variant: (what it tests, changes to the employee's CEMConfig).
@@ -129,11 +128,9 @@ def table(rows: dict, run: str) -> str:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--run", required=True, help="a finished run whose agent loads")
-    parser.add_argument("--variants", nargs="+", required=True, choices=sorted(VARIANTS))
-    parser.add_argument("--tag", default="", help="appended to the result files' name")
-    parser.add_argument("--results", default=RESULTS)
-    parser.add_argument("--quiet", action="store_true")
+    from common import add_variant_arguments
+
+    add_variant_arguments(parser, VARIANTS, "a finished run whose agent loads")
     args = parser.parse_args(argv)
     from employee_budget import play_adapt
     from manager_rl import sign_test
