@@ -79,6 +79,11 @@ VARIANTS = {
     "lr1e-3-demos": ("the control at 1e-3: the same CEM steps, every batch from the imitation "
                      "manager's own train rows (does the step itself harm, or the rollouts' "
                      "tuples?)", {"learning_rate": 1e-3, "demonstration_share": 1.0}, {}),
+    "lr1e-3-demos-imitation": ("the control of the control: every batch from the imitation "
+                               "rows under the imitation objective at 1e-3, the imitation "
+                               "stage's own rate and loss (continued imitation: what the "
+                               "step alone does)", {"learning_rate": 1e-3,
+                               "demonstration_share": 1.0, "imitation_loss": True}, {}),
     "lr1e-3-reached": ("1e-3, a success teaching only its reached subgoals: under the MWM's "
                        "revert about half of a success's proposals failed and left the state "
                        "as it was, and the default learns them too", {"learning_rate": 1e-3,
