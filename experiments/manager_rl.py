@@ -84,6 +84,14 @@ VARIANTS = {
                                "stage's own rate and loss (continued imitation: what the "
                                "step alone does)", {"learning_rate": 1e-3,
                                "demonstration_share": 1.0, "imitation_loss": True}, {}),
+    "lr1e-3-greedy": ("1e-3 with the rollouts' manager greedy (10% random subgoals alone "
+                      "vary it): the sampled proposals of easy Φ0 successes, learnt at 1e-3, "
+                      "harmed even in the true env while the imitation rows at 1e-3 did not",
+                      {"learning_rate": 1e-3, "greedy_rollout_manager": True}, {}),
+    "lr1e-3-greedy-explore0.3": ("1e-3, the rollouts' manager greedy, 30% random subgoals "
+                                 "(more alternatives for the successes to select)",
+                                 {"learning_rate": 1e-3, "greedy_rollout_manager": True,
+                                  "exploration": 0.3}, {}),
     "lr1e-3-reached": ("1e-3, a success teaching only its reached subgoals: under the MWM's "
                        "revert about half of a success's proposals failed and left the state "
                        "as it was, and the default learns them too", {"learning_rate": 1e-3,

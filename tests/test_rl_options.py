@@ -214,6 +214,32 @@ def test_a_manager_episode_begins_with_the_start_inventory(small, world):
     assert (np.asarray(from_state.view.prev_counts[0]) == np.asarray(before)).all()
 
 
+def test_the_rollouts_manager_decodes_greedily_only_when_asked(small, world):
+    models, agent, _, task_starts, tables = small
+
+    def first_proposals(greedy, seed):
+        config = cem.manager_cem(n_rollouts=2, subgoal_budget=1, max_steps=1, exploration=0.0,
+                                 greedy_rollout_manager=greedy)  # fmt: skip
+        _, iteration = cem.make_iteration(models, world, tables, config, "manager")
+        collect = jax.jit(lambda k: iteration.collect(agent, k, task_starts)[2](
+            jnp.ones((2, 1), jnp.float32)))  # fmt: skip
+        return np.asarray(collect(jax.random.key(seed)).tokens)
+
+    view = rollout.AgentView(counts=jnp.zeros((2, world.n_items), jnp.int32),
+                             prev_counts=jnp.zeros((2, world.n_items), jnp.int32),
+                             target=jnp.zeros((2, world.n_items), jnp.int32),
+                             goal=task_starts.goal, commands=task_starts.commands)  # fmt: skip
+    inputs = jax.vmap(lambda v: policies.manager_inputs(models, agent, tables, v))(view)
+    greedy = np.asarray(models.manager.greedy(agent.manager, inputs))
+    # Greedy: every key gives the greedy policy's proposal (what the evaluation makes).
+    for seed in (0, 1, 2):
+        np.testing.assert_array_equal(first_proposals(True, seed), greedy)
+    # The default samples: the keys give other texts (random weights, a 583-token vocabulary).
+    sampled = [first_proposals(False, seed) for seed in (0, 1, 2)]
+    assert any((s != greedy).any() for s in sampled)
+    assert (sampled[0] != sampled[1]).any()
+
+
 # -- 4. The kept-failure weight --------------------------------------------------------
 
 

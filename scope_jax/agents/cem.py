@@ -47,6 +47,8 @@ numbers of the defaults are those from before the options existed); see
   * `learn_invalid_steps` (employee) / `learn_unreached_subgoals` (manager): off, a
     success's steps whose action was invalid (whose subgoal was not reached) get no
     weight, and the success's 1/|traj| counts the other steps only;
+  * `greedy_rollout_manager` (manager, not the paper's): the rollouts' manager decodes
+    greedily, so only exploration's random subgoals differ from what it already does;
   * `world_model="true_env"`: the rollouts step the true env's rules instead of the EWM
     (not the method: a diagnostic of what the EWM's errors cost the CEM);
   * manager starts from given inventories (`TaskStarts.counts`, e.g. Φ0 states).
@@ -119,6 +121,11 @@ class CEMConfig:
     # sampled employee's actions (0.986 accurate, 1.7% of valid ones rejected) where the
     # calibrated gate gives 0.928 / 9.0%: the network, ANDed with the rules, only rejects.
     ewm_gate: bool = dataclasses.field(default=True, metadata=_ADDED_LATER)
+    # Manager CEM: True, the rollouts' manager decodes greedily (exploration's random
+    # subgoals alone vary it), so a success teaches only the greedy proposals (which the
+    # greedy evaluation already makes) and the random ones that worked. False (the
+    # paper's): proposals are sampled, and a success also teaches the sampled ones.
+    greedy_rollout_manager: bool = dataclasses.field(default=False, metadata=_ADDED_LATER)
 
     def __post_init__(self):
         checks = {
@@ -435,8 +442,9 @@ def manager_collector(models, world: World, tables: Tables, config: CEMConfig,
                       shown_to_true=None):  # fmt: skip
     def collect(agent, key, batch: TaskStarts):
         keys = jax.random.split(key, batch.goal.shape[0])
-        traces = jax.vmap(lambda k, b: manager_episode(models, world, tables, config, agent, k, b,
-                                                       shown_to_true))(keys, batch)  # fmt: skip
+        traces = jax.vmap(lambda k, b: manager_episode(
+            models, world, tables, config, agent, k, b, shown_to_true,
+            greedy_manager=config.greedy_rollout_manager))(keys, batch)  # fmt: skip
         metrics = {
             "success": jnp.mean(traces.success),
             "subgoal_success": jnp.sum(traces.reached) / jnp.maximum(jnp.sum(traces.active), 1),
