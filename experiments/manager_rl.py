@@ -92,6 +92,18 @@ VARIANTS = {
                                  "(more alternatives for the successes to select)",
                                  {"learning_rate": 1e-3, "greedy_rollout_manager": True,
                                   "exploration": 0.3}, {}),
+    "lr1e-3-greedy-tasks": ("1e-3, the rollouts' manager greedy, from train tasks' empty "
+                            "inventories (as the held-out games start: fewer easy "
+                            "successes, so keeping them selects more)",
+                            {"learning_rate": 1e-3, "greedy_rollout_manager": True},
+                            {"starts": "tasks"}),
+    "lr1e-3-greedy-explore0.3-tasks": ("1e-3, greedy rollouts, 30% random subgoals, from "
+                                       "train tasks' empty inventories",
+                                       {"learning_rate": 1e-3, "greedy_rollout_manager": True,
+                                        "exploration": 0.3}, {"starts": "tasks"}),
+    "lr1e-3-greedy-gate-off": ("1e-3, greedy rollouts, the EWM's gate off (the MWM nearest "
+                               "the world)", {"learning_rate": 1e-3,
+                               "greedy_rollout_manager": True, "ewm_gate": False}, {}),
     "lr1e-3-reached": ("1e-3, a success teaching only its reached subgoals: under the MWM's "
                        "revert about half of a success's proposals failed and left the state "
                        "as it was, and the default learns them too", {"learning_rate": 1e-3,
