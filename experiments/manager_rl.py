@@ -92,6 +92,11 @@ VARIANTS = {
                                  "(more alternatives for the successes to select)",
                                  {"learning_rate": 1e-3, "greedy_rollout_manager": True,
                                   "exploration": 0.3}, {}),
+    "lr1e-3-greedy-no-explore": ("1e-3, greedy rollouts, no random subgoals: the CEM then "
+                                 "teaches the greedy manager its own proposals (self-"
+                                 "distillation: what is left when nothing new is tried)",
+                                 {"learning_rate": 1e-3, "greedy_rollout_manager": True,
+                                  "exploration": 0.0}, {}),
     "lr1e-3-greedy-tasks": ("1e-3, the rollouts' manager greedy, from train tasks' empty "
                             "inventories (as the held-out games start: fewer easy "
                             "successes, so keeping them selects more)",
