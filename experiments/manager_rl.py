@@ -97,6 +97,14 @@ VARIANTS = {
                                  "distillation: what is left when nothing new is tried)",
                                  {"learning_rate": 1e-3, "greedy_rollout_manager": True,
                                   "exploration": 0.0}, {}),
+    "lr1e-3-replay-early": ("1e-3 with replay from 64 buffered tuples, not 4,096: at 16 "
+                            "rollouts (~30 tuples) an iteration the buffer never reaches "
+                            "4,096 in 20 iterations, so every update fits one iteration's "
+                            "tuples; Appendix B's 256 rollouts reach it in about 5",
+                            {"learning_rate": 1e-3, "replay_after": 64}, {}),
+    "lr1e-3-greedy-replay-early": ("1e-3, greedy rollouts, replay from 64 buffered tuples",
+                                   {"learning_rate": 1e-3, "greedy_rollout_manager": True,
+                                    "replay_after": 64}, {}),
     "lr1e-3-greedy-tasks": ("1e-3, the rollouts' manager greedy, from train tasks' empty "
                             "inventories (as the held-out games start: fewer easy "
                             "successes, so keeping them selects more)",
