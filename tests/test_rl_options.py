@@ -217,13 +217,14 @@ def test_a_manager_episode_begins_with_the_start_inventory(small, world):
 def test_the_rollouts_manager_decodes_greedily_only_when_asked(small, world):
     models, agent, _, task_starts, tables = small
 
-    def first_proposals(greedy, seed):
+    def first_proposals(greedy, seeds):
+        """The first proposals of both starts under each seed's key (one compiled program)."""
         config = cem.manager_cem(n_rollouts=2, subgoal_budget=1, max_steps=1, exploration=0.0,
                                  greedy_rollout_manager=greedy)  # fmt: skip
         _, iteration = cem.make_iteration(models, world, tables, config, "manager")
-        collect = jax.jit(lambda k: iteration.collect(agent, k, task_starts)[2](
-            jnp.ones((2, 1), jnp.float32)))  # fmt: skip
-        return np.asarray(collect(jax.random.key(seed)).tokens)
+        collect = jax.jit(jax.vmap(lambda k: iteration.collect(agent, k, task_starts)[2](
+            jnp.ones((2, 1), jnp.float32)).tokens))  # fmt: skip
+        return list(np.asarray(collect(jax.vmap(jax.random.key)(jnp.array(seeds)))))
 
     view = rollout.AgentView(counts=jnp.zeros((2, world.n_items), jnp.int32),
                              prev_counts=jnp.zeros((2, world.n_items), jnp.int32),
@@ -232,10 +233,10 @@ def test_the_rollouts_manager_decodes_greedily_only_when_asked(small, world):
     inputs = jax.vmap(lambda v: policies.manager_inputs(models, agent, tables, v))(view)
     greedy = np.asarray(models.manager.greedy(agent.manager, inputs))
     # Greedy: every key gives the greedy policy's proposal (what the evaluation makes).
-    for seed in (0, 1, 2):
-        np.testing.assert_array_equal(first_proposals(True, seed), greedy)
+    for proposals in first_proposals(True, [0, 1, 2]):
+        np.testing.assert_array_equal(proposals, greedy)
     # The default samples: the keys give other texts (random weights, a 583-token vocabulary).
-    sampled = [first_proposals(False, seed) for seed in (0, 1, 2)]
+    sampled = first_proposals(False, [0, 1, 2])
     assert any((s != greedy).any() for s in sampled)
     assert (sampled[0] != sampled[1]).any()
 
