@@ -477,6 +477,9 @@ def _default_sigint():
 
 def test_play_ends_on_ctrl_c_without_a_traceback():
     env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    # A game that does not end is sent SIGABRT, on which faulthandler writes every thread's
+    # stack to stderr: the failure then says where it waited (one CI run timed out so).
+    env["PYTHONFAULTHANDLER"] = "1"
     # SIGINT at its default in the game, as in a terminal: a runner started in the
     # background (`pytest &`) ignores SIGINT, a child inherits that, and Python then
     # keeps ignoring it (measured: the game ran on for the whole 60 s).
@@ -504,13 +507,20 @@ def test_play_ends_on_ctrl_c_without_a_traceback():
     # game (status 0), so only the signal can end it here.
     try:
         process.wait(timeout=120)
+    except subprocess.TimeoutExpired:
+        process.send_signal(signal.SIGABRT)
+        try:
+            process.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            pass
     finally:
         if process.returncode is None:
             process.kill()
         for reader in readers:
             reader.join(timeout=60)
         process.stdin.close()
-    assert process.returncode == 130
+    stacks = drained.get("err", b"").decode(errors="replace")
+    assert process.returncode == 130, f"status {process.returncode}; stderr:\n{stacks}"
     assert b"Traceback" not in drained["err"], drained["err"].decode()
 
 
