@@ -31,6 +31,10 @@ import time
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(HERE, "results")
 
+# The greedy-rollout variants' shared changes: 1e-3 (a rate that moves decisions) with the
+# rollouts' manager decoding greedily.
+GREEDY_1E3 = {"learning_rate": 1e-3, "greedy_rollout_manager": True}
+
 # Each variant: (what it tests, changes to CEMConfig, changes to ManagerCEMBudget).
 VARIANTS = {
     "preset": ("the preset as it is (reproduces the base run's stage, and adds per-game "
@@ -87,36 +91,31 @@ VARIANTS = {
     "lr1e-3-greedy": ("1e-3 with the rollouts' manager greedy (10% random subgoals alone "
                       "vary it): the sampled proposals of easy Φ0 successes, learnt at 1e-3, "
                       "harmed even in the true env while the imitation rows at 1e-3 did not",
-                      {"learning_rate": 1e-3, "greedy_rollout_manager": True}, {}),
+                      GREEDY_1E3, {}),
     "lr1e-3-greedy-explore0.3": ("1e-3, the rollouts' manager greedy, 30% random subgoals "
                                  "(more alternatives for the successes to select)",
-                                 {"learning_rate": 1e-3, "greedy_rollout_manager": True,
-                                  "exploration": 0.3}, {}),
+                                 {**GREEDY_1E3, "exploration": 0.3}, {}),
     "lr1e-3-greedy-no-explore": ("1e-3, greedy rollouts, no random subgoals: the CEM then "
                                  "teaches the greedy manager its own proposals (self-"
                                  "distillation: what is left when nothing new is tried)",
-                                 {"learning_rate": 1e-3, "greedy_rollout_manager": True,
-                                  "exploration": 0.0}, {}),
+                                 {**GREEDY_1E3, "exploration": 0.0}, {}),
     "lr1e-3-replay-early": ("1e-3 with replay from 64 buffered tuples, not 4,096: at 16 "
                             "rollouts (~30 tuples) an iteration the buffer never reaches "
                             "4,096 in 20 iterations, so every update fits one iteration's "
                             "tuples; Appendix B's 256 rollouts reach it in about 5",
                             {"learning_rate": 1e-3, "replay_after": 64}, {}),
     "lr1e-3-greedy-replay-early": ("1e-3, greedy rollouts, replay from 64 buffered tuples",
-                                   {"learning_rate": 1e-3, "greedy_rollout_manager": True,
-                                    "replay_after": 64}, {}),
+                                   {**GREEDY_1E3, "replay_after": 64}, {}),
     "lr1e-3-greedy-tasks": ("1e-3, the rollouts' manager greedy, from train tasks' empty "
                             "inventories (as the held-out games start: fewer easy "
                             "successes, so keeping them selects more)",
-                            {"learning_rate": 1e-3, "greedy_rollout_manager": True},
-                            {"starts": "tasks"}),
+                            GREEDY_1E3, {"starts": "tasks"}),
     "lr1e-3-greedy-explore0.3-tasks": ("1e-3, greedy rollouts, 30% random subgoals, from "
                                        "train tasks' empty inventories",
-                                       {"learning_rate": 1e-3, "greedy_rollout_manager": True,
-                                        "exploration": 0.3}, {"starts": "tasks"}),
+                                       {**GREEDY_1E3, "exploration": 0.3},
+                                       {"starts": "tasks"}),
     "lr1e-3-greedy-gate-off": ("1e-3, greedy rollouts, the EWM's gate off (the MWM nearest "
-                               "the world)", {"learning_rate": 1e-3,
-                               "greedy_rollout_manager": True, "ewm_gate": False}, {}),
+                               "the world)", {**GREEDY_1E3, "ewm_gate": False}, {}),
     "lr1e-3-reached": ("1e-3, a success teaching only its reached subgoals: under the MWM's "
                        "revert about half of a success's proposals failed and left the state "
                        "as it was, and the default learns them too", {"learning_rate": 1e-3,
