@@ -12,6 +12,11 @@ only by its options, so the rows are paired on the same held-out games.
 Writes `experiments/results/manager_rl_<preset>_seed<k>.{json,md}` and, per variant, the
 MWM success per iteration (`..._seed<k>.png`).
 
+`--manager-examples N`: the variants start from a weaker imitation manager, the `manager`
+stage redone on N of the train proposals (the preset's number otherwise) in a folder
+`<run>-mgr<N>` whose other stages are the run's; the variants' folders are made from it.
+Does the CEM lift where the manager it starts from has more to learn?
+
 `--employee-cem V`: the run's employee comes from `employee_rl.py`'s variant V (e.g. a
 `<run>-erl-V` folder, with the run's `manager` linked into it): the budget is the
 preset's with that variant's employee CEM, so the stages load.
@@ -129,6 +134,17 @@ VARIANTS = {
                      "harm at a rate that moves decisions come from too few samples per "
                      "update?", {"learning_rate": 1e-3, "n_rollouts": 64, "batch_size": 64},
                      {}),
+    "select": ("a success teaches only where the greedy manager, from the same start and "
+               "without exploration, fails (not the paper's: from Φ0 starts nearly every "
+               "rollout succeeds, so the paper's filter keeps what the greedy manager "
+               "already does), kept failures at 0, the preset's rate",
+               {"select_over_greedy": True, "kept_failure_weight": 0.0}, {}),
+    "lr1e-3-select": ("1e-3, a success teaching only where the greedy manager fails, kept "
+                      "failures at 0", {"learning_rate": 1e-3, "select_over_greedy": True,
+                                        "kept_failure_weight": 0.0}, {}),
+    "lr1e-3-select-kept": ("1e-3, a success teaching only where the greedy manager fails, "
+                           "kept failures as the preset (15% at a success's weight)",
+                           {"learning_rate": 1e-3, "select_over_greedy": True}, {}),
     "lr1e-3-true-env": ("1e-3 with the rollouts in the true env's rules instead of the MWM "
                         "(a diagnostic, not the method: does the CEM harm where its world "
                         "is right?)", {"learning_rate": 1e-3, "world_model": "true_env"}, {}),
@@ -156,6 +172,24 @@ def variant_folder(base: str, variant: str) -> str:
 
     parts = [p for p in ("data", *STAGES) if p not in ("manager_cem", "evaluation")]
     return linked_folder(base, f"mrl-{variant}", parts)
+
+
+def with_manager_examples(budget, examples: int):
+    """The budget with the imitation manager trained on `examples` train proposals."""
+    return dataclasses.replace(
+        budget, manager=dataclasses.replace(budget.manager, examples=examples)
+    )
+
+
+def weaker_manager_folder(base: str, examples: int) -> str:
+    """`<base>-mgr<N>`: links to the stages `manager` does not feed, its own `manager`
+    (trained there) and no `manager_cem` or evaluation."""
+    from common import linked_folder
+
+    from scope_jax.pipeline.stages import STAGES
+
+    parts = [p for p in ("data", *STAGES) if p not in ("manager", "manager_cem", "evaluation")]
+    return linked_folder(base, f"mgr{examples}", parts)
 
 
 def stage_figures(folder: str) -> dict:
@@ -280,6 +314,13 @@ def main(argv=None) -> int:
         help="the employee_cem variant of experiments/employee_rl.py the run's employee was "
         "made with (its folder's employee_cem stage; `preset`: the preset's)",
     )
+    parser.add_argument(
+        "--manager-examples",
+        type=int,
+        default=None,
+        help="redo the imitation manager on this many train proposals first (in "
+        "<run>-mgr<N>) and run the variants from it: a weaker start (default: the run's)",
+    )
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
     from scope_jax.data.storage import load_dataset
@@ -302,11 +343,21 @@ def main(argv=None) -> int:
     budget = employee_rl.variant_budget(run_budget(run["preset"], run["subgoals"]),
                                         args.employee_cem)  # fmt: skip
     dataset = load_dataset(os.path.join(args.run, "data"))
+    if args.manager_examples is not None:
+        if args.manager_examples < 1:
+            parser.error(f"--manager-examples must be >= 1, got {args.manager_examples}")
+        budget = with_manager_examples(budget, args.manager_examples)
+        base = weaker_manager_folder(args.run, args.manager_examples)
+        run_stages(spec.models, dataset, base, run["seed"], budget, ("manager",),
+                   progress=not args.quiet)  # fmt: skip
+        has_base = False  # its manager_cem is the `preset` variant's
+    else:
+        base = args.run
     rows = {}
     if has_base:
         rows["base"] = {"about": "the base run's own stage", **stage_figures(args.run)}
     for variant in args.variants:
-        out = variant_folder(args.run, variant)
+        out = variant_folder(base, variant)
         began = time.perf_counter()
         run_stages(spec.models, dataset, out, run["seed"], variant_budget(budget, variant),
                    ("manager_cem",), progress=not args.quiet)  # fmt: skip
@@ -314,15 +365,16 @@ def main(argv=None) -> int:
                          "this_call_s": time.perf_counter() - began}  # fmt: skip
         solved = rows[variant]["solved"]
         rows[variant]["sign_test_after_vs_before"] = sign_test(solved["before"], solved["after"])
-        print(table(rows, args.run), flush=True)
+        print(table(rows, base), flush=True)
     command = "python experiments/manager_rl.py " + " ".join(map(shlex.quote, argv or sys.argv[1:]))
     stem = os.path.join(RESULTS, f"manager_rl_{run['preset']}_seed{run['seed']}")
     stem += f"_{args.tag}" if args.tag else ""
     with open(stem + ".json", "w") as fp:
         json.dump({"command": command, "started": started, "run": run, "provenance": made_by,
+                   "manager_examples": args.manager_examples, "base": base,
                    "variants": rows}, fp, indent=2, sort_keys=True)  # fmt: skip
         fp.write("\n")
-    text = table(rows, args.run)
+    text = table(rows, base)
     with open(stem + ".md", "w") as fp:
         fp.write(f"Command: `{command}` (started {started}; commit {made_by.get('commit')}, "
                  f"dirty {made_by.get('dirty')})\n\n{text}\n")  # fmt: skip

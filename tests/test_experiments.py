@@ -2,6 +2,7 @@
 checks the issue asks to be measured, and the figures, on hand-made run folders (no
 training: the pipeline and the baseline rows have their own tests)."""
 
+import dataclasses
 import json
 import os
 import sys
@@ -574,6 +575,34 @@ def test_manager_rl_variant_folder_links_all_but_the_redone_stages(tmp_path):
     assert not os.path.lexists(os.path.join(out, "manager_cem"))
     assert not os.path.lexists(os.path.join(out, "evaluation"))
     assert json.loads(open(os.path.join(out, "run.json")).read())["seed"] == 0
+
+
+def test_manager_rl_weaker_start_redoes_the_manager_on_fewer_examples(tmp_path):
+    from scope_jax.presets import get_preset
+
+    budget = get_preset("cpu").budget
+    fewer = manager_rl.with_manager_examples(budget, 2_000)
+    assert fewer.manager.examples == 2_000
+    assert dataclasses.replace(fewer, manager=budget.manager) == budget
+    base = tmp_path / "run"
+    for part in ("data", "autoencoder", "ewm", "employee", "manager", "manager_cem"):
+        (base / part).mkdir(parents=True)
+    (base / "run.json").write_text(json.dumps({"preset": "smoke", "seed": 0}))
+    out = manager_rl.weaker_manager_folder(str(base), 2_000)
+    assert out.endswith("run-mgr2000")
+    # The manager trains there; what it does not feed is the run's own.
+    for part in ("data", "autoencoder", "ewm", "employee"):
+        assert os.path.islink(os.path.join(out, part))
+    for part in ("manager", "manager_cem", "evaluation"):
+        assert not os.path.lexists(os.path.join(out, part))
+    # A variant made from it links the weaker manager, not the run's.
+    (tmp_path / "run-mgr2000" / "manager").mkdir()
+    variant = manager_rl.variant_folder(out, "lr1e-3-select")
+    assert os.path.realpath(os.path.join(variant, "manager")) == os.path.realpath(
+        os.path.join(out, "manager")
+    )
+    select = manager_rl.variant_budget(fewer, "lr1e-3-select").manager_cem.cem
+    assert select.select_over_greedy and select.kept_failure_weight == 0.0
 
 
 def test_readme_tables_regenerates_the_marked_sections_and_checks_them(tmp_path, capsys):

@@ -241,6 +241,46 @@ def test_the_rollouts_manager_decodes_greedily_only_when_asked(small, world):
     assert (sampled[0] != sampled[1]).any()
 
 
+def test_a_success_the_greedy_baseline_also_reaches_teaches_nothing_under_selection():
+    learnt = jnp.array([[1, 1, 0], [1, 1, 1], [1, 0, 0], [1, 1, 0]], bool)
+    success = jnp.array([True, True, False, False])
+    baseline = jnp.array([True, False, True, False])
+    kept = np.asarray(cem.improvements(learnt, success, baseline))
+    np.testing.assert_array_equal(kept[0], [0, 0, 0])  # both reach it: nothing new
+    np.testing.assert_array_equal(kept[1], [1, 1, 1])  # the greedy fails: an improvement
+    np.testing.assert_array_equal(kept[2:], np.asarray(learnt[2:]))  # failures untouched
+    weights = cem.learning_weights(jnp.asarray(kept), success, jnp.zeros(4, bool), 1.0)
+    np.testing.assert_allclose(np.asarray(weights)[1], [1 / 3] * 3)
+    assert float(jnp.sum(weights[0])) == 0.0
+
+
+def test_the_selection_baseline_is_the_greedy_manager_without_exploration(small, world):
+    models, agent, _, task_starts, tables = small
+    sizes = dict(n_rollouts=2, subgoal_budget=2, max_steps=2)
+
+    def collected(**options):
+        config = cem.manager_cem(**sizes, **options)
+        _, iteration = cem.make_iteration(models, world, tables, config, "manager")
+
+        def run(k):
+            success, learnt, _, metrics = iteration.collect(agent, k, task_starts)
+            return success, learnt, metrics
+
+        return jax.jit(run)(jax.random.key(3))
+
+    greedy_success, _, _ = collected(greedy_rollout_manager=True, exploration=0.0)
+    success, _, metrics = collected(select_over_greedy=True, exploration=0.5)
+    plain_success, _, plain = collected(exploration=0.5)
+    assert float(metrics["greedy_success"]) == float(jnp.mean(greedy_success))
+    assert float(metrics["improvements"]) <= float(jnp.mean(success))
+    # The rollouts themselves are the paper's (the baseline is an extra episode).
+    np.testing.assert_array_equal(np.asarray(success), np.asarray(plain_success))
+    assert "greedy_success" not in plain
+    with pytest.raises(ValueError, match="select_over_greedy"):
+        cem.make_iteration(models, world, tables, cem.CEMConfig(select_over_greedy=True),
+                           "employee")  # fmt: skip
+
+
 # -- 4. The kept-failure weight --------------------------------------------------------
 
 

@@ -49,6 +49,9 @@ numbers of the defaults are those from before the options existed); see
     weight, and the success's 1/|traj| counts the other steps only;
   * `greedy_rollout_manager` (manager, not the paper's): the rollouts' manager decodes
     greedily, so only exploration's random subgoals differ from what it already does;
+  * `select_over_greedy` (manager, not the paper's): a success teaches only when the
+    greedy manager, rolled out from the same start without exploration, fails there
+    (`improvements`);
   * `world_model="true_env"`: the rollouts step the true env's rules instead of the EWM
     (not the method: a diagnostic of what the EWM's errors cost the CEM);
   * manager starts from given inventories (`TaskStarts.counts`, e.g. Φ0 states).
@@ -126,6 +129,12 @@ class CEMConfig:
     # greedy evaluation already makes) and the random ones that worked. False (the
     # paper's): proposals are sampled, and a success also teaches the sampled ones.
     greedy_rollout_manager: bool = dataclasses.field(default=False, metadata=_ADDED_LATER)
+    # Manager CEM, not the paper's (a measured departure from "every success, 1/|traj|"):
+    # each start is also rolled out once by the greedy manager without exploration, and a
+    # success teaches only where that greedy episode failed. From Φ0 starts the rollouts
+    # succeed 0.69-1.00 an iteration, so the paper's filter keeps nearly everything and
+    # the CEM re-fits what the greedy manager already does; this keeps the improvements.
+    select_over_greedy: bool = dataclasses.field(default=False, metadata=_ADDED_LATER)
 
     def __post_init__(self):
         checks = {
@@ -413,6 +422,14 @@ def learnt_steps(active, did_its_job, learn_failed: bool) -> jnp.ndarray:
     return active if learn_failed else active & did_its_job
 
 
+def improvements(learnt, success, baseline_success) -> jnp.ndarray:
+    """[B, T]: the steps of `learnt` left to teach when a success counts only where the
+    baseline episode from the same start failed: a success the baseline also reaches
+    teaches nothing. Failures keep their steps (whether a failure is learnt at all is the
+    kept-failure draw's business)."""
+    return learnt & ~(success & baseline_success)[:, None]
+
+
 def employee_collector(models, world: World, tables: Tables, config: CEMConfig):
     """(agent, key, starts [B]) -> (traces, success [B], active [B, T], tuples builder)."""
 
@@ -461,6 +478,18 @@ def manager_collector(models, world: World, tables: Tables, config: CEMConfig,
                                     goal_latent)  # fmt: skip
 
         learnt = learnt_steps(traces.active, traces.reached, config.learn_unreached_subgoals)
+        if config.select_over_greedy:
+            # The baseline: the greedy manager without exploration from the same starts
+            # (its keys are unused by greedy decoding and a greedy employee, but differ
+            # from the rollouts' all the same).
+            greedy = dataclasses.replace(config, exploration=0.0)
+            baseline = jax.vmap(lambda k, b: manager_episode(
+                models, world, tables, greedy, agent, k, b, shown_to_true,
+                greedy_manager=True))(jax.random.split(jax.random.fold_in(key, 1),
+                                                       batch.goal.shape[0]), batch)  # fmt: skip
+            learnt = improvements(learnt, traces.success, baseline.success)
+            metrics["greedy_success"] = jnp.mean(baseline.success)
+            metrics["improvements"] = jnp.mean(traces.success & ~baseline.success)
         return traces.success, learnt, tuples, metrics
 
     return collect
@@ -489,6 +518,11 @@ def make_iteration(models, world: World, tables: Tables, config: CEMConfig, role
     MWM checks completion on the true subgoal (`policies.manager_fn`)."""
     if role not in ("employee", "manager"):
         raise ValueError(f"unknown CEM role {role!r}; valid: employee, manager")
+    if config.select_over_greedy and role != "manager":
+        raise ValueError(
+            "CEMConfig.select_over_greedy is a manager-CEM option; the employee's "
+            "CEM has no greedy baseline episode"
+        )
     if mesh is not None:
         parallel.check_divisible(config.n_rollouts, mesh, "n_rollouts")
         parallel.check_divisible(config.batch_size, mesh, "the CEM batch_size")
