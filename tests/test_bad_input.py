@@ -502,13 +502,26 @@ def test_play_ends_on_ctrl_c_without_a_traceback():
                for n, f in (("out", process.stdout), ("err", process.stderr))]  # fmt: skip
     for reader in readers:
         reader.start()
-    process.send_signal(signal.SIGINT)
+    # The prompt is written just before the game blocks in read(): a SIGINT that lands in
+    # between is noted by Python but seen only at its next signal check, which a read that
+    # never returns never reaches (a CI run timed out so, once in about ten). In a terminal
+    # the user presses Ctrl-C again; here the signal is sent once the game has had a second
+    # to block, and again every 10 s while it has not ended.
+    time.sleep(1.0)
     # stdin stays open until the process has ended: an end of input would also end the
     # game (status 0), so only the signal can end it here.
+    ended = False
+    for _ in range(12):
+        process.send_signal(signal.SIGINT)
+        try:
+            process.wait(timeout=10)
+            ended = True
+            break
+        except subprocess.TimeoutExpired:
+            continue
     try:
-        process.wait(timeout=120)
-    except subprocess.TimeoutExpired:
-        process.send_signal(signal.SIGABRT)
+        if not ended:
+            process.send_signal(signal.SIGABRT)
         try:
             process.wait(timeout=30)
         except subprocess.TimeoutExpired:
