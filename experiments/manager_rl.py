@@ -208,7 +208,15 @@ def stage_figures(folder: str) -> dict:
         "mwm_after": after.get("mwm_solved"),
     }
     with open(os.path.join(folder, "manager_cem", METRICS_FILE)) as fp:
-        curve = [json.loads(line)["success"] for line in fp if line.strip()]
+        logged = [json.loads(line) for line in fp if line.strip()]
+    curve = [row["success"] for row in logged]
+    # `select_over_greedy`'s baseline: the greedy manager's MWM success from the same starts,
+    # and the share of rollouts that succeeded where it failed (absent without the option).
+    extra = {
+        f"{name}_per_iteration": [row[name] for row in logged]
+        for name in ("greedy_success", "improvements")
+        if logged and name in logged[0]
+    }
     return {
         "games": before["games"],
         "true_env_before": before["success"],
@@ -222,6 +230,7 @@ def stage_figures(folder: str) -> dict:
         "mwm_success_per_iteration": curve,
         "wall_s": result["wall_s"],
         "solved": solved,
+        **extra,
     }
 
 
