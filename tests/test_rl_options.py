@@ -319,6 +319,32 @@ def test_the_learning_step_buffers_kept_failures_at_their_weight(small, world):
         [0.25, 0.25, 0.5, 0.5]  # fmt: skip
 
 
+def test_the_learning_step_reports_its_gradient_and_step_sizes(small, world):
+    models, agent, _, _, tables = small
+    config = cem.CEMConfig(n_rollouts=2, max_steps=2, updates_per_rollout=2, batch_size=2,
+                           buffer_size=8, keep_failed=0.0, learning_rate=1e-3)  # fmt: skip
+    init, iteration = cem.make_iteration(models, world, tables, config, "employee")
+    d, m, length = models.employee.config.latent_dim, models.max_commands, models.length
+
+    def tuples_fn(weights):
+        flat = weights.reshape(-1)
+        t = cem.empty_tuples(flat.shape[0], d, m, length)
+        return t.replace(weight=flat, tokens=t.tokens.at[:, 0].set(5))
+
+    active = jnp.ones((2, 2), bool)
+    learn = jax.jit(lambda s: iteration.learn(init(agent.employee), agent, jax.random.key(0), s,
+                                              active, tuples_fn)[1])  # fmt: skip
+    taught = learn(jnp.array([True, False]))
+    trained = sum(x.size for x in jax.tree.leaves(agent.employee))
+    assert int(taught["updates"]) == 2 and float(taught["grad_norm"]) > 0
+    # Adam moves each parameter by at most about the rate, whatever the gradient's size.
+    assert 0 < float(taught["update_norm"]) <= 1e-3 * np.sqrt(trained) * 1.01
+    # Nothing to learn: no update, and both sizes 0.
+    idle = learn(jnp.array([False, False]))
+    assert int(idle["updates"]) == 0
+    assert float(idle["grad_norm"]) == 0.0 and float(idle["update_norm"]) == 0.0
+
+
 def test_without_learn_invalid_steps_a_success_teaches_only_its_valid_steps():
     # Two successes of three steps; the first's opening action failed (and so did its
     # retry), the second's steps were all valid; a failure is never taught.

@@ -598,10 +598,14 @@ def make_iteration(models, world: World, tables: Tables, config: CEMConfig, role
             new_params = optax.apply_updates(params, updates)
             moved = jnp.any(row_weight > 0)
             keep = lambda new, old: jnp.where(moved, new, old)  # noqa: E731
+            # The sizes of the gradient and of the step taken: Adam's step is about the rate
+            # per parameter whatever the gradient's size, so tuples the policy already fits
+            # (a small gradient) move it as far as new ones.
+            norms = (optax.tree_utils.tree_norm(grads), optax.tree_utils.tree_norm(updates))
             return (jax.tree.map(keep, new_params, params),
-                    jax.tree.map(keep, new_opt, opt_state)), (loss, moved)  # fmt: skip
+                    jax.tree.map(keep, new_opt, opt_state)), (loss, moved, norms)  # fmt: skip
 
-        (params, opt_state), (losses, moved) = jax.lax.scan(
+        (params, opt_state), (losses, moved, (grad_norms, step_norms)) = jax.lax.scan(
             update, (state.params, state.opt_state),
             jax.random.split(k_updates, config.updates_per_rollout),
         )  # fmt: skip
@@ -617,6 +621,11 @@ def make_iteration(models, world: World, tables: Tables, config: CEMConfig, role
             "replaying": replaying,
             "updates": jnp.sum(moved),
             "loss": losses[-1],
+            # Means over the updates that moved (0 when none did).
+            "grad_norm": jnp.sum(jnp.where(moved, grad_norms, 0.0))
+            / jnp.maximum(jnp.sum(moved), 1),
+            "update_norm": jnp.sum(jnp.where(moved, step_norms, 0.0))
+            / jnp.maximum(jnp.sum(moved), 1),
         }
         return new_state, metrics
 
