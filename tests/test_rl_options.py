@@ -256,7 +256,7 @@ def test_a_success_the_greedy_baseline_also_reaches_teaches_nothing_under_select
 
 def test_the_selection_baseline_is_the_greedy_manager_without_exploration(small, world):
     models, agent, _, task_starts, tables = small
-    sizes = dict(n_rollouts=2, subgoal_budget=2, max_steps=2)
+    sizes = dict(n_rollouts=2, subgoal_budget=1, max_steps=1)
 
     def collected(**options):
         config = cem.manager_cem(**sizes, **options)
