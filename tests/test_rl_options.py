@@ -299,17 +299,25 @@ def test_kept_failures_weigh_what_the_config_says():
         cem.CEMConfig(kept_failure_weight=-1.0)
 
 
-def test_the_learning_step_buffers_kept_failures_at_their_weight(small, world):
-    models, agent, _, _, tables = small
-    config = cem.CEMConfig(n_rollouts=2, max_steps=2, updates_per_rollout=1, batch_size=2,
-                           buffer_size=8, keep_failed=1.0, kept_failure_weight=0.5)  # fmt: skip
-    init, iteration = cem.make_iteration(models, world, tables, config, "employee")
+def _one_text_tuples(models):
+    """A tuples builder for `iteration.learn`: one tuple per step, each the same text (first
+    token 5), weighted as the learning step says."""
     d, m, length = models.employee.config.latent_dim, models.max_commands, models.length
 
     def tuples_fn(weights):
         flat = weights.reshape(-1)
         t = cem.empty_tuples(flat.shape[0], d, m, length)
         return t.replace(weight=flat, tokens=t.tokens.at[:, 0].set(5))
+
+    return tuples_fn
+
+
+def test_the_learning_step_buffers_kept_failures_at_their_weight(small, world):
+    models, agent, _, _, tables = small
+    config = cem.CEMConfig(n_rollouts=2, max_steps=2, updates_per_rollout=1, batch_size=2,
+                           buffer_size=8, keep_failed=1.0, kept_failure_weight=0.5)  # fmt: skip
+    init, iteration = cem.make_iteration(models, world, tables, config, "employee")
+    tuples_fn = _one_text_tuples(models)
 
     success = jnp.array([True, False])
     active = jnp.ones((2, 2), bool)
@@ -324,12 +332,7 @@ def test_the_learning_step_reports_its_gradient_and_step_sizes(small, world):
     config = cem.CEMConfig(n_rollouts=2, max_steps=2, updates_per_rollout=2, batch_size=2,
                            buffer_size=8, keep_failed=0.0, learning_rate=1e-3)  # fmt: skip
     init, iteration = cem.make_iteration(models, world, tables, config, "employee")
-    d, m, length = models.employee.config.latent_dim, models.max_commands, models.length
-
-    def tuples_fn(weights):
-        flat = weights.reshape(-1)
-        t = cem.empty_tuples(flat.shape[0], d, m, length)
-        return t.replace(weight=flat, tokens=t.tokens.at[:, 0].set(5))
+    tuples_fn = _one_text_tuples(models)
 
     active = jnp.ones((2, 2), bool)
     learn = jax.jit(lambda s: iteration.learn(init(agent.employee), agent, jax.random.key(0), s,
