@@ -164,14 +164,18 @@ def variant_budget(budget, variant: str):
     return dataclasses.replace(budget, manager_cem=part)
 
 
-def variant_folder(base: str, variant: str) -> str:
-    """`<base>-mrl-<variant>`: links to every stage of `base` but manager_cem and evaluation."""
+def _linked_but(base: str, suffix: str, redone: tuple[str, ...]) -> str:
+    """`<base>-<suffix>`: links to the data and every stage of `base` but `redone`."""
     from common import linked_folder
 
     from scope_jax.pipeline.stages import STAGES
 
-    parts = [p for p in ("data", *STAGES) if p not in ("manager_cem", "evaluation")]
-    return linked_folder(base, f"mrl-{variant}", parts)
+    return linked_folder(base, suffix, [p for p in ("data", *STAGES) if p not in redone])
+
+
+def variant_folder(base: str, variant: str) -> str:
+    """`<base>-mrl-<variant>`: links to every stage of `base` but manager_cem and evaluation."""
+    return _linked_but(base, f"mrl-{variant}", ("manager_cem", "evaluation"))
 
 
 def with_manager_examples(budget, examples: int):
@@ -184,12 +188,7 @@ def with_manager_examples(budget, examples: int):
 def weaker_manager_folder(base: str, examples: int) -> str:
     """`<base>-mgr<N>`: links to the stages `manager` does not feed, its own `manager`
     (trained there) and no `manager_cem` or evaluation."""
-    from common import linked_folder
-
-    from scope_jax.pipeline.stages import STAGES
-
-    parts = [p for p in ("data", *STAGES) if p not in ("manager", "manager_cem", "evaluation")]
-    return linked_folder(base, f"mgr{examples}", parts)
+    return _linked_but(base, f"mgr{examples}", ("manager", "manager_cem", "evaluation"))
 
 
 def stage_figures(folder: str) -> dict:

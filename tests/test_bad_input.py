@@ -510,17 +510,15 @@ def test_play_ends_on_ctrl_c_without_a_traceback():
     time.sleep(1.0)
     # stdin stays open until the process has ended: an end of input would also end the
     # game (status 0), so only the signal can end it here.
-    ended = False
     for _ in range(12):
         process.send_signal(signal.SIGINT)
         try:
             process.wait(timeout=10)
-            ended = True
             break
         except subprocess.TimeoutExpired:
-            continue
+            pass
     try:
-        if not ended:
+        if process.returncode is None:
             process.send_signal(signal.SIGABRT)
         try:
             process.wait(timeout=30)

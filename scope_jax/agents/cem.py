@@ -479,9 +479,8 @@ def manager_collector(models, world: World, tables: Tables, config: CEMConfig,
 
         learnt = learnt_steps(traces.active, traces.reached, config.learn_unreached_subgoals)
         if config.select_over_greedy:
-            # The baseline: the greedy manager without exploration from the same starts
-            # (its keys are unused by greedy decoding and a greedy employee, but differ
-            # from the rollouts' all the same).
+            # The baseline: the greedy manager without exploration from the same starts, on
+            # keys of its own (a sampled retry or a redrawn proposal draws from them).
             greedy = dataclasses.replace(config, exploration=0.0)
             baseline = jax.vmap(lambda k, b: manager_episode(
                 models, world, tables, greedy, agent, k, b, shown_to_true,
@@ -612,6 +611,7 @@ def make_iteration(models, world: World, tables: Tables, config: CEMConfig, role
         params, opt_state = parallel.constrain_replicated((params, opt_state), mesh)
         tau = config.ema_tau
         ema = jax.tree.map(lambda e, p: (1 - tau) * e + tau * p, state.ema, params)
+        n_moved = jnp.maximum(jnp.sum(moved), 1)
         new_state = CEMState(params=params, ema=ema, opt_state=opt_state, buffer=buffer,
                              filled=filled, iteration=state.iteration + 1)  # fmt: skip
         metrics = {
@@ -622,10 +622,8 @@ def make_iteration(models, world: World, tables: Tables, config: CEMConfig, role
             "updates": jnp.sum(moved),
             "loss": losses[-1],
             # Means over the updates that moved (0 when none did).
-            "grad_norm": jnp.sum(jnp.where(moved, grad_norms, 0.0))
-            / jnp.maximum(jnp.sum(moved), 1),
-            "update_norm": jnp.sum(jnp.where(moved, step_norms, 0.0))
-            / jnp.maximum(jnp.sum(moved), 1),
+            "grad_norm": jnp.sum(jnp.where(moved, grad_norms, 0.0)) / n_moved,
+            "update_norm": jnp.sum(jnp.where(moved, step_norms, 0.0)) / n_moved,
         }
         return new_state, metrics
 
