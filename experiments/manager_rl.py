@@ -210,10 +210,11 @@ def stage_figures(folder: str) -> dict:
         logged = [json.loads(line) for line in fp if line.strip()]
     curve = [row["success"] for row in logged]
     # `select_over_greedy`'s baseline: the greedy manager's MWM success from the same starts,
-    # and the share of rollouts that succeeded where it failed (absent without the option).
+    # and the share of rollouts that succeeded where it failed (absent without the option);
+    # the learning step's gradient and Adam-step norms (absent from runs made before them).
     extra = {
         f"{name}_per_iteration": [row[name] for row in logged]
-        for name in ("greedy_success", "improvements")
+        for name in ("greedy_success", "improvements", "grad_norm", "update_norm")
         if logged and name in logged[0]
     }
     return {
@@ -281,6 +282,14 @@ def table(rows: dict, base: str) -> str:
         "greedy manager and employee; the sign test is exact and two-sided over the games "
         "whose outcome differs."
     )
+    sized = {n: r for n, r in rows.items() if r.get("grad_norm_per_iteration")}
+    if sized:
+        mean = lambda xs: sum(xs) / len(xs)  # noqa: E731
+        lines += ["", "The learning step's sizes, mean over the iterations (each iteration's "
+                  "figure is the mean over its updates that moved):", "",
+                  "| variant | gradient global norm | Adam step global norm |", "|---|---|---|"]
+        lines += [f"| {n} | {mean(r['grad_norm_per_iteration']):.3f} | "
+                  f"{mean(r['update_norm_per_iteration']):.4f} |" for n, r in sized.items()]
     return "\n".join(lines)
 
 

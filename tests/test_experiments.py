@@ -948,21 +948,26 @@ def test_acting_redoes_only_the_evaluation_with_the_option_and_pairs_games(tmp_p
     assert "| resample-repeats |" in md and "| test | 0.750 (0.250) | 1 / 0, 1 |" in md
 
 
-def test_manager_rl_stage_figures_keep_the_selection_baseline_per_iteration(tmp_path):
+def test_manager_rl_stage_figures_keep_the_baseline_and_step_sizes_per_iteration(tmp_path):
     stage = tmp_path / "run" / "manager_cem"
     stage.mkdir(parents=True)
     figures = {"games": 4, "success": 0.25, "subgoal_success": 0.5, "solved": "0100"}
     (stage / "result.json").write_text(json.dumps({"wall_s": 1.0, "metrics": {
         "iterations": 2, "heldout_true_env_before": figures,
         "heldout_true_env_after": {**figures, "success": 0.5, "solved": "0110"}}}))  # fmt: skip
-    rows = [{"success": 0.5, "greedy_success": 0.25, "improvements": 0.25},
-            {"success": 0.75, "greedy_success": 0.5, "improvements": 0.5}]  # fmt: skip
+    rows = [{"success": 0.5, "greedy_success": 0.25, "improvements": 0.25, "grad_norm": 6.0,
+             "update_norm": 0.3},
+            {"success": 0.75, "greedy_success": 0.5, "improvements": 0.5, "grad_norm": 5.0,
+             "update_norm": 0.2}]  # fmt: skip
     (stage / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     found = manager_rl.stage_figures(str(tmp_path / "run"))
     assert found["mwm_success_per_iteration"] == [0.5, 0.75]
     assert found["greedy_success_per_iteration"] == [0.25, 0.5]
     assert found["improvements_per_iteration"] == [0.25, 0.5]
+    assert found["grad_norm_per_iteration"] == [6.0, 5.0]
+    assert found["update_norm_per_iteration"] == [0.3, 0.2]
     assert found["gain"] == 0.25
+    assert "| v | 5.500 | 0.2500 |" in manager_rl.table({"v": {**found, "about": "x"}}, "run")
     # Without the option the stage logs no baseline, and the figures have none.
     (stage / "metrics.jsonl").write_text(json.dumps({"success": 0.5}) + "\n")
     assert "greedy_success_per_iteration" not in manager_rl.stage_figures(str(tmp_path / "run"))
