@@ -285,11 +285,19 @@ def table(rows: dict, base: str) -> str:
     sized = {n: r for n, r in rows.items() if r.get("grad_norm_per_iteration")}
     if sized:
         mean = lambda xs: sum(xs) / len(xs)  # noqa: E731
-        lines += ["", "The learning step's sizes, mean over the iterations (each iteration's "
-                  "figure is the mean over its updates that moved):", "",
-                  "| variant | gradient global norm | Adam step global norm |", "|---|---|---|"]
-        lines += [f"| {n} | {mean(r['grad_norm_per_iteration']):.3f} | "
-                  f"{mean(r['update_norm_per_iteration']):.4f} |" for n, r in sized.items()]
+        lines += [
+            "",
+            "The learning step's sizes, mean over the iterations (each iteration's "
+            "figure is the mean over its updates that moved):",
+            "",
+            "| variant | gradient global norm | Adam step global norm |",
+            "|---|---|---|",
+        ]
+        lines += [
+            f"| {n} | {mean(r['grad_norm_per_iteration']):.3f} | "
+            f"{mean(r['update_norm_per_iteration']):.4f} |"
+            for n, r in sized.items()
+        ]
     return "\n".join(lines)
 
 
