@@ -135,31 +135,37 @@ PRESETS: dict[str, Preset] = {
         ),
         Preset(
             "quick",
-            "the README's first command: the whole pipeline, about 15 min on 2 CPU cores",
+            "the README's first command: the whole pipeline, about 14 min on 2 CPU cores",
             DataSizes(8_000, 1_000, 1_000, DemoConfig(n_trajectories=8192)),
-            "quick",
+            # The cpu preset's widths: at the quick widths (half of them) a step costs about
+            # as much on 2 cores and the agent was below the random one (ADaPT 0.195, test
+            # split 0.148, 25.2 min at commit ca4f5b3); at these widths, with the sizes
+            # below, seed 0 gives 0.305 / 0.330 in 13.7 min. The same with every train Φ
+            # row for the employee (61.5K, not 36K), 4x the EWM's examples, 5 CEM
+            # iterations each and 200 test games gave 0.420 / 0.305 in 16.5 min. The two
+            # CEM stages' cost is mostly compiling and measuring, not iterations.
+            "cpu",
             Budget(
                 **ACTING,
                 eval_examples=1_000,
                 eval_starts=256,
-                autoencoder=AutoencoderBudget(epochs=8),
-                ewm=EWMBudget(examples=16_000, **EWM_METHOD),
-                # every train Φ row, as the cpu preset (why: there)
-                employee=EmployeeBudget(examples=10**9, rollout_modes=()),
+                autoencoder=AutoencoderBudget(epochs=4),
+                ewm=EWMBudget(examples=4_000, **EWM_METHOD),
+                employee=EmployeeBudget(examples=36_000, rollout_modes=()),
                 employee_cem=EmployeeCEMBudget(
                     cem=employee_cem(n_rollouts=64, batch_size=32),
-                    iterations=10,
+                    iterations=3,
                     starts=4096,
                 ),
                 manager=ManagerBudget(examples=8_000),
                 manager_cem=ManagerCEMBudget(
                     cem=manager_cem(),
-                    iterations=10,
+                    iterations=3,
                     tasks=2048,
-                    eval_games=64,
+                    eval_games=32,
                     starts="phi0",
                 ),
-                evaluation=EvaluationBudget(test_games=500),
+                evaluation=EvaluationBudget(test_games=100),
             ),
         ),
         Preset(
