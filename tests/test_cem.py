@@ -10,6 +10,7 @@ import pytest
 from helpers.cem_setup import small_setup  # tests/ is on sys.path (rootdir conftest)
 
 from scope_jax.agents import cem, policies
+from scope_jax.pipeline import starts as starts_lib
 
 SMALL = cem.CEMConfig(n_rollouts=3, max_steps=2, updates_per_rollout=2, batch_size=4,
                       buffer_size=16, replay_after=8, retry=False)  # fmt: skip
@@ -168,6 +169,12 @@ def test_manager_iteration_in_the_mwm_runs_and_is_deterministic(setup):
     assert not _equal(a.params, state.params)
     # Frozen: the employee the manager's rollouts run is not what moved.
     assert a.buffer.tokens.shape == (16, models.manager.config.max_len)
+    # The stage's MWM figure before and after (other parameters): one compiled program.
+    figures = [starts_lib.mwm_success(models, agent.replace(manager=p), world, tables, config,
+                                      task_starts, jax.random.key(6))
+               for p in (state.params, a.params)]  # fmt: skip
+    assert starts_lib.mwm_episodes(models, world, tables, config, None)._cache_size() == 1
+    assert all(len(solved) == task_starts.goal.shape[0] for _, solved in figures)
 
 
 def test_bad_config_names_the_field():

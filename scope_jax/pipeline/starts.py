@@ -21,6 +21,7 @@ from scope_jax.env import core
 from scope_jax.env.types import Task
 from scope_jax.evaluation.games import agent_evaluate, as_task
 from scope_jax.evaluation.hierarchical import solved_string, summarize
+from scope_jax.memo import cached_by_identity
 from scope_jax.pipeline import metrics as M
 from scope_jax.pipeline.batches import subset
 from scope_jax.pipeline.budget import DECOMPOSITION, HELDOUT, Budget, acting
@@ -157,6 +158,21 @@ def split_tasks(dataset, split: str, world, n: int | None = None, seed: int = 0)
     return cem.TaskStarts(goal=tasks.goal[index], commands=tasks.commands[index])
 
 
+@cached_by_identity
+def mwm_episodes(models, world, tables, config: cem.CEMConfig, shown_to_true=None):
+    """Jitted `(agent, keys [N], tasks [N]) -> ManagerTrace` of the greedy manager without
+    exploration in the MWM. The agent is an argument, so the before and after figures of a
+    stage (other parameters, the same shapes) run one compiled program."""
+    config = dataclasses.replace(config, exploration=0.0)
+
+    def one(agent, key, start):
+        return cem.manager_episode(
+            models, world, tables, config, agent, key, start, shown_to_true, greedy_manager=True
+        )
+
+    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
+
+
 def mwm_success(
     models,
     agent,
@@ -170,15 +186,8 @@ def mwm_success(
     """Ultimate success of the greedy manager (no exploration) on `tasks` in the MWM, the
     world model the manager's CEM learns in: beside the true env's, how far the MWM's
     verdict is from the world's.  Returns (success, per-game `solved_string`)."""
-    config = dataclasses.replace(config, exploration=0.0)
-
-    def one(key, start):
-        return cem.manager_episode(
-            models, world, tables, config, agent, key, start, shown_to_true, greedy_manager=True
-        )
-
     keys = jax.random.split(key, tasks.goal.shape[0])
-    trace = jax.jit(jax.vmap(one))(keys, tasks)
+    trace = mwm_episodes(models, world, tables, config, shown_to_true)(agent, keys, tasks)
     return float(np.asarray(trace.success).mean()), solved_string(trace.success)
 
 
