@@ -104,6 +104,12 @@ VARIANTS = {
                                  "teaches the greedy manager its own proposals (self-"
                                  "distillation: what is left when nothing new is tried)",
                                  {**GREEDY_1E3, "exploration": 0.0}, {}),
+    "lr1e-3-greedy-no-explore-128": ("self-distillation (as lr1e-3-greedy-no-explore) from "
+                                     "8x the rollouts per iteration (128), the same batch and "
+                                     "updates: is its harm the few distinct tuples each "
+                                     "update re-fits (~25 an iteration at 16 rollouts)?",
+                                     {**GREEDY_1E3, "exploration": 0.0, "n_rollouts": 128},
+                                     {}),
     "lr1e-3-replay-early": ("1e-3 with replay from 64 buffered tuples, not 4,096: at 16 "
                             "rollouts (~30 tuples) an iteration the buffer never reaches "
                             "4,096 in 20 iterations, so every update fits one iteration's "
