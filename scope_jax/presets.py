@@ -137,13 +137,14 @@ PRESETS: dict[str, Preset] = {
             "quick",
             "the README's first command: the whole pipeline, about 14 min on 2 CPU cores",
             DataSizes(8_000, 1_000, 1_000, DemoConfig(n_trajectories=8192)),
-            # The cpu preset's widths: at the quick widths (half of them) a step costs about
-            # as much on 2 cores and the agent was below the random one (ADaPT 0.195, test
-            # split 0.148, 25.2 min at commit ca4f5b3); at these widths, with the sizes
-            # below, seed 0 gives 0.305 / 0.330 in 13.7 min. The same with every train Φ
-            # row for the employee (61.5K, not 36K), 4x the EWM's examples, 5 CEM
-            # iterations each and 200 test games gave 0.420 / 0.305 in 16.5 min. The two
-            # CEM stages' cost is mostly compiling and measuring, not iterations.
+            # The cpu preset's widths, fewer examples and iterations. Seed 0, ADaPT / test
+            # split (experiments/results/): at the quick widths (half of these) the agent
+            # was below the random one, 0.195 / 0.148 in 25.2 min on shared cores
+            # (run_quick_llm_seed0_ca4f5b3.md); these sizes give 0.305 / 0.330 in 13.6 min
+            # (run_quick_llm_seed0.md); every train Φ row for the employee (61.5K, not 36K),
+            # 2x the EWM's examples, 5 CEM iterations each and 200 test games gave 0.420 /
+            # 0.305 in 16.5 min (quick_tuning_seed0.md, candidate A). Most of the two CEM
+            # stages' time is compiling and measuring, not iterating.
             "cpu",
             Budget(
                 **ACTING,
