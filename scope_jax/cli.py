@@ -171,10 +171,13 @@ def _params(args) -> int:
     import json
 
     from scope_jax.models.params import count_params, format_param_counts
+    from scope_jax.presets import get_preset
     from scope_jax.text.tokenizer import default_tokenizer
 
     vocab_size = args.vocab_size or default_tokenizer().vocab_size
-    counts = count_params(args.preset, vocab_size)
+    # The run preset's models (the quick preset runs the cpu widths), not a width table of
+    # the same name.
+    counts = count_params(get_preset(args.preset).models, vocab_size)
     print(json.dumps(counts, indent=1) if args.json else format_param_counts(counts))
     return 0
 

@@ -91,6 +91,12 @@ def test_params_reports_the_paper_preset_near_11_04_million(capsys):
     assert abs(counts["total"] / 11.04e6 - 1) < 0.10
     assert main(["params", "--preset", "quick"]) == 0
     assert "total" in capsys.readouterr().out
+    # A run preset's count is of the models it runs: the quick preset runs the cpu widths.
+    totals = {}
+    for name in ("quick", "cpu", "smoke"):
+        assert main(["params", "--preset", name, "--json"]) == 0
+        totals[name] = json.loads(capsys.readouterr().out)["total"]
+    assert totals["quick"] == totals["cpu"] != totals["smoke"]
 
 
 def test_run_names_too_many_devices_before_doing_any_work(tmp_path, capsys):

@@ -139,7 +139,9 @@ _WIDTHS = {
                    policy_hidden=256, ae_batch=32, ae_lr=3e-3, imitation_lr=1e-3,
                    latent_match=1.0, imitation_batch=32, latent_every_step=True,
                    context_every_step=True),
-    # The `quick` run's widths: the whole pipeline in minutes.
+    # Half the cpu widths. No run preset uses them since commit 3474c6e (the `quick` preset
+    # runs the cpu widths: at these its agent was below the random one); the tests' small
+    # models still read them.
     "quick": _Widths(embed=64, hidden=128, latent=32, d_model=64, heads=4, ff=256,
                      policy_hidden=128, ae_batch=32, ae_lr=3e-3, imitation_lr=1e-3,
                      latent_match=1.0, imitation_batch=32, latent_every_step=True,
