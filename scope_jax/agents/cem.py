@@ -391,6 +391,16 @@ def manager_episode(models, world, tables, config: CEMConfig, agent, key, start:
     )  # fmt: skip
 
 
+def greedy_manager_episodes(models, world, tables, config: CEMConfig, agent, keys,
+                            starts: TaskStarts, shown_to_true=None):  # fmt: skip
+    """[N] episodes in the MWM of the greedy manager without exploration, one key per start:
+    `select_over_greedy`'s baseline, and the stages' MWM figure (`pipeline.starts`)."""
+    greedy = dataclasses.replace(config, exploration=0.0)
+    return jax.vmap(lambda k, b: manager_episode(models, world, tables, greedy, agent, k, b,
+                                                 shown_to_true, greedy_manager=True))(
+        keys, starts)  # fmt: skip
+
+
 def _command_ids(models, commands):
     width = models.max_commands
     return (
@@ -481,11 +491,9 @@ def manager_collector(models, world: World, tables: Tables, config: CEMConfig,
         if config.select_over_greedy:
             # The baseline: the greedy manager without exploration from the same starts, on
             # keys of its own (a sampled retry or a redrawn proposal draws from them).
-            greedy = dataclasses.replace(config, exploration=0.0)
-            baseline = jax.vmap(lambda k, b: manager_episode(
-                models, world, tables, greedy, agent, k, b, shown_to_true,
-                greedy_manager=True))(jax.random.split(jax.random.fold_in(key, 1),
-                                                       batch.goal.shape[0]), batch)  # fmt: skip
+            baseline_keys = jax.random.split(jax.random.fold_in(key, 1), batch.goal.shape[0])
+            baseline = greedy_manager_episodes(models, world, tables, config, agent,
+                                               baseline_keys, batch, shown_to_true)  # fmt: skip
             learnt = improvements(learnt, traces.success, baseline.success)
             metrics["greedy_success"] = jnp.mean(baseline.success)
             metrics["improvements"] = jnp.mean(traces.success & ~baseline.success)
@@ -597,9 +605,9 @@ def make_iteration(models, world: World, tables: Tables, config: CEMConfig, role
             new_params = optax.apply_updates(params, updates)
             moved = jnp.any(row_weight > 0)
             keep = lambda new, old: jnp.where(moved, new, old)  # noqa: E731
-            # The sizes of the gradient and of the step taken: Adam's step is about the rate
-            # per parameter whatever the gradient's size, so tuples the policy already fits
-            # (a small gradient) move it as far as new ones.
+            # The sizes of the gradient and of the step taken (Adam's step is about the rate
+            # per parameter whatever the gradient's size): to compare how far tuples of
+            # different sources move the policy.
             norms = (optax.tree_utils.tree_norm(grads), optax.tree_utils.tree_norm(updates))
             return (jax.tree.map(keep, new_params, params),
                     jax.tree.map(keep, new_opt, opt_state)), (loss, moved, norms)  # fmt: skip

@@ -5,8 +5,6 @@ and for the experiments, so figures compare).
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -161,16 +159,16 @@ def split_tasks(dataset, split: str, world, n: int | None = None, seed: int = 0)
 @cached_by_identity
 def mwm_episodes(models, world, tables, config: cem.CEMConfig, shown_to_true=None):
     """Jitted `(agent, keys [N], tasks [N]) -> ManagerTrace` of the greedy manager without
-    exploration in the MWM. The agent is an argument, so the before and after figures of a
-    stage (other parameters, the same shapes) run one compiled program."""
-    config = dataclasses.replace(config, exploration=0.0)
+    exploration in the MWM (`cem.greedy_manager_episodes`). The agent is an argument, so
+    the before and after figures of a stage (other parameters, the same shapes) run one
+    compiled program."""
 
-    def one(agent, key, start):
-        return cem.manager_episode(
-            models, world, tables, config, agent, key, start, shown_to_true, greedy_manager=True
+    def run(agent, keys, tasks):
+        return cem.greedy_manager_episodes(
+            models, world, tables, config, agent, keys, tasks, shown_to_true
         )
 
-    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
+    return jax.jit(run)
 
 
 def mwm_success(
