@@ -102,6 +102,20 @@ def replicate(tree, mesh: Mesh | None):
     return jax.device_put(tree, replicated_sharding(mesh))
 
 
+def place(tree, mesh: Mesh | None):
+    """The state a loop feeds back to its jitted step, placed as the step's outputs are:
+    replicated over the mesh, or (no mesh) committed to the default device.
+
+    A jitted function's cache key includes whether each argument is committed to a
+    device. A leaf made outside jit (an empty replay buffer, a fresh Adam count) is not,
+    while the step's output that replaces it is (when any input was, e.g. parameters
+    restored from a checkpoint), so the second call would compile the whole program
+    again: measured at the quick preset, 12 and 16 s more per CEM stage."""
+    if mesh is None:
+        return jax.device_put(tree, jax.devices()[0])
+    return replicate(tree, mesh)
+
+
 def constrain_batch(tree, mesh: Mesh | None):
     """Inside a jitted function: ask XLA to split every leaf's leading axis over the mesh
     (a no-op without a mesh, so one code path serves both)."""

@@ -2,6 +2,7 @@
 appendix's buffer, replay mix, kept failures and EMA do what they say."""
 
 import dataclasses
+import logging
 
 import jax
 import jax.numpy as jnp
@@ -184,13 +185,20 @@ def test_bad_config_names_the_field():
         cem.make_iteration(None, None, None, SMALL, "boss")
 
 
-def test_an_interrupted_cem_run_resumes_bit_for_bit(setup, keep_all, tmp_path, tokenizer):
-    """3 iterations straight == 1 iteration, a crash, then a resumed run to 3."""
+def test_an_interrupted_cem_run_resumes_bit_for_bit(setup, keep_all, tmp_path, tokenizer,
+                                                    caplog):  # fmt: skip
+    """3 iterations straight == 1 iteration, a crash, then a resumed run to 3; and the
+    straight run compiles its iteration once."""
     from scope_jax.pipeline.cem_loop import run_cem
 
     models, agent, starts, _, _, _ = setup
     init, iteration, _ = keep_all
     identity = {"test": 1}
+    # Committed to the device, as parameters restored from a checkpoint are: the start
+    # state's empty buffer is not, the iteration's outputs are, and without
+    # `parallel.place` the second iteration compiled the program again (each CEM stage
+    # compiled it twice).
+    agent = jax.device_put(agent, jax.devices()[0])
 
     def run(folder, iterations, crash_after=None):
         def hook(i, state):
@@ -201,7 +209,10 @@ def test_an_interrupted_cem_run_resumes_bit_for_bit(setup, keep_all, tmp_path, t
                        iterations, jax.random.key(0), models.employee.config, tokenizer.vocab,
                        1, identity, "test", progress=False, on_iteration=hook)  # fmt: skip
 
-    straight, history = run(tmp_path / "a", 3)
+    with jax.log_compiles(True), caplog.at_level(logging.WARNING):
+        straight, history = run(tmp_path / "a", 3)
+    compiles = [r for r in caplog.records if r.getMessage().startswith("Compiling jit(iteration)")]
+    assert len(compiles) == 1, [r.getMessage()[:80] for r in compiles]
     with pytest.raises(KeyboardInterrupt):
         run(tmp_path / "b", 3, crash_after=2)
     resumed, resumed_history = run(tmp_path / "b", 3)

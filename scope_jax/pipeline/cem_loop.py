@@ -62,9 +62,11 @@ def run_cem(
         state = restored
         _keep_records_upto(metrics_path, int(state.iteration))
     # On a mesh (`parallel.use_mesh`) the state, agent and start table are replicated and
-    # the iteration splits its rollouts over the devices itself.
+    # the iteration splits its rollouts over the devices itself; without one, they are
+    # committed to the device, as the iteration's outputs are (`parallel.place`: else
+    # the second iteration compiles the program again).
     mesh = parallel.current_mesh()
-    state, agent, starts, demos = parallel.replicate((state, agent, starts, demos), mesh)
+    state, agent, starts, demos = parallel.place((state, agent, starts, demos), mesh)
     step = jax.jit(iteration)
     history = _read_records(metrics_path)
     bar = tqdm(total=iterations, initial=int(state.iteration), disable=not progress, desc=desc)

@@ -172,11 +172,12 @@ def fit(
             checkpoint(state)
 
     # Data parallel on a mesh (`parallel.use_mesh`): batches split over the devices, the
-    # state replicated; XLA reduces the gradients.  No mesh: one device, the same code.
+    # state replicated; XLA reduces the gradients.  No mesh: one device, the same code,
+    # the state committed to it as the step's outputs are (`parallel.place`).
     mesh = parallel.current_mesh()
     if mesh is not None:
         parallel.check_divisible(batch_size, mesh, "the batch size")
-        state = parallel.replicate(state, mesh)
+    state = parallel.place(state, mesh)
     history: list[dict] = []
     start = int(state.step)
     batches, batches_epoch = None, -1
