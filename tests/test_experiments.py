@@ -971,3 +971,42 @@ def test_manager_rl_stage_figures_keep_the_baseline_and_step_sizes_per_iteration
     # Without the option the stage logs no baseline, and the figures have none.
     (stage / "metrics.jsonl").write_text(json.dumps({"success": 0.5}) + "\n")
     assert "greedy_success_per_iteration" not in manager_rl.stage_figures(str(tmp_path / "run"))
+
+
+def test_cem_drift_probe_compares_decoded_texts_as_training_does_and_tabulates():
+    """`greedy_exact_match` counts a taught row as reproduced when the greedy decode has the
+    same content and EOS (a target stored without its EOS still matches), skips rows of
+    weight 0, and the table has one row per arm and checkpoint."""
+    from types import SimpleNamespace
+
+    import cem_drift_probe
+    import jax.numpy as jnp
+
+    from scope_jax.agents import cem
+    from scope_jax.text.tokenizer import EOS
+
+    stored = jnp.array([[7, 8, 0, 0], [7, 9, EOS, 0], [5, 0, 0, 0], [6, 6, 0, 0]])
+    decoded = jnp.array([[7, 8, EOS, 0], [7, 8, EOS, 0], [5, EOS, 0, 0], [1, 1, 1, 1]])
+    tuples = cem.Tuples(goal=jnp.zeros((4, 2)), state_prev=jnp.zeros((4, 2)),
+                        state=jnp.zeros((4, 2)), commands=jnp.full((4, 1), -1),
+                        tokens=stored, weight=jnp.array([1.0, 0.5, 1.0, 0.0]))  # fmt: skip
+    # The stub decodes the rows it is given as `decoded`'s first rows (the weighted ones).
+    greedy = lambda params, inputs: decoded[: inputs.goal.shape[0]]  # noqa: E731
+    models = SimpleNamespace(manager=SimpleNamespace(greedy=greedy))
+    agent = SimpleNamespace(command_latents=jnp.zeros((3, 2)))
+    # Rows 0 and 2 match (EOS added to the stored text), row 1 differs, row 3 has no weight.
+    assert cem_drift_probe.greedy_exact_match(models, agent, None, tuples, 10) == 2 / 3
+    assert cem_drift_probe.greedy_exact_match(models, agent, None, tuples, 1) == 1.0  # row 0
+
+    point = {"taught_reproduced": 0.98, "heldout_demos_exact": 0.665, "train_demos_exact": 0.771,
+             "heldout_true_env": 0.219}  # fmt: skip
+    data = {"command": "hand-made", "machine": "here", "wall_s": 60.0, "n_rollouts": 128,
+            "rollouts": "greedy", "folder": "run", "rollout_metrics": {"success": 0.594},
+            "learning_rate": 1e-3, "games": 256,
+            "arms": {arm: {"about": cem_drift_probe.ABOUT[arm],
+                           "curve": {"0": point, "20": point | {"heldout_true_env": 0.18}},
+                           "sign_test": {"wins": 14, "losses": 24, "p_two_sided": 0.14}}
+                     for arm in ("own", "demos")}}  # fmt: skip
+    text = cem_drift_probe.table(data, [0, 20])
+    assert "(the method) | 20 | 0.980 | 0.665 | 0.771 | 0.180 |" in text
+    assert "- demos: 14 / 24, p 0.14" in text and text.count("| demos |") == 2
