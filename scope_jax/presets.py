@@ -135,13 +135,15 @@ PRESETS: dict[str, Preset] = {
         ),
         Preset(
             "quick",
-            "the README's first command: the whole pipeline, about 14 min on 2 CPU cores",
+            "the README's first command: the whole pipeline, 8-14 min on 2 CPU cores",
             DataSizes(8_000, 1_000, 1_000, DemoConfig(n_trajectories=8192)),
             # The cpu preset's widths, fewer examples and iterations. Seed 0, ADaPT / test
             # split (experiments/results/): at the quick widths (half of these) the agent
             # was below the random one, 0.195 / 0.148 in 25.2 min on shared cores
             # (run_quick_llm_seed0_ca4f5b3.md); these sizes give 0.305 / 0.330 in 13.6 min
-            # (run_quick_llm_seed0.md); every train Φ row for the employee (61.5K, not 36K),
+            # on one machine (run_quick_llm_seed0_3474c6e.md) and 0.335 / 0.310 in 7.9 min
+            # on a faster one (run_quick_llm_seed0.md: another CPU rounds differently, so
+            # the trained numbers differ too); every train Φ row for the employee (61.5K, not 36K),
             # 2x the EWM's examples, 5 CEM iterations each and 200 test games gave 0.420 /
             # 0.305 in 16.5 min (quick_tuning_seed0.md, candidate A). Most of the two CEM
             # stages' time is compiling and measuring, not iterating.
