@@ -27,14 +27,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
-import os
 import sys
 import time
 
 import common
 from manager_rl import sign_test
 
-HERE = os.path.dirname(os.path.abspath(__file__))
 ARMS = {
     "own": 0.0,  # demonstration_share of the arm's batches
     "demos": 1.0,
@@ -95,6 +93,7 @@ def main(argv=None) -> int:
     from scope_jax.pipeline import manager_cem as stage
     from scope_jax.pipeline.budget import HELDOUT
     from scope_jax.pipeline.cem_loop import imitation_tuples
+    from scope_jax.pipeline.graph import Context
     from scope_jax.pipeline.manager import imitation_set, manager_data
     from scope_jax.pipeline.setup import agent_params, rollout_models, rollout_width
     from scope_jax.pipeline.starts import heldout_games, hierarchical_success
@@ -115,21 +114,15 @@ def main(argv=None) -> int:
                          employee=outputs["employee_cem"], manager=outputs["manager"])  # fmt: skip
     c = run.config.manager
     lat = outputs["latents"]
-    manager_seed = keys.seed_for(seed, "manager", keys.TRAIN)  # the imitation stage's rows
-    train_rows = imitation_set(run.config, lat, world, budget, manager_seed)
+    # The run's own stage context: the seeds and keys its stages drew from.
+    ctx = Context(run.config, run.dataset, run.folder, seed, progress=False)
+    # The imitation stage's rows.
+    train_rows = imitation_set(run.config, lat, world, budget, ctx.seed_for("manager"))
     demos = imitation_tuples(train_rows, c.max_commands)
     held_rows = manager_data(lat, HELDOUT, world, c.max_commands, c.max_len)
     held_demos = imitation_tuples(held_rows, c.max_commands)
-    ctx_seed = keys.seed_for(seed, stage.NAME, keys.TRAIN)
-
-    class _Ctx:  # what `manager_cem.train_starts` reads of a stage context
-        dataset = run.dataset
-
-        @staticmethod
-        def seed_for(name, purpose=keys.TRAIN):
-            return keys.seed_for(seed, name, purpose)
-
-    starts = stage.train_starts(_Ctx, world, budget)
+    ctx_seed = ctx.seed_for(stage.NAME)
+    starts = stage.train_starts(ctx, world, budget)
     games = heldout_games(run.dataset, world, seed, budget)
     width = rollout_width(run.config, starts.commands, games.commands, demos.commands,
                           held_demos.commands)  # fmt: skip
@@ -155,7 +148,7 @@ def main(argv=None) -> int:
     taught = every.replace(weight=cem.trajectory_weights(active, success).reshape(-1))
     print(f"rollouts: success {float(np.mean(success)):.3f}, taught tuples "
           f"{int(np.sum(np.asarray(taught.weight) > 0))}", flush=True)  # fmt: skip
-    eval_key = keys.key_for(seed, stage.NAME, keys.MEASURE)
+    eval_key = ctx.key_for(stage.NAME, keys.MEASURE)
 
     def measure(params):
         acting = agent.replace(manager=params)
