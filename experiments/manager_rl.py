@@ -148,6 +148,18 @@ VARIANTS = {
     "lr1e-3-select": ("1e-3, a success teaching only where the greedy manager fails, kept "
                       "failures at 0", {"learning_rate": 1e-3, "select_over_greedy": True,
                                         "kept_failure_weight": 0.0}, {}),
+    "select-demos-half": ("a success teaching only where the greedy manager fails (the new "
+                          "information), half of every batch from the imitation rows (the "
+                          "anchor that stopped the forgetting), kept failures at 0, the "
+                          "preset's rate", {"select_over_greedy": True,
+                                            "kept_failure_weight": 0.0,
+                                            "demonstration_share": 0.5}, {}),
+    "select-demos-half-x10": ("select-demos-half for 10x the iterations (200)",
+                              {"select_over_greedy": True, "kept_failure_weight": 0.0,
+                               "demonstration_share": 0.5}, {"iterations": 200}),
+    "lr1e-3-select-demos-half": ("select-demos-half at 1e-3",
+                                 {"learning_rate": 1e-3, "select_over_greedy": True,
+                                  "kept_failure_weight": 0.0, "demonstration_share": 0.5}, {}),
     "lr1e-3-select-kept": ("1e-3, a success teaching only where the greedy manager fails, "
                            "kept failures as the preset (15% at a success's weight)",
                            {"learning_rate": 1e-3, "select_over_greedy": True}, {}),

@@ -1010,3 +1010,33 @@ def test_cem_drift_probe_compares_decoded_texts_as_training_does_and_tabulates()
     text = cem_drift_probe.table(data, [0, 20])
     assert "(the method) | 20 | 0.980 | 0.665 | 0.771 | 0.180 |" in text
     assert "- demos: 14 / 24, p 0.14" in text and text.count("| demos |") == 2
+
+
+def test_manager_headroom_counts_improvable_games_and_best_of_k():
+    """Best-of-k is the share of games with a success among their first k rollouts;
+    improvable games are those the greedy manager fails and some rollout solves, and
+    greedy-only the reverse; the table has one row per set and world."""
+    import manager_headroom
+
+    greedy = np.array([True, False, False, True])
+    sampled = np.array([[False, False, True, False],  # greedy solves; the 3rd rollout too
+                        [False, True, False, False],  # improvable, found at k = 2
+                        [False, False, False, False],  # nobody solves it
+                        [False, False, False, False]])  # greedy only  # fmt: skip
+    assert manager_headroom.powers_of_two(4) == [1, 2, 4]
+    assert manager_headroom.powers_of_two(6) == [1, 2, 4, 6]
+    row = manager_headroom.headroom(greedy, sampled, [1, 2, 4])
+    assert row["best_of"] == {"1": 0.0, "2": 0.25, "4": 0.5}
+    assert row["improvable"] == 0.25 and row["greedy_only"] == 0.25
+    assert row["greedy"] == 0.5 and row["sampled_mean"] == 2 / 16 and row["games"] == 4
+
+    data = {"command": "hand-made", "machine": "here", "wall_s": 60.0, "folder": "run",
+            "stage": "manager", "k": 4, "exploration": 0.1, "train_starts": "phi0",
+            "rows": {"heldout/true_env": row | {"evaluation_greedy": 0.5},
+                     "train/mwm": row}}  # fmt: skip
+    text = manager_headroom.table(data)
+    assert (
+        "| heldout/true_env | 4 | 0.500 (evaluation 0.500) | 0.125 | 0.000 | 0.250 | 0.500 "
+        "| 0.250 | 0.250 |" in text
+    )
+    assert "| train/mwm | 4 | 0.500 | 0.125 |" in text and "best of 4" in text
