@@ -160,6 +160,12 @@ VARIANTS = {
     "lr1e-3-select-demos-half": ("select-demos-half at 1e-3",
                                  {"learning_rate": 1e-3, "select_over_greedy": True,
                                   "kept_failure_weight": 0.0, "demonstration_share": 0.5}, {}),
+    "lr1e-3-select-demos-half-tasks": ("select-demos-half at 1e-3, the rollouts from train "
+                                       "tasks' empty inventories (where the greedy manager "
+                                       "fails more often, so more rollouts improve on it)",
+                                       {"learning_rate": 1e-3, "select_over_greedy": True,
+                                        "kept_failure_weight": 0.0,
+                                        "demonstration_share": 0.5}, {"starts": "tasks"}),
     "lr1e-3-select-kept": ("1e-3, a success teaching only where the greedy manager fails, "
                            "kept failures as the preset (15% at a success's weight)",
                            {"learning_rate": 1e-3, "select_over_greedy": True}, {}),
