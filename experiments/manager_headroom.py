@@ -147,6 +147,19 @@ def main(argv=None) -> int:
         return np.concatenate(out)[: n * repeats].reshape(n, repeats)
 
     ks = powers_of_two(args.k)
+    stem = f"manager_headroom_{run.identity['preset']}_seed{seed}" + (
+        f"_{args.tag}" if args.tag else ""
+    )
+
+    def save(rows, complete: bool):
+        meta = common.provenance(argv, started, began)
+        data = {**meta, "run": run.identity, "folder": args.run, "stage": args.stage,
+                "k": args.k, "games": args.games, "train_starts": budget.manager_cem.starts,
+                "exploration": config.exploration,
+                "greedy_rollout_manager": config.greedy_rollout_manager, "rows": rows,
+                "complete": complete}  # fmt: skip
+        common.write_results(stem, data, table(data), common.RESULTS)
+
     rows = {}
     for world_name in args.worlds:
         world_config = config
@@ -167,18 +180,10 @@ def main(argv=None) -> int:
                                                   budget)  # fmt: skip
                 row["evaluation_greedy"] = evaluation["success"]
             rows[f"{set_name}/{world_name}"] = row
+            # Written after every row, so an interrupted call keeps what it measured.
+            save(rows, complete=len(rows) == len(args.worlds) * len(args.sets))
             if not args.quiet:
                 print(set_name, world_name, {k: v for k, v in row.items()}, flush=True)
-
-    meta = common.provenance(argv, started, began)
-    data = {**meta, "run": run.identity, "folder": args.run, "stage": args.stage, "k": args.k,
-            "games": args.games, "train_starts": budget.manager_cem.starts,
-            "exploration": config.exploration,
-            "greedy_rollout_manager": config.greedy_rollout_manager, "rows": rows}  # fmt: skip
-    stem = f"manager_headroom_{run.identity['preset']}_seed{seed}" + (
-        f"_{args.tag}" if args.tag else ""
-    )
-    common.write_results(stem, data, table(data), common.RESULTS)
     return 0
 
 
@@ -208,6 +213,8 @@ def table(data: dict) -> str:
             + " | ".join(f"{row['best_of'][k]:.3f}" for k in ks)
             + f" | {row['improvable']:.3f} | {row['greedy_only']:.3f} |"
         )
+    if not data.get("complete", True):
+        lines += ["", "Partial: the call ended (or was stopped) before its other set / world rows."]
     lines += [
         "",
         "Each rollout and the greedy episode on keys of their own; the true env rows step the "

@@ -1040,3 +1040,4 @@ def test_manager_headroom_counts_improvable_games_and_best_of_k():
         "| 0.250 | 0.250 |" in text
     )
     assert "| train/mwm | 4 | 0.500 | 0.125 |" in text and "best of 4" in text
+    assert "Partial" not in text and "Partial" in manager_headroom.table(data | {"complete": False})
