@@ -404,6 +404,48 @@ def test_the_true_env_world_model_applies_what_the_ewm_rejects(small, world, sti
         cem.CEMConfig(world_model="dreams")
 
 
+def test_the_greedy_manager_episode_in_the_true_env_is_the_evaluation(small, world, stick,
+                                                                     monkeypatch):  # fmt: skip
+    """The manager CEM's greedy episode under `world_model="true_env"` (the headroom and
+    drift probes' true-env figure) plays exactly the evaluation's game: same proposals,
+    same employee steps, same final inventory. In particular the MWM's revert of unreached
+    subgoals belongs to the MWM, not to the true env. Scripted policies stand in for the
+    networks on both sides (a manager asking for a stick, an employee getting logs), so the
+    unreached subgoals leave logs a revert would take away."""
+    from scope_jax.evaluation.hierarchical import make_evaluate
+
+    models, agent, _, _, tables = small
+    task, ids, get_log, _ = stick
+    stick_goal = jnp.zeros(world.n_items, jnp.int32).at[ids["stick"]].set(1)
+    manager, employee = _manager(world, stick_goal), _scripted(tables, get_log)
+    monkeypatch.setattr(policies, "manager_fn", lambda *args, **kwargs: manager)
+    monkeypatch.setattr(policies, "employee_fn", lambda *args, **kwargs: employee)
+    starts = cem.TaskStarts(goal=task.goal[None], commands=task.commands[None])
+    key = jax.random.key(5)
+    config = cem.manager_cem(subgoal_budget=2, max_steps=3, exploration=0.3,
+                             revert_unreached=True, world_model="true_env")  # fmt: skip
+
+    def episode(config):
+        return jax.jit(lambda k: cem.greedy_manager_episodes(
+            models, world, tables, config, agent, k, starts))(jax.random.split(key, 1))  # fmt: skip
+
+    ours = episode(config)
+    theirs = make_evaluate(world, manager, employee, budget=2, employee_steps=3)(
+        key, jax.tree.map(lambda x: x[None], task))  # fmt: skip
+    for name in ("tokens", "ok", "reached", "active", "success", "steps", "invalid",
+                 "employee_tokens", "employee_valid", "employee_active"):  # fmt: skip
+        np.testing.assert_array_equal(np.asarray(getattr(ours, name)),
+                                      np.asarray(getattr(theirs, name)), err_msg=name)  # fmt: skip
+    np.testing.assert_array_equal(np.asarray(ours.final_state.counts),
+                                  np.asarray(theirs.final_state.counts))  # fmt: skip
+    assert not np.asarray(theirs.reached).any()
+    assert int(theirs.final_state.counts[0, ids["oak_logs"]]) == 6  # kept, as the world does
+    # The same config in the MWM (the learned world, its network gate off) reverts.
+    mwm = episode(dataclasses.replace(config, world_model="learned", ewm_gate=False))
+    assert (np.asarray(mwm.final_state.counts) == 0).all()
+    assert int(mwm.steps[0]) == int(theirs.steps[0]) == 6
+
+
 # -- 5. The CEM objective --------------------------------------------------------------
 
 

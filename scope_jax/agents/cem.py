@@ -53,7 +53,9 @@ numbers of the defaults are those from before the options existed); see
     greedy manager, rolled out from the same start without exploration, fails there
     (`improvements`);
   * `world_model="true_env"`: the rollouts step the true env's rules instead of the EWM
-    (not the method: a diagnostic of what the EWM's errors cost the CEM);
+    (not the method: a diagnostic of what the EWM's errors cost the CEM); the true env
+    keeps what an unreached subgoal's episode did (`revert_unreached` is the MWM's), so a
+    greedy manager episode there is the evaluation's game;
   * manager starts from given inventories (`TaskStarts.counts`, e.g. Φ0 states).
 """
 
@@ -387,7 +389,10 @@ def manager_episode(models, world, tables, config: CEMConfig, agent, key, start:
         key, propose, employee, world_transition(models, agent, world, tables, config), state,
         config.subgoal_budget, config.max_steps, config.retry,
         sampled_retry=config.sampled_retry, resample_proposals=config.resample_proposals,
-        revert_unreached=config.revert_unreached, prev_state=prev,
+        # The revert is the MWM's ("otherwise, the initial state is returned"): stepping the
+        # true env's rules, an episode keeps the state it reached, as the evaluation does.
+        revert_unreached=config.revert_unreached and config.world_model != "true_env",
+        prev_state=prev,
     )  # fmt: skip
 
 
