@@ -93,29 +93,16 @@ def main(argv=None) -> int:
     from scope_jax.pipeline import manager_cem as stage
     from scope_jax.pipeline.budget import HELDOUT
     from scope_jax.pipeline.cem_loop import imitation_tuples
-    from scope_jax.pipeline.graph import Context
     from scope_jax.pipeline.manager import imitation_set, manager_data
-    from scope_jax.pipeline.setup import agent_params, rollout_models, rollout_width
+    from scope_jax.pipeline.setup import rollout_models, rollout_width
     from scope_jax.pipeline.starts import heldout_games, hierarchical_success
-    from scope_jax.pipeline.trained import load_run, stage_outputs
-    from scope_jax.text.tokenizer import default_tokenizer
-    from scope_jax.world.compiled import default_world
 
     started, began = common.now(), time.perf_counter()
-    run = load_run(args.run)
-    seed, budget = run.identity["seed"], run.budget
-    budget = dataclasses.replace(
-        budget, manager_cem=dataclasses.replace(budget.manager_cem, eval_games=args.games)
-    )
-    world, tables = default_world(), default_tokenizer().tables
-    needed = ("autoencoder", "latents", "ewm", "employee_cem", "manager")
-    outputs = {name: stage_outputs(run, name) for name in needed}
-    agent = agent_params(outputs["autoencoder"], outputs["ewm"]["params"], outputs["latents"],
-                         employee=outputs["employee_cem"], manager=outputs["manager"])  # fmt: skip
+    loaded = common.load_agent(args.run, args.games, "manager")
+    run, budget, world, tables = loaded.run, loaded.budget, loaded.world, loaded.tables
+    agent, ctx, outputs, seed = loaded.agent, loaded.ctx, loaded.outputs, run.identity["seed"]
     c = run.config.manager
     lat = outputs["latents"]
-    # The run's own stage context: the seeds and keys its stages drew from.
-    ctx = Context(run.config, run.dataset, run.folder, seed, progress=False)
     # The imitation stage's rows.
     train_rows = imitation_set(run.config, lat, world, budget, ctx.seed_for("manager"))
     demos = imitation_tuples(train_rows, c.max_commands)

@@ -89,6 +89,44 @@ def linked_folder(run: str, suffix: str, parts) -> str:
     return out
 
 
+@dataclasses.dataclass(frozen=True)
+class LoadedAgent:
+    """A finished run's agent, as its manager stages used it (see `load_agent`)."""
+
+    run: object  # pipeline.trained's loaded run: identity, budget, config, dataset, folder
+    budget: object  # the run's budget, the manager CEM's `eval_games` set to `games`
+    world: object
+    tables: object
+    outputs: dict  # stage name -> the stage's outputs
+    agent: object  # AgentParams: the CEM's employee, the named stage's manager
+    ctx: object  # the run's own stage context: the seeds and keys its stages drew from
+
+
+def load_agent(folder: str, games: int, manager_stage: str = "manager") -> LoadedAgent:
+    """The agent of the run in `folder` with the employee after its CEM and the manager
+    of `manager_stage` ("manager": the imitation one, the manager CEM's start; or
+    "manager_cem"), on the run's own world, tokenizer and stage context."""
+    from scope_jax.pipeline.graph import Context
+    from scope_jax.pipeline.setup import agent_params
+    from scope_jax.pipeline.trained import load_run, stage_outputs
+    from scope_jax.text.tokenizer import default_tokenizer
+    from scope_jax.world.compiled import default_world
+
+    run = load_run(folder)
+    budget = dataclasses.replace(
+        run.budget, manager_cem=dataclasses.replace(run.budget.manager_cem, eval_games=games)
+    )
+    needed = ("autoencoder", "latents", "ewm", "employee_cem", manager_stage)
+    outputs = {name: stage_outputs(run, name) for name in needed}
+    agent = agent_params(outputs["autoencoder"], outputs["ewm"]["params"], outputs["latents"],
+                         employee=outputs["employee_cem"],
+                         manager=outputs[manager_stage])  # fmt: skip
+    ctx = Context(run.config, run.dataset, run.folder, run.identity["seed"], progress=False)
+    return LoadedAgent(run=run, budget=budget, world=default_world(),
+                       tables=default_tokenizer().tables, outputs=outputs, agent=agent,
+                       ctx=ctx)  # fmt: skip
+
+
 def provenance(argv, started: str, began: float, preset: str | None = None) -> dict:
     """What a result file records of its making: the command, the date it started, the wall
     time, the machine, the commit and tree state of the tabulating code (`code`) and the

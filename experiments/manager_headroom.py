@@ -17,9 +17,11 @@ Sets: `heldout` (the stage's held-out games, from empty inventories, as evaluate
 `train` (the stage's own train starts: Φ0 states or train tasks, as its preset says) and
 `train_tasks` (train tasks from empty inventories, the `tasks` starts).
 Worlds: `mwm` (the MWM the stage learns in) and `true_env` (the same rollouts stepping the
-true env's rules: `CEMConfig.world_model = "true_env"`). The greedy figure in the true env
-here is the CEM rollout code's; the evaluation's own (`hierarchical_success`) is given
-beside it on the held-out set. The manager is the imitation manager (the stage's start),
+true env's rules: `CEMConfig.world_model = "true_env"`, which keeps what an unreached
+subgoal's episode did, as the world does; before commit d573aa9 it applied the MWM's
+revert there too). The greedy episode in the true env plays the evaluation's game (tested
+on the same keys); the evaluation's own figure (`hierarchical_success`, its own keys) is
+given beside it on the held-out set. The manager is the imitation manager (the stage's start),
 unless `--stage manager_cem`. Writes
 `experiments/results/manager_headroom_<preset>_seed<k>[_tag].{json,md}`.
 """
@@ -92,25 +94,13 @@ def main(argv=None) -> int:
     from scope_jax.agents import cem
     from scope_jax.data.subgoals import shown_to_true
     from scope_jax.pipeline import manager_cem as stage
-    from scope_jax.pipeline.graph import Context
-    from scope_jax.pipeline.setup import agent_params, rollout_models, rollout_width
+    from scope_jax.pipeline.setup import rollout_models, rollout_width
     from scope_jax.pipeline.starts import heldout_games, hierarchical_success, split_tasks
-    from scope_jax.pipeline.trained import load_run, stage_outputs
-    from scope_jax.text.tokenizer import default_tokenizer
-    from scope_jax.world.compiled import default_world
 
     started, began = common.now(), time.perf_counter()
-    run = load_run(args.run)
-    seed, budget = run.identity["seed"], run.budget
-    budget = dataclasses.replace(
-        budget, manager_cem=dataclasses.replace(budget.manager_cem, eval_games=args.games)
-    )
-    world, tables = default_world(), default_tokenizer().tables
-    needed = ("autoencoder", "latents", "ewm", "employee_cem", args.stage)
-    outputs = {name: stage_outputs(run, name) for name in needed}
-    agent = agent_params(outputs["autoencoder"], outputs["ewm"]["params"], outputs["latents"],
-                         employee=outputs["employee_cem"], manager=outputs[args.stage])  # fmt: skip
-    ctx = Context(run.config, run.dataset, run.folder, seed, progress=False)
+    loaded = common.load_agent(args.run, args.games, args.stage)
+    run, budget, world, tables = loaded.run, loaded.budget, loaded.world, loaded.tables
+    agent, ctx, seed = loaded.agent, loaded.ctx, run.identity["seed"]
     train = stage.train_starts(ctx, world, budget)
     take = np.arange(min(args.games, int(train.goal.shape[0])))
     sets = {"heldout": heldout_games(run.dataset, world, seed, budget),
@@ -120,13 +110,21 @@ def main(argv=None) -> int:
     width = rollout_width(run.config, *(sets[s].commands for s in SETS))
     models = rollout_models(run.config, width)
     mapping = shown_to_true(budget.decomposition, world.n_items)
-    config = stage.cem_config(budget, {"ewm": outputs["ewm"]})
+    config = stage.cem_config(budget, {"ewm": loaded.outputs["ewm"]})
     base_key = ctx.key_for("manager_headroom", keys.MEASURE)
 
-    def episodes(config, greedy_manager):
+    def greedy_episodes(config):
+        """The greedy manager without exploration: `cem.greedy_manager_episodes`."""
+        return jax.jit(lambda keys_, starts: cem.greedy_manager_episodes(
+            models, world, tables, config, agent, keys_, starts, mapping).success)  # fmt: skip
+
+    def sampled_episodes(config):
+        """The CEM's rollout manager (the stage's decoding, exploration on)."""
+
         def one(key, start):
             return cem.manager_episode(models, world, tables, config, agent, key, start,
-                                       mapping, greedy_manager=greedy_manager).success  # fmt: skip
+                                       mapping, greedy_manager=config.greedy_rollout_manager
+                                       ).success  # fmt: skip
 
         return jax.jit(jax.vmap(one))
 
@@ -165,8 +163,8 @@ def main(argv=None) -> int:
         world_config = config
         if world_name == "true_env":
             world_config = dataclasses.replace(config, world_model="true_env")
-        greedy_fn = episodes(dataclasses.replace(world_config, exploration=0.0), True)
-        sampled_fn = episodes(world_config, config.greedy_rollout_manager)
+        greedy_fn = greedy_episodes(world_config)
+        sampled_fn = sampled_episodes(world_config)
         for set_name in args.sets:
             starts = sets[set_name]
             k_set = jax.random.fold_in(base_key, SETS.index(set_name))
@@ -219,7 +217,7 @@ def table(data: dict) -> str:
         "",
         "Each rollout and the greedy episode on keys of their own; the true env rows step the "
         "true env's rules in the CEM's own rollout code (the evaluation's figure for the "
-        "same held-out games in brackets).",
+        "same held-out games, on its own keys, in brackets).",
     ]
     return "\n".join(lines)
 

@@ -1041,3 +1041,31 @@ def test_manager_headroom_counts_improvable_games_and_best_of_k():
     )
     assert "| train/mwm | 4 | 0.500 | 0.125 |" in text and "best of 4" in text
     assert "Partial" not in text and "Partial" in manager_headroom.table(data | {"complete": False})
+
+
+def test_manager_ceiling_oracle_names_the_subgoal_after_the_last_satisfied_one():
+    """The demonstration-subgoal oracle proposes the row after the last subgoal row the
+    inventory satisfies (every named item held in at least its count): the first when
+    none is, the goal after the last; an earlier row consumed by a later craft does not
+    send it back. A game is the manager's loss when the oracle solves it and the greedy
+    manager does not, the employee's when the oracle fails."""
+    import jax.numpy as jnp
+    import manager_ceiling
+
+    # logs: 2, then planks: 4 (consuming the logs), then unused padding.
+    sequence = jnp.array([[2, 0, 0, 0], [0, 4, 0, 0], [0, 0, 0, 0]], jnp.int32)
+
+    def pick(counts, n=2):
+        return np.asarray(manager_ceiling.next_subgoal(jnp.array(counts, jnp.int32),
+                                                       sequence, n, 3)).tolist()  # fmt: skip
+
+    assert pick([0, 0, 0, 0]) == [2, 0, 0, 0]
+    assert pick([1, 0, 5, 0]) == [2, 0, 0, 0]  # one log of two: not satisfied
+    assert pick([2, 0, 0, 0]) == [0, 4, 0, 0]
+    assert pick([0, 4, 0, 0]) == [0, 0, 0, 1]  # the logs consumed, the planks held: goal
+    assert pick([0, 0, 0, 0], n=0) == [0, 0, 0, 1]  # no subgoals: the goal
+    greedy = np.array([True, False, False, True])
+    oracle = np.array([True, True, False, False])
+    assert manager_ceiling.losses(greedy, oracle) == {
+        "manager_loss": 0.25, "employee_loss": 0.5, "employee_loss_greedy_fails": 0.25,
+        "greedy_only": 0.25}  # fmt: skip

@@ -1,0 +1,278 @@
+"""Whose games are lost, the manager's or the employee's: the run's employee guided by each
+game's own demonstration subgoals, beside the greedy manager.
+
+    python experiments/manager_ceiling.py --run runs/cpu-llm-seed0
+
+Why: manager RL can only raise held-out success as far as a better manager would take it
+with the same employee. The imitation manager's targets are the LLM subgoals (`f_dc`) of
+each game's demonstration, so the *demonstration-subgoal oracle* is the manager the
+imitation aims at, made perfect: at every proposal it names the game's own demonstration
+subgoal after the last one the inventory satisfies (the first when none is, the goal after
+the last), and the same employee, steps and retry rule play it out in the true env. Per
+game:
+
+* *manager's loss*: the oracle solves the game, the greedy manager does not (what a
+  better manager, RL or not, could win with this employee);
+* *employee's loss*: the oracle fails too (the employee does not reach the very subgoals
+  it was trained on; no manager of these subgoals wins it);
+* *greedy only*: the greedy manager solves it, the oracle does not.
+
+Rows per set: the greedy manager after its CEM (the evaluated agent), the imitation
+manager (the CEM's start), the oracle, and the paper's "without manager RL" form of the
+same subgoals (`baselines.fixed_sequence_success`: proposal k is the k-th subgoal, no
+adapting). Sets: the manager CEM stage's held-out games (its own key: the greedy row
+there is the stage's `heldout_true_env_after` figure, checked) and train tasks (the train
+split's task instances, from empty inventories), so the train / held-out gap can be read
+per role. Writes `experiments/results/manager_ceiling_<preset>_seed<k>[_tag].{json,md}`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import common
+import numpy as np
+from manager_rl import sign_test, sign_test_cell
+
+SETS = ("heldout", "train_tasks")
+
+
+def losses(greedy, oracle) -> dict:
+    """Shares of games by who loses them: greedy [G] and oracle [G] outcomes."""
+    greedy, oracle = np.asarray(greedy, bool), np.asarray(oracle, bool)
+    return {
+        "manager_loss": float((oracle & ~greedy).mean()),
+        "employee_loss": float((~oracle).mean()),
+        "employee_loss_greedy_fails": float((~oracle & ~greedy).mean()),
+        "greedy_only": float((greedy & ~oracle).mean()),
+    }
+
+
+def next_subgoal(counts, sequence, n, goal):
+    """The subgoal after the last of the `n` rows of `sequence` ([S, I] counts) that
+    `counts` [I] satisfies (f_sg: every named item held in at least its count), the first
+    row when none is, {goal: 1} after the last row. Not "the first unsatisfied row": the
+    llm subgoals are totals, and a later craft consumes what an earlier subgoal got (the
+    planks use up the logs), so an earlier row is unsatisfied again once the plan moved
+    past it, as in the demonstration itself."""
+    import jax.numpy as jnp
+
+    named = sequence > 0
+    rows = jnp.arange(sequence.shape[0])
+    satisfied = jnp.all(~named | (counts[None, :] >= sequence), axis=1) & (rows < n)
+    last = jnp.max(jnp.where(satisfied, rows, -1))
+    goal_row = jnp.zeros_like(counts).at[goal].set(1)
+    following = sequence[jnp.clip(last + 1, 0, sequence.shape[0] - 1)]
+    return jnp.where(last + 1 < n, following, goal_row)
+
+
+def demonstration_subgoals(split, index, n_items: int, decomposition: str = "llm"):
+    """([G, S, I] dense subgoal rows, [G] their numbers) of the demonstrations `index` of
+    `split` (a `data.types.Split`), S the longest, zero padded."""
+    from scope_jax.data.subgoals import dense_subgoals
+
+    subgoals = split.subgoals[decomposition]
+    sequences = []
+    for s in np.asarray(index):
+        rows = subgoals.rows(int(s))
+        sequences.append(np.asarray(dense_subgoals(subgoals.items[rows], subgoals.counts[rows],
+                                                   n_items)))  # fmt: skip
+    width = max(1, max(len(q) for q in sequences))
+    out = np.zeros((len(sequences), width, n_items), np.int32)
+    for g, q in enumerate(sequences):
+        out[g, : len(q)] = q
+    return out, np.array([len(q) for q in sequences], np.int32)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--run", required=True, help="a finished `scope-jax run` folder")
+    parser.add_argument("--games", type=int, default=256, help="games of each set")
+    parser.add_argument("--sets", nargs="+", default=list(SETS), choices=SETS)
+    parser.add_argument("--tag", default="")
+    args = parser.parse_args(argv)
+    if args.games < 1:
+        parser.error("--games must be >= 1")
+    import jax
+    import jax.numpy as jnp
+
+    from scope_jax import keys
+    from scope_jax.agents import policies, rollout
+    from scope_jax.env import core
+    from scope_jax.evaluation import baselines
+    from scope_jax.evaluation.games import as_task
+    from scope_jax.evaluation.hierarchical import solved_string, summarize
+    from scope_jax.evaluation.reports import plan_lengths, success_by_plan_length
+    from scope_jax.pipeline import manager_cem as stage
+    from scope_jax.pipeline.batches import subset
+    from scope_jax.pipeline.budget import HELDOUT, acting
+    from scope_jax.pipeline.setup import rollout_models, rollout_width
+    from scope_jax.pipeline.starts import heldout_games, hierarchical_success
+    from scope_jax.text.render import render_counts
+
+    started, began = common.now(), time.perf_counter()
+    after = common.load_agent(args.run, args.games, "manager_cem")
+    imitation = common.load_agent(args.run, args.games, "manager")
+    run, budget, world, tables, ctx = after.run, after.budget, after.world, after.tables, after.ctx
+    seed = run.identity["seed"]
+    if budget.decomposition != "llm":
+        raise SystemExit(f"the run's decomposition is {budget.decomposition!r}: the oracle "
+                         "reads the demonstrations' llm subgoals, which only an llm run's "
+                         "manager imitates")  # fmt: skip
+
+    def split_set(split, n, split_seed):
+        demos = run.dataset[split].demos.tasks(world)
+        index = subset(int(demos.goal.shape[0]), n, split_seed)
+        return index, jax.tree.map(lambda x: x[index], demos)
+
+    sets = {}
+    if "heldout" in args.sets:
+        # The manager CEM stage's held-out games, by its own subset rule and seed.
+        index, tasks = split_set(HELDOUT, args.games, keys.seed_for(seed, stage.NAME, keys.HELDOUT))
+        same = heldout_games(run.dataset, world, seed, budget)
+        if not np.array_equal(np.asarray(same.goal), np.asarray(tasks.goal)):
+            raise AssertionError("the held-out subset differs from the stage's own games")
+        sets["heldout"] = (HELDOUT, index, tasks)
+    if "train_tasks" in args.sets:
+        index, tasks = split_set("train", args.games, ctx.seed_for("manager_ceiling"))
+        sets["train_tasks"] = ("train", index, tasks)
+    width = rollout_width(run.config, *(t.commands for _, _, t in sets.values()))
+    models = rollout_models(run.config, width)
+    key = ctx.key_for(stage.NAME, keys.MEASURE)  # the stage's own held-out key
+    options = acting(budget)
+    employee = policies.employee_fn(models, after.agent, tables, greedy=True)
+
+    @jax.jit
+    def oracle_episodes(key, tasks, sequences, n):
+        def one(key, task, sequence, n_rows):
+            def propose(key, view):
+                del key
+                row = next_subgoal(view.counts, sequence, n_rows, task.goal)
+                return render_counts(tables, row, models.length), row, row, jnp.bool_(True)
+
+            return rollout.manager_rollout(
+                key, rollout.Manager(propose, deterministic=True), employee,
+                rollout.env_transition(world), core.reset(world, task), budget.subgoal_budget,
+                budget.rollout_steps, True, sampled_retry=options["sampled_retry"],
+            )  # fmt: skip
+
+        return jax.vmap(one)(jax.random.split(key, tasks.goal.shape[0]), tasks, sequences, n)
+
+    rows = {}
+    for set_name, (split, index, tasks) in sets.items():
+        task = as_task(tasks)
+        lengths = plan_lengths(world, task)
+        sequences, n = demonstration_subgoals(run.dataset[split], index, world.n_items)
+        measured = {
+            "greedy_after_cem": hierarchical_success(
+                models, after.agent, world, tables, tasks, key, budget
+            ),  # fmt: skip
+            "greedy_imitation": hierarchical_success(
+                models, imitation.agent, world, tables, tasks, key, budget
+            ),  # fmt: skip
+        }
+        trace = oracle_episodes(key, task, jnp.asarray(sequences), jnp.asarray(n))
+        measured["oracle"] = summarize(trace) | {"solved": solved_string(trace.success)}
+        fixed = np.zeros((len(n), budget.subgoal_budget, world.n_items), np.int32)
+        take = min(budget.subgoal_budget, sequences.shape[1])
+        fixed[:, :take] = sequences[:, :take]
+        measured["fixed_sequence"] = baselines.fixed_sequence_success(
+            models, after.agent, world, tables, task, jnp.asarray(fixed), key,
+            budget.subgoal_budget, budget.rollout_steps,
+        )  # fmt: skip
+        outcome = {name: np.array([c == "1" for c in m["solved"]]) for name, m in measured.items()}
+        row = {
+            "games": int(len(n)),
+            "subgoals_per_demonstration": float(n.mean()),
+            "demonstrations_longer_than_budget": float((n > budget.subgoal_budget).mean()),
+        }
+        for name, m in measured.items():
+            row[name] = {k: m[k] for k in ("success", "subgoal_success", "invalid_action_rate",
+                                           "solved")}  # fmt: skip
+            row[name]["by_plan_length"] = success_by_plan_length(outcome[name], lengths)
+        for manager in ("greedy_after_cem", "greedy_imitation"):
+            row[f"losses_{manager}"] = losses(outcome[manager], outcome["oracle"])
+            row[f"sign_test_oracle_vs_{manager}"] = sign_test(
+                measured[manager]["solved"], measured["oracle"]["solved"])  # fmt: skip
+        if set_name == "heldout":
+            with open(os.path.join(args.run, stage.NAME, "result.json")) as fp:
+                figure = json.load(fp)["metrics"]["heldout_true_env_after"]
+            row["stage_figure"] = figure["success"]
+            # Game for game, where this call measured the stage's own number of games.
+            row["matches_stage"] = (figure.get("solved") == measured["greedy_after_cem"]["solved"]
+                                    if figure["games"] == len(n) else None)  # fmt: skip
+        rows[set_name] = row
+        print(set_name, {k: measured[k]["success"] for k in measured}, flush=True)
+
+    meta = common.provenance(argv, started, began)
+    data = {**meta, "run": run.identity, "folder": args.run, "games": args.games,
+            "acting": options, "subgoal_budget": budget.subgoal_budget,
+            "rollout_steps": budget.rollout_steps, "rows": rows}  # fmt: skip
+    stem = f"manager_ceiling_{run.identity['preset']}_seed{seed}" + (
+        f"_{args.tag}" if args.tag else ""
+    )
+    common.write_results(stem, data, table(data), common.RESULTS)
+    print(table(data))
+    return 0
+
+
+NAMES = {
+    "greedy_after_cem": "greedy manager after CEM (evaluated)",
+    "greedy_imitation": "greedy imitation manager",
+    "oracle": "demonstration-subgoal oracle",
+    "fixed_sequence": "demonstration subgoals, fixed order",
+}
+
+
+def table(data: dict) -> str:
+    lines = [
+        common.provenance_line(data),
+        "",
+        f"The run `{data['folder']}`'s employee (after its CEM) in the true env, "
+        f"{data['subgoal_budget']} subgoals x {data['rollout_steps']} steps, guided by each "
+        "manager below; the oracle names, at every proposal, the game's own demonstration "
+        "subgoal (llm, the imitation manager's targets) after the last one the inventory "
+        "satisfies. "
+        "Manager's loss: the oracle solves it, the greedy manager does not; employee's "
+        "loss: the oracle fails too.",
+        "",
+        "| set | manager | success | by plan length | subgoal success | invalid-action rate |",
+        "|---|---|---|---|---|---|",
+    ]
+    for set_name, row in data["rows"].items():
+        for name, label in NAMES.items():
+            m = row[name]
+            buckets = ", ".join(
+                f"{b}: {v['success']:.3f}" for b, v in m["by_plan_length"].items()
+                if v.get("success") is not None
+            )  # fmt: skip
+            lines.append(f"| {set_name} ({row['games']}) | {label} | {m['success']:.3f} | "
+                         f"{buckets} | {m['subgoal_success']:.3f} | "
+                         f"{m['invalid_action_rate']:.3f} |")  # fmt: skip
+    lines += ["", "| set | greedy manager | manager's loss | employee's loss (of which the "
+              "greedy also fails) | greedy only | sign test oracle vs greedy: won / lost, p |",
+              "|---|---|---|---|---|---|"]  # fmt: skip
+    for set_name, row in data["rows"].items():
+        for manager in ("greedy_after_cem", "greedy_imitation"):
+            loss = row[f"losses_{manager}"]
+            test = row[f"sign_test_oracle_vs_{manager}"]
+            lines.append(f"| {set_name} | {NAMES[manager]} | {loss['manager_loss']:.3f} | "
+                         f"{loss['employee_loss']:.3f} ({loss['employee_loss_greedy_fails']:.3f})"
+                         f" | {loss['greedy_only']:.3f} | {sign_test_cell(test)} |")  # fmt: skip
+    for set_name, row in data["rows"].items():
+        lines.append(f"\n{set_name}: {row['subgoals_per_demonstration']:.2f} demonstration "
+                     f"subgoals a game; {row['demonstrations_longer_than_budget']:.3f} of "
+                     "the games have more than the subgoal budget.")  # fmt: skip
+        if row.get("matches_stage") is not None:
+            lines.append(f"The greedy row after CEM is the stage's own held-out figure "
+                         f"({row['stage_figure']:.3f}): game for game "
+                         f"{'the same' if row['matches_stage'] else 'NOT the same'}.")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    sys.exit(main())
