@@ -24,12 +24,19 @@ def _git(*args: str) -> str | None:
     return out.stdout.strip()
 
 
+# Where the scripts write their outputs: files there are results, not code, so a result
+# written by one script does not mark the next script's code as dirty.
+OUTPUT_FOLDERS = ("experiments/results", "benchmarks/results")
+
+
 @functools.lru_cache(maxsize=1)
 def code_version() -> dict:
     """{commit, dirty}: the checkout's HEAD and whether tracked or untracked files differ
-    from it (None for both outside a git checkout, e.g. an installed wheel)."""
+    from it, outside the output folders (None for both outside a git checkout, e.g. an
+    installed wheel)."""
     commit = _git("rev-parse", "HEAD")
-    status = _git("status", "--porcelain", "--untracked-files=normal")
+    exclude = [f":(exclude){folder}" for folder in OUTPUT_FOLDERS]
+    status = _git("status", "--porcelain", "--untracked-files=normal", "--", ".", *exclude)
     return {"commit": commit, "dirty": None if status is None else bool(status)}
 
 

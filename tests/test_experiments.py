@@ -120,6 +120,31 @@ def _assert_made_by_this_code(data, md):
     assert str(code_version()["commit"]) in md.rstrip("\n").split("\n")[-1]
 
 
+def test_a_result_file_leaves_the_code_clean_but_a_source_file_does_not(tmp_path, monkeypatch):
+    """`code_version`'s dirty flag is about code: an untracked file in an output folder
+    (what the previous script of a chain wrote) leaves a clean checkout clean; one beside
+    the code makes it dirty. On a throw-away repository."""
+    import shutil
+    import subprocess
+
+    from scope_jax import provenance
+
+    if shutil.which("git") is None:
+        pytest.skip("no git")
+    (tmp_path / "experiments" / "results").mkdir(parents=True)
+    (tmp_path / "code.py").write_text("x = 1\n")
+    git = ["git", "-c", "user.name=t", "-c", "user.email=t@t", "-C", str(tmp_path)]
+    for args in (["init", "-q"], ["add", "code.py"], ["commit", "-qm", "code"]):
+        subprocess.run(git + args, check=True, capture_output=True)
+    monkeypatch.setattr(provenance, "_REPO", str(tmp_path))
+    version = provenance.code_version.__wrapped__
+    assert version()["dirty"] is False
+    (tmp_path / "experiments" / "results" / "table.json").write_text("{}")
+    assert version()["dirty"] is False
+    (tmp_path / "more.py").write_text("y = 2\n")
+    assert version()["dirty"] is True
+
+
 def test_table1_tabulates_finished_seeds_and_checks_the_papers_ordering(tmp_path):
     root, results = tmp_path / "runs", tmp_path / "results"
     for seed in SEEDS:
