@@ -64,6 +64,18 @@ def headroom(greedy: np.ndarray, sampled: np.ndarray, ks) -> dict:
     }
 
 
+def repeats_row(greedy_repeats: np.ndarray, sampled: np.ndarray, ks) -> dict:
+    """What the greedy manager finds on its own when replayed on other keys ([G, K]: the
+    employee's sampled retries and the redrawn proposals are the only randomness), and
+    what the rollouts find that none of those replays does: the share of the improvable
+    games a different *manager* decision, not the employee's luck, is needed for."""
+    repeats, sampled = np.asarray(greedy_repeats, bool), np.asarray(sampled, bool)
+    return {
+        "greedy_best_of": best_of(repeats, ks),
+        "improvable_beyond_greedy_repeats": float((~repeats.any(1) & sampled.any(1)).mean()),
+    }
+
+
 def powers_of_two(k: int) -> list[int]:
     ks, j = [], 1
     while j < k:
@@ -82,6 +94,9 @@ def main(argv=None) -> int:
     parser.add_argument("--stage", default="manager", choices=STAGES,
                         help="the manager that plays: the imitation stage's (the CEM's "
                              "start) or the manager_cem stage's")  # fmt: skip
+    parser.add_argument("--greedy-repeats", action="store_true",
+                        help="also replay the greedy manager K times a game on other keys "
+                             "(the manager's improvable games vs employee luck)")  # fmt: skip
     parser.add_argument("--chunk", type=int, default=256, help="episodes per compiled call")
     parser.add_argument("--tag", default="")
     parser.add_argument("--quiet", action="store_true")
@@ -172,6 +187,9 @@ def main(argv=None) -> int:
             greedy = play(greedy_fn, k_greedy, starts, 1)[:, 0]
             sampled = play(sampled_fn, k_sampled, starts, args.k)
             row = headroom(greedy, sampled, ks)
+            if args.greedy_repeats:
+                k_repeats = jax.random.fold_in(k_set, len(SETS))
+                row |= repeats_row(play(greedy_fn, k_repeats, starts, args.k), sampled, ks)
             if world_name == "true_env" and set_name == "heldout":
                 evaluation = hierarchical_success(models, agent, world, tables, starts,
                                                   ctx.key_for(stage.NAME, keys.MEASURE),
@@ -211,6 +229,22 @@ def table(data: dict) -> str:
             + " | ".join(f"{row['best_of'][k]:.3f}" for k in ks)
             + f" | {row['improvable']:.3f} | {row['greedy_only']:.3f} |"
         )
+    repeated = {name: row for name, row in data["rows"].items() if "greedy_best_of" in row}
+    if repeated:
+        lines += [
+            "",
+            f"The greedy manager replayed {data['k']} times a game on other keys (its "
+            "employee's sampled retries and redrawn proposals the only randomness); "
+            "improvable beyond them: some rollout solves the game, no greedy replay does.",
+            "",
+            "| set / world | " + " | ".join(f"greedy best of {k}" for k in ks)
+            + " | improvable | improvable beyond the greedy replays |",
+            "|---|" + "---|" * len(ks) + "---|---|",
+        ]  # fmt: skip
+        for name, row in repeated.items():
+            lines.append(f"| {name} | " + " | ".join(f"{row['greedy_best_of'][k]:.3f}" for k in ks)
+                         + f" | {row['improvable']:.3f} | "
+                         f"{row['improvable_beyond_greedy_repeats']:.3f} |")  # fmt: skip
     if not data.get("complete", True):
         lines += ["", "Partial: the call ended (or was stopped) before its other set / world rows."]
     lines += [

@@ -1066,6 +1066,18 @@ def test_manager_headroom_counts_improvable_games_and_best_of_k():
     )
     assert "| train/mwm | 4 | 0.500 | 0.125 |" in text and "best of 4" in text
     assert "Partial" not in text and "Partial" in manager_headroom.table(data | {"complete": False})
+    assert "greedy replays" not in text
+    # The greedy manager replayed: game 1's rollout success is found by a replay too (the
+    # employee's luck), so only what no replay finds counts beyond them.
+    repeats = np.array([[True, False, False, False], [False, False, True, False],
+                        [False] * 4, [True, False, False, False]])  # fmt: skip
+    extra = manager_headroom.repeats_row(repeats, sampled, [1, 2, 4])
+    assert extra == {"greedy_best_of": {"1": 0.5, "2": 0.5, "4": 0.75},
+                     "improvable_beyond_greedy_repeats": 0.0}  # fmt: skip
+    lonely = manager_headroom.repeats_row(np.zeros((4, 4), bool), sampled, [4])
+    assert lonely["improvable_beyond_greedy_repeats"] == 0.5  # games 0 and 1
+    text = manager_headroom.table(data | {"rows": {"heldout/true_env": row | extra}})
+    assert "| heldout/true_env | 0.500 | 0.500 | 0.750 | 0.250 | 0.000 |" in text
 
 
 def test_manager_ceiling_oracle_names_the_subgoal_after_the_last_satisfied_one():
