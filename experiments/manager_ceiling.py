@@ -182,7 +182,7 @@ def main(argv=None) -> int:
         fixed[:, :take] = sequences[:, :take]
         measured["fixed_sequence"] = baselines.fixed_sequence_success(
             models, after.agent, world, tables, task, jnp.asarray(fixed), key,
-            budget.subgoal_budget, budget.rollout_steps,
+            budget.subgoal_budget, budget.rollout_steps, sampled_retry=options["sampled_retry"],
         )  # fmt: skip
         outcome = {name: np.array([c == "1" for c in m["solved"]]) for name, m in measured.items()}
         row = {

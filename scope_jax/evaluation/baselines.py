@@ -65,11 +65,15 @@ def proposals_for(tasks: Task, sequences: dict, n_items: int, budget: int):
 
 
 def fixed_sequence_success(models, agent, world: World, tables, tasks: Task, proposals, key,
-                           budget: int, employee_steps: int) -> dict:  # fmt: skip
-    """The greedy employee under fixed proposals [B, budget, I]: the paper's metrics."""
+                           budget: int, employee_steps: int,
+                           sampled_retry: bool = False) -> dict:  # fmt: skip
+    """The greedy employee under fixed proposals [B, budget, I]: the paper's metrics.
+    `sampled_retry`: the employee's retry drawn from its sampling twin, as the presets'
+    acting options have it for the hierarchical agent (off: Table 1's row as it was)."""
     evaluate = make_evaluate(
         world, policies.fixed_sequence_manager(models, tables),
         policies.employee_fn(models, agent, tables, greedy=True), budget, employee_steps,
+        sampled_retry=sampled_retry,
     )  # fmt: skip
     trace = jax.jit(evaluate)(key, tasks, proposals)
     return summarize(trace) | {"solved": solved_string(trace.success)}
