@@ -108,16 +108,17 @@ def main(argv=None) -> int:
     from scope_jax.evaluation.hierarchical import solved_string, summarize
     from scope_jax.evaluation.reports import plan_lengths, success_by_plan_length
     from scope_jax.pipeline import manager_cem as stage
-    from scope_jax.pipeline.batches import subset
     from scope_jax.pipeline.budget import HELDOUT, acting
     from scope_jax.pipeline.setup import rollout_models, rollout_width
-    from scope_jax.pipeline.starts import heldout_games, hierarchical_success
+    from scope_jax.pipeline.starts import heldout_seed, hierarchical_success, split_index
+    from scope_jax.pipeline.trained import stage_outputs
     from scope_jax.text.render import render_counts
 
     started, began = common.now(), time.perf_counter()
     after = common.load_agent(args.run, args.games, "manager_cem")
-    imitation = common.load_agent(args.run, args.games, "manager")
     run, budget, world, tables, ctx = after.run, after.budget, after.world, after.tables, after.ctx
+    # The same agent with the manager CEM's start, the imitation manager.
+    imitation_agent = after.agent.replace(manager=stage_outputs(run, "manager"))
     seed = run.identity["seed"]
     if budget.decomposition != "llm":
         raise SystemExit(f"the run's decomposition is {budget.decomposition!r}: the oracle "
@@ -125,18 +126,15 @@ def main(argv=None) -> int:
                          "manager imitates")  # fmt: skip
 
     def split_set(split, n, split_seed):
+        """`split_tasks`'s subset, as whole tasks with their positions in the split."""
         demos = run.dataset[split].demos.tasks(world)
-        index = subset(int(demos.goal.shape[0]), n, split_seed)
+        index = split_index(int(demos.goal.shape[0]), n, split_seed)
         return index, jax.tree.map(lambda x: x[index], demos)
 
     sets = {}
     if "heldout" in args.sets:
-        # The manager CEM stage's held-out games, by its own subset rule and seed.
-        index, tasks = split_set(HELDOUT, args.games, keys.seed_for(seed, stage.NAME, keys.HELDOUT))
-        same = heldout_games(run.dataset, world, seed, budget)
-        if not np.array_equal(np.asarray(same.goal), np.asarray(tasks.goal)):
-            raise AssertionError("the held-out subset differs from the stage's own games")
-        sets["heldout"] = (HELDOUT, index, tasks)
+        # The manager CEM stage's held-out games (`heldout_games`' subset and seed).
+        sets["heldout"] = (HELDOUT, *split_set(HELDOUT, args.games, heldout_seed(seed)))
     if "train_tasks" in args.sets:
         index, tasks = split_set("train", args.games, ctx.seed_for("manager_ceiling"))
         sets["train_tasks"] = ("train", index, tasks)
@@ -172,7 +170,7 @@ def main(argv=None) -> int:
                 models, after.agent, world, tables, tasks, key, budget
             ),  # fmt: skip
             "greedy_imitation": hierarchical_success(
-                models, imitation.agent, world, tables, tasks, key, budget
+                models, imitation_agent, world, tables, tasks, key, budget
             ),  # fmt: skip
         }
         trace = oracle_episodes(key, task, jnp.asarray(sequences), jnp.asarray(n))

@@ -137,22 +137,26 @@ def heldout_employee_starts(dataset, world, seed: int, budget: Budget) -> cem.St
     )
 
 
+def heldout_seed(seed: int) -> int:
+    """The seed of the held-out games' subset (`heldout_games`) in a run of `seed`."""
+    return keys.seed_for(seed, "manager_cem", keys.HELDOUT)
+
+
 def heldout_games(dataset, world, seed: int, budget: Budget) -> cem.TaskStarts:
     """The held-out games the manager's ultimate success is measured on."""
-    return split_tasks(
-        dataset,
-        HELDOUT,
-        world,
-        budget.manager_cem.eval_games,
-        keys.seed_for(seed, "manager_cem", keys.HELDOUT),
-    )
+    return split_tasks(dataset, HELDOUT, world, budget.manager_cem.eval_games, heldout_seed(seed))
+
+
+def split_index(total: int, n: int | None, seed: int) -> np.ndarray:
+    """The positions, ascending, of the seeded subset of n of a split's `total` task
+    instances that `split_tasks` takes (all when n is None or n >= total)."""
+    return np.arange(total) if n is None else subset(total, n, seed)
 
 
 def split_tasks(dataset, split: str, world, n: int | None = None, seed: int = 0):
     """A seeded subset (all when n is None) of a split's task instances as `TaskStarts`."""
     tasks = dataset[split].demos.tasks(world)
-    total = int(tasks.goal.shape[0])
-    index = np.arange(total) if n is None else subset(total, n, seed)
+    index = split_index(int(tasks.goal.shape[0]), n, seed)
     return cem.TaskStarts(goal=tasks.goal[index], commands=tasks.commands[index])
 
 
