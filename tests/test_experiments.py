@@ -1106,3 +1106,35 @@ def test_manager_ceiling_oracle_names_the_subgoal_after_the_last_satisfied_one()
     assert manager_ceiling.losses(greedy, oracle) == {
         "manager_loss": 0.25, "employee_loss": 0.5, "employee_loss_greedy_fails": 0.25,
         "greedy_only": 0.25}  # fmt: skip
+
+
+def test_goal_coverage_splits_games_by_goal_seen_in_train_and_counts_instances():
+    """Games group by whether their goal occurs in the train split; a task instance is
+    the goal with its set of commands (slot order ignored), and the instance-weighted
+    success counts every distinct instance once; the plan-length buckets and the
+    most-lost goals read the same games."""
+    import goal_coverage
+
+    goals = [1, 1, 1, 2, 3]
+    # The first three are one instance (the same commands in another slot order).
+    commands = [[5, 6, -1], [6, 5, -1], [5, -1, 6], [7, -1, -1], [8, 9, -1]]
+    success = [False, False, False, True, False]
+    random = [True, True, True, False, False]
+    lengths = [3, 4, 3, 6, 20]
+    names = {1: "one", 2: "two", 3: "three"}
+    out = goal_coverage.coverage(goals, commands, success, random, lengths, {2, 3}, names)
+    assert out["all"] == {
+        "games": 5, "instances": 3, "goals": 3, "success": 0.2, "random_success": 0.6,
+        "instance_weighted_success": 1 / 3, "most_games_of_one_instance": 3}  # fmt: skip
+    unseen = out["groups"][goal_coverage.UNSEEN]
+    assert (unseen["games"], unseen["instances"], unseen["success"], unseen["random_success"]) == (
+        3, 1, 0.0, 1.0)  # fmt: skip
+    seen = out["groups"][goal_coverage.SEEN]
+    assert (seen["games"], seen["success"], seen["instance_weighted_success"]) == (2, 0.5, 0.5)
+    shallow = out["by_plan_length"]["3-4"]
+    assert shallow[goal_coverage.UNSEEN]["games"] == 3 and shallow[goal_coverage.SEEN]["games"] == 0
+    assert out["by_plan_length"]["17+"]["all"]["games"] == 1
+    assert out["by_plan_length"]["5-8"][goal_coverage.SEEN]["success"] == 1.0
+    assert out["most_lost_goals"][0] == {"goal": "one", "lost": 3, "games": 3,
+                                         "seen_in_train": False}  # fmt: skip
+    assert [g["goal"] for g in out["most_lost_goals"]] == ["one", "three"]
