@@ -40,6 +40,7 @@ import common  # noqa: E402
 
 SEEN, UNSEEN = "goal seen in train", "goal unseen in train"
 TOP_GOALS = 8
+SET_NAMES = {"test": "generated test split", "adapt": "ADaPT's 200 games"}
 
 
 def instance_key(goal: int, commands) -> tuple:
@@ -179,12 +180,12 @@ def table(data: dict) -> str:
         "distinct task instance counted once.",
     ]
     for entry in data["runs"]:
-        lines += ["", f"## seed {entry['seed']} (`{entry['folder']}`, {entry['train_goals']} "
+        lines += ["", f"**seed {entry['seed']}** (`{entry['folder']}`, {entry['train_goals']} "
                   "train goals)"]  # fmt: skip
         for set_name, s in entry["sets"].items():
             lines += [
                 "",
-                f"### {set_name}",
+                f"*{SET_NAMES.get(set_name, set_name)}*:",
                 "",
                 "| games | n | instances | goals | most games of one instance | ours | random "
                 "| ours, inst.-weighted |",
