@@ -4,11 +4,13 @@ first, with and without the action mask.
     python experiments/ppo_flat.py --preset cpu        # <= 30 min on 2 CPU cores
 
 Each variant is one program: `jax.vmap(PPO.train)` over three seeds. Training draws
-tasks from the reference's `reset(seed=s)` tasks for seeds 10_000.. (each goal equally
-often). Evaluation: the greedy policy (argmax of the, possibly masked, logits) for the
-same step budget as Table 1's planner and random rows (subgoal budget x employee steps =
-80 env steps), on the test split and on ADaPT's 200 games; success, mean env steps and
-invalid-action rate as in Table 1, and success split by the planner's plan length.
+tasks from the reference's `reset(seed=s)` tasks for seeds 10_000.. (the goals in turn,
+`seed % 397`: each as often as any other, or once more). Evaluation: the policy greedy
+(argmax of the, possibly masked, logits) and sampled, for the same step budget as Table
+1's planner and random rows (subgoal budget x employee steps = 80 env steps), on the
+test split and on ADaPT's 200 games; success, mean env steps and invalid-action rate as
+in Table 1, success split by the planner's plan length, and two floors over the same
+discrete actions (a uniform choice among all K, and among the mask's allowed ones).
 
 The test split is the cpu pipeline run's (`<root>/cpu/seed<k>/llm/data`, k = 0) when that
 dataset exists; otherwise `--test-games` reference tasks for seeds 1_000_000.. (sampled
@@ -16,7 +18,9 @@ the way the pipeline's generator samples its task instances; the JSON says which
 
 The mask: rejax's PPO has no action-mask input, so the masked variant uses the env's
 `mask_in_obs` (the mask is the observation's tail) and a `DiscretePolicy` subclass that
-sets masked logits to -1e9, handed to PPO through a three-line `create_agent` override.
+sets masked logits to -1e9, handed to PPO through a `create_agent` override, with a
+`normalize_obs` override that leaves the mask tail 0 / 1 (about 20 lines, `masked_ppo`;
+the unmasked variant is `PPO.create(env=..., env_params=...)` alone).
 
 Output: experiments/results/ppo_flat_<preset>.{json,md} and ppo_flat_<preset>.png (the
 learning curve: rejax's periodic evaluation, mean return = success rate of sampled

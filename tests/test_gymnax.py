@@ -10,7 +10,7 @@ import pytest
 
 from scope_jax.env import core
 from scope_jax.env.types import ActionKind, Outcome
-from scope_jax.gymnax import TextCraft, make, make_params
+from scope_jax.gymnax import TextCraft, make, make_params, reference_tasks
 from scope_jax.planning.planner import action_to_text, plan_action, prepare_plan
 from scope_jax.world.compiled import default_book
 
@@ -291,3 +291,18 @@ def test_throughput_benchmark_runs_and_reports_the_ratio(tmp_path, capsys):
         assert row[f"ratio_{form}_to_core"] == pytest.approx(
             row[form]["steps_per_s"] / row["core"]["steps_per_s"]
         )
+
+
+def test_make_gives_a_steppable_env_on_the_reference_tasks():
+    """`make("TextCraft-v0")` with a small pool: the env and params reset and step, the
+    pool is the reference's tasks for the seeds asked, and the keyword arguments reach
+    the env (`mask_in_obs`) and the params (`max_steps`)."""
+    env, params = make("TextCraft-v0", n_tasks=3, first_seed=5, max_steps=7, mask_in_obs=True)
+    assert env.mask_in_obs and params.max_steps_in_episode == 7
+    expected = reference_tasks(env.world, np.arange(5, 8))
+    assert np.array_equal(np.asarray(params.pool.task.goal), np.asarray(expected.goal))
+    obs, state = env.reset(jax.random.key(0), params)
+    assert obs.shape == env.observation_space(params).shape
+    obs, state, reward, done, info = env.step(jax.random.key(1), state, 0, params)
+    assert obs.shape == (env.layout.size,) and info["action_mask"].shape == (env.num_actions,)
+    assert int(state.time) == 1 and not bool(done)

@@ -28,9 +28,10 @@ bit) but clears the inventory in place instead of building and selecting a whole
 state and observation every step, and computes the observation and mask once.
 
 Cost (benchmarks/gymnax_throughput.py, CPU): a step with its observation and mask costs
-several `core.step`s. `core.step` touches only the few inventory entries an action names;
-the observation writes all 2I + 2M + 2G floats of every env every step, and the mask reads
-every command slot's inputs. A loop that never reads `info["action_mask"]` does not pay
+an order of magnitude more than a `core.step` on a structured action. `core.step`
+touches only the few inventory entries an action names; the observation writes all
+2I + 2M + 2G floats of every env every step, and the mask reads every command slot's
+inputs. A loop that never reads `info["action_mask"]` does not pay
 for it (XLA drops the unused computation).
 """
 
@@ -366,8 +367,9 @@ def make_params(env: TextCraft, tasks: Task | None = None, n_tasks: int = 4096,
                 craft_bonus: float = 0.0) -> EnvParams:  # fmt: skip
     """Env params whose resets draw from `tasks` (batched `Task`, e.g. a loaded task
     file's `stack`), or by default from the reference's tasks for seeds
-    `first_seed .. first_seed + n_tasks - 1` (each goal equally often, distractors drawn as
-    the reference draws them)."""
+    `first_seed .. first_seed + n_tasks - 1` (the goals in turn, `seed % n_goals`: each
+    goal as often as any other or once more; distractors drawn as the reference draws
+    them)."""
     if tasks is None:
         tasks = reference_tasks(env.world, np.arange(first_seed, first_seed + n_tasks))
     return EnvParams(pool=pool_from_tasks(env, tasks), max_steps_in_episode=int(max_steps),
