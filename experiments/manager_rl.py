@@ -166,6 +166,15 @@ VARIANTS = {
                                        {"learning_rate": 1e-3, "select_over_greedy": True,
                                         "kept_failure_weight": 0.0,
                                         "demonstration_share": 0.5}, {"starts": "tasks"}),
+    "lr1e-3-select-demos-half-tasks-64": ("lr1e-3-select-demos-half-tasks from 4x the "
+                                          "rollouts per iteration (64), the same batch and "
+                                          "updates: at 16 an improving rollout turned up in "
+                                          "4 of 20 iterations, and about a tenth of train "
+                                          "tasks is improvable at 8 rollouts a task",
+                                          {"learning_rate": 1e-3, "select_over_greedy": True,
+                                           "kept_failure_weight": 0.0,
+                                           "demonstration_share": 0.5, "n_rollouts": 64},
+                                          {"starts": "tasks"}),
     "lr1e-3-select-kept": ("1e-3, a success teaching only where the greedy manager fails, "
                            "kept failures as the preset (15% at a success's weight)",
                            {"learning_rate": 1e-3, "select_over_greedy": True}, {}),
