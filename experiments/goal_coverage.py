@@ -43,11 +43,6 @@ TOP_GOALS = 8
 SET_NAMES = {"test": "generated test split", "adapt": "ADaPT's 200 games"}
 
 
-def instance_key(goal: int, commands) -> tuple:
-    """A task instance: its goal and its set of commands (slot order ignored)."""
-    return (int(goal), tuple(sorted(int(c) for c in commands if c >= 0)))
-
-
 def group_figures(success, random, keys) -> dict:
     """Games, distinct instances, agent and random success, and the instance-weighted
     success over the games given (parallel lists)."""
@@ -74,9 +69,9 @@ def group_figures(success, random, keys) -> dict:
 def coverage(goals, commands, success, random, lengths, train_goals, names) -> dict:
     """The figures of one set: overall and per seen / unseen goal, per plan-length bucket,
     and the goals losing most games."""
-    from scope_jax.evaluation.reports import PLAN_BUCKETS
+    from scope_jax.evaluation.reports import PLAN_BUCKETS, instance_keys
 
-    keys = [instance_key(g, c) for g, c in zip(goals, commands, strict=True)]
+    keys = instance_keys(goals, commands)
     seen = [int(g) in train_goals for g in goals]
     out = {"all": group_figures(success, random, keys), "groups": {}, "by_plan_length": {}}
     for label, want in ((SEEN, True), (UNSEEN, False)):

@@ -57,6 +57,15 @@ def test_every_stage_finishes_and_the_run_writes_its_results(finished, capsys):
     by_length = evaluation["report"]["success_by_plan_length"]
     assert sum(cell["games"] for cell in by_length.values()) == 8
     assert evaluation["report"]["invalid"]["attempts"] >= 0
+    # Games split by whether training shows their goal, for ours and the random agent.
+    for coverage, rate in ((evaluation["report"]["goal_coverage"], evaluation["success"]),
+                           (evaluation["random_agent"]["goal_coverage"],
+                            evaluation["random_agent"]["success"])):  # fmt: skip
+        parts = (coverage["seen"], coverage["unseen"])
+        assert sum(p["games"] for p in parts) == 8 and 1 <= coverage["instances"] <= 8
+        solved = sum(p["success"] * p["games"] for p in parts if p["games"])
+        assert abs(solved - rate * 8) < 1e-9
+    assert "task instance counted once, test split" in table
     # What made the run: the preset in full and the code's version.
     assert results["preset"]["name"] == "smoke" and results["preset"]["budget"]["sampled_retry"]
     assert set(results["provenance"]) >= {"commit", "dirty", "packages", "python"}

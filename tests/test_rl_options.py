@@ -703,6 +703,26 @@ def test_success_by_plan_length_buckets():
         success_by_plan_length([1, 0], [3])
 
 
+def test_goal_coverage_splits_by_goal_seen_in_train_and_counts_distinct_instances():
+    """Games of a goal the train goals lack are "unseen"; an instance is the goal with its
+    set of commands (slot order and padding ignored), and the instance-weighted success
+    averages each instance's games first."""
+    from scope_jax.evaluation.reports import goal_coverage, instance_keys
+
+    goals = [1, 1, 1, 2, 3]
+    commands = [[5, 6, -1], [6, 5, -1], [5, -1, 6], [7, -1, -1], [8, 9, -1]]
+    assert len(set(instance_keys(goals, commands))) == 3
+    out = goal_coverage([0, 0, 1, 1, 0], goals, commands, {2, 3})
+    assert out["instances"] == 3 and out["most_games_of_one_instance"] == 3
+    assert out["instance_weighted_success"] == (1 / 3 + 1 + 0) / 3
+    assert out["unseen"] == {"games": 3, "instances": 1, "success": 1 / 3}
+    assert out["seen"] == {"games": 2, "instances": 2, "success": 0.5}
+    assert goal_coverage([1], [4], [[1, -1]], {4})["unseen"] == {
+        "games": 0, "instances": 0, "success": None}  # fmt: skip
+    with pytest.raises(ValueError, match="2 outcomes for 1 games"):
+        goal_coverage([1, 0], [4], [[1, -1]], set())
+
+
 def test_proposal_report_counts_unparseable_held_and_repeated():
     from scope_jax.evaluation.reports import proposal_flags, proposal_report
 

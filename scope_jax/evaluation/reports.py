@@ -10,7 +10,10 @@ agent's evaluation (SCOPE, its ablations, the random agent) and to hand-made tra
   (3-4, 5-8, 9-16, 17+ steps), the games' lengths from `plan_lengths`; shorter plans and
   games the planner does not solve are reported apart;
 * `proposal_report`: the manager's proposals that were unparseable, already held when
-  made, or repeated (the same text as an earlier parsed proposal of the same game).
+  made, or repeated (the same text as an earlier parsed proposal of the same game);
+* `goal_coverage`: success on games whose goal the training data has or lacks, and over
+  distinct task instances (a split by task instance puts a goal with a single instance
+  whole into one split, ~50 copies of one task).
 """
 
 from __future__ import annotations
@@ -115,3 +118,41 @@ def set_report(trace, plan_length=None) -> dict:
     if plan_length is not None:
         out["success_by_plan_length"] = success_by_plan_length(trace.success, plan_length)
     return out
+
+
+def instance_keys(goals, commands) -> list[tuple]:
+    """Per game its task instance: the goal and the set of its commands (slot order and
+    padding ignored), as `data.demos.split_by_task` groups trajectories."""
+    commands = np.asarray(commands)
+    return [(int(g), tuple(sorted(int(c) for c in row if c >= 0)))
+            for g, row in zip(np.asarray(goals).reshape(-1), commands, strict=True)]  # fmt: skip
+
+
+def goal_coverage(success, goals, commands, train_goals) -> dict:
+    """Success split by whether each game's goal is in `train_goals` (a set of item
+    indices), and counted over distinct task instances: {"instances", "most_games_of_one_
+    instance", "instance_weighted_success" (each instance's games averaged, then the
+    instances), "seen" / "unseen": {"games", "instances", "success"}}."""
+    success = np.asarray(success).astype(bool).reshape(-1)
+    keys = instance_keys(goals, commands)
+    if success.size != len(keys):
+        raise ValueError(f"goal_coverage: {success.size} outcomes for {len(keys)} games")
+    by_instance: dict[tuple, list[bool]] = {}
+    for s, k in zip(success, keys, strict=True):
+        by_instance.setdefault(k, []).append(bool(s))
+    seen = np.array([k[0] in train_goals for k in keys], bool)
+
+    def part(mask) -> dict:
+        return {"games": int(mask.sum()),
+                "instances": len({k for k, m in zip(keys, mask, strict=True) if m}),
+                "success": _rate(success[mask].sum(), mask.sum())}  # fmt: skip
+
+    return {
+        "instances": len(by_instance),
+        "most_games_of_one_instance": max((len(v) for v in by_instance.values()), default=0),
+        "instance_weighted_success": (
+            float(np.mean([np.mean(v) for v in by_instance.values()])) if by_instance else None
+        ),
+        "seen": part(seen),
+        "unseen": part(~seen),
+    }

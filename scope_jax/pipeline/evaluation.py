@@ -25,7 +25,7 @@ from scope_jax.evaluation.games import (
     load_games,
     replay_in_text_envs,
 )
-from scope_jax.evaluation.reports import plan_lengths, set_report
+from scope_jax.evaluation.reports import goal_coverage, plan_lengths, set_report
 from scope_jax.pipeline.budget import acting
 from scope_jax.pipeline.graph import Stage, StageOutput, json_default
 from scope_jax.pipeline.setup import agent_params, rollout_models, rollout_width
@@ -72,6 +72,7 @@ def run(ctx, inputs, budget) -> StageOutput:
     width = rollout_width(ctx.config, *(t.commands for t, _ in sets.values()))
     models = rollout_models(ctx.config, width)
     key = ctx.key_for(NAME, keys.MEASURE)
+    train_goals = {int(g) for g in np.asarray(ctx.dataset["train"].demos.tasks(world).goal)}
     metrics: dict = {"sets": {}, "load_errors": load_errors}
     for set_name, (task, meta) in sets.items():
         summary, trace = evaluate_games(
@@ -110,6 +111,15 @@ def run(ctx, inputs, budget) -> StageOutput:
             budget.subgoal_budget,
             budget.rollout_steps,
             lengths,
+        )
+        # Games whose goal training never shows, and the figure over distinct instances:
+        # the split by task instance can put one task's ~50 copies into a set.
+        summary["report"]["goal_coverage"] = goal_coverage(
+            trace.success, task.goal, task.commands, train_goals
+        )
+        random_solved = [c == "1" for c in summary["random_agent"]["solved"]]
+        summary["random_agent"]["goal_coverage"] = goal_coverage(
+            random_solved, task.goal, task.commands, train_goals
         )
         metrics["sets"][set_name] = summary
     return StageOutput(None, metrics)
