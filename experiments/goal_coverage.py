@@ -69,7 +69,7 @@ def group_figures(success, random, keys) -> dict:
 def coverage(goals, commands, success, random, lengths, train_goals, names) -> dict:
     """The figures of one set: overall and per seen / unseen goal, per plan-length bucket,
     and the goals losing most games."""
-    from scope_jax.evaluation.reports import PLAN_BUCKETS, instance_keys
+    from scope_jax.evaluation.reports import PLAN_BUCKETS, bucket_name, instance_keys
 
     keys = instance_keys(goals, commands)
     seen = [int(g) in train_goals for g in goals]
@@ -79,29 +79,21 @@ def coverage(goals, commands, success, random, lengths, train_goals, names) -> d
         out["groups"][label] = group_figures([success[i] for i in pick],
                                              [random[i] for i in pick],
                                              [keys[i] for i in pick])  # fmt: skip
-    for name, low, high in bucket_ranges(PLAN_BUCKETS):
+    for low, high in PLAN_BUCKETS:
+        upper = 10**9 if high is None else high  # the last bucket is unbounded
         row = {}
         for label, want in (("all", None), (SEEN, True), (UNSEEN, False)):
-            pick = [i for i, L in enumerate(lengths) if low <= L <= high
+            pick = [i for i, L in enumerate(lengths) if low <= L <= upper
                     and (want is None or seen[i] == want)]  # fmt: skip
             row[label] = group_figures([success[i] for i in pick], [random[i] for i in pick],
                                        [keys[i] for i in pick])  # fmt: skip
-        out["by_plan_length"][name] = row
+        out["by_plan_length"][bucket_name(low, high)] = row
     lost = collections.Counter(int(g) for g, s in zip(goals, success, strict=True) if not s)
     played = collections.Counter(int(g) for g in goals)
     out["most_lost_goals"] = [
         {"goal": names[g], "lost": n, "games": played[g], "seen_in_train": g in train_goals}
         for g, n in lost.most_common(TOP_GOALS)
     ]
-    return out
-
-
-def bucket_ranges(buckets):
-    """[(name, low, high)] of `reports.PLAN_BUCKETS`' (low, high or None) pairs."""
-    out = []
-    for low, high in buckets:
-        name = f"{low}+" if high is None else f"{low}-{high}"
-        out.append((name, low, 10**9 if high is None else high))
     return out
 
 
