@@ -34,7 +34,9 @@ from scope_jax.planning.planner import PLAN_NODES
 
 @dataclasses.dataclass(frozen=True)
 class DataSizes:
-    """How many trajectories each split holds, and how the demonstrations are generated."""
+    """How large each split is, and how the demonstrations are generated: `n_valid` and
+    `n_test` distinct task instances (one trajectory each); `n_train + n_valid + n_test`
+    trajectories are generated, and train keeps those of the other instances."""
 
     n_train: int
     n_valid: int

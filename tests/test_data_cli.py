@@ -43,7 +43,8 @@ def test_deterministic_for_a_seed_and_different_across_seeds(tmp_path, capsys):
         assert a.manifest[key] == b.manifest[key], key
     assert a.manifest["seed"] == 5 and a.manifest["preset"] == "smoke"
     assert a.manifest["decompositions"] == ["llm", "hand"]
-    assert sum(a.manifest["sizes"].values()) == 32
+    dropped = a.manifest["stats"]["held_out_copies_dropped"]
+    assert sum(a.manifest["sizes"].values()) + dropped == 32
     for words in (
         "trajectories: 32",
         "length: mean",

@@ -20,7 +20,7 @@ from scope_jax.data.build import (
     replay_states,
     subgoal_stats,
 )
-from scope_jax.data.demos import Demos, replay
+from scope_jax.data.demos import Demos, replay, task_instance_ids
 from scope_jax.data.storage import FORMAT_VERSION, MANIFEST, load_dataset, save_dataset
 from scope_jax.data.types import SPLITS, DatasetError, Split, SubgoalSet, check_decompositions
 from scope_jax.env.types import ActionKind, Outcome
@@ -49,7 +49,13 @@ def loaded(saved):
 
 def test_round_trip_keeps_every_array(built, loaded):
     assert loaded.manifest["sizes"] == {k: built[k].n for k in SPLITS}
-    assert sum(loaded.manifest["sizes"].values()) == 64
+    # The held-out splits hold the requested distinct instances, a trajectory each; other
+    # copies of those instances are counted, not kept.
+    sizes, stats = loaded.manifest["sizes"], loaded.manifest["stats"]
+    assert sizes["valid"] == sizes["test"] == 8
+    assert sum(sizes.values()) + stats["held_out_copies_dropped"] == 64
+    for name in ("valid", "test"):
+        assert len(set(task_instance_ids(built[name].demos).tolist())) == 8
     for name in SPLITS:
         for a, b in zip(
             jax.tree.leaves(built[name].demos), jax.tree.leaves(loaded[name].demos), strict=True

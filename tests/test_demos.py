@@ -142,24 +142,37 @@ def test_plans_prepared_per_goal_match_the_sampled_task(world):
 
 
 def test_split_by_task_instance(demos):
-    # Four trajectories per instance: copy the tasks in blocks to make shared instances.
-    shared = jax.tree.map(lambda x: np.repeat(x[: demos.n // 4], 4, axis=0), demos)
-    split = split_by_task(shared, jax.random.key(0), n_valid=100, n_test=100)
-    parts = [split["train"], split["valid"], split["test"]]
-    assert sum(map(len, parts)) == shared.n
-    assert len(np.unique(np.concatenate(parts))) == shared.n
+    # Instances of 1 to 4 trajectories: copy the tasks in blocks to make shared instances.
+    copies = np.arange(demos.n) % 4 + 1
+    base = np.repeat(np.arange(demos.n), copies)[: demos.n]
+    shared = jax.tree.map(lambda x: np.asarray(x)[base], demos)
     ids = task_instance_ids(shared)
-    largest = np.bincount(ids).max()
-    assert 100 <= len(split["valid"]) < 100 + largest and 100 <= len(split["test"]) < 100 + largest
-    groups = [set(ids[p].tolist()) for p in parts]
+    n_instances = int(ids.max()) + 1
+    assert 10 < n_instances < shared.n  # the hand-made case has copies to split
+    split = split_by_task(shared, jax.random.key(0), n_valid=7, n_test=5)
+    parts = [split["train"], split["valid"], split["test"], split["dropped"]]
+    # Every trajectory in exactly one part; held-out splits of distinct instances.
+    assert sorted(np.concatenate(parts).tolist()) == list(range(shared.n))
+    assert len(split["test"]) == len(set(ids[split["test"]].tolist())) == 5
+    assert len(split["valid"]) == len(set(ids[split["valid"]].tolist())) == 7
+    groups = [set(ids[p].tolist()) for p in parts[:3]]
     assert not (groups[0] & groups[1] or groups[0] & groups[2] or groups[1] & groups[2])
-    again = split_by_task(shared, jax.random.key(0), n_valid=100, n_test=100)
+    # The dropped ones are exactly the other copies of the held-out instances, and each
+    # held-out trajectory is its instance's first.
+    held = groups[1] | groups[2]
+    assert sorted(split["dropped"].tolist()) == sorted(
+        i for i in range(shared.n) if ids[i] in held and i not in set(parts[1]) | set(parts[2])
+    )
+    for i in np.concatenate([split["valid"], split["test"]]):
+        assert i == np.flatnonzero(ids == ids[i])[0]
+    # Train keeps every copy of its instances.
+    assert len(split["train"]) == int(np.isin(ids, sorted(groups[0])).sum())
+    again = split_by_task(shared, jax.random.key(0), n_valid=7, n_test=5)
     assert all(np.array_equal(again[k], split[k]) for k in split)
-    # Not a multiple of the instance size: test overshoots, valid must still be filled.
-    odd = split_by_task(shared, jax.random.key(0), n_valid=10, n_test=10)
-    assert len(odd["test"]) == 12 and len(odd["valid"]) == 12
-    with pytest.raises(ValueError, match="exceeds"):
-        split_by_task(shared, jax.random.key(0), n_valid=shared.n, n_test=1)
+    other = split_by_task(shared, jax.random.key(1), n_valid=7, n_test=5)
+    assert not np.array_equal(other["test"], split["test"])
+    with pytest.raises(ValueError, match="leave none"):
+        split_by_task(shared, jax.random.key(0), n_valid=n_instances - 1, n_test=1)
 
 
 def test_config_is_checked():

@@ -4,7 +4,8 @@
 until enough trajectories are kept, computes every asked-for decomposition of each
 (`compute_subgoals`: the subgoals of `subgoals.py` and their boundaries, found by
 replaying the trajectory in the true env), splits them by task instance
-(`demos.split_by_task`, so no task instance is in two splits) and writes the manifest
+(`demos.split_by_task`: no task instance is in two splits, and the held-out splits are
+distinct instances, one trajectory each) and writes the manifest
 that `storage` saves beside the arrays.  The sizes of the pipeline's runs are the presets'
 (`scope_jax.presets`).
 
@@ -43,6 +44,9 @@ from scope_jax.world.compiled import World
 from scope_jax.world.recipes import RecipeBook
 
 GENERATOR_VERSION = "demos-1"  # bump when scope_jax.data.demos changes what it generates
+# How `split_by_task` splits (recorded in the manifest; datasets before it lack the field
+# and counted their held-out splits in trajectories, copies of one instance included).
+SPLIT_RULE = "held-out splits of distinct task instances, one trajectory each"
 
 
 def _bucket(n: int, smallest: int = 8) -> int:
@@ -374,7 +378,10 @@ def build_dataset(
     progress: Callable[[int, int], None] | None = None,
 ) -> Dataset:
     """Generate `n_train + n_valid + n_test` kept trajectories from `seed`, decompose them,
-    and split them by task instance.  Chunk c of the generator runs on
+    and split them by task instance: test and valid hold `n_test` / `n_valid` distinct
+    instances, a trajectory each, and train every trajectory of the other instances (a
+    little under `n_train` when held-out instances had copies, which go to no split; the
+    manifest's `stats.held_out_copies_dropped` counts them).  Chunk c of the generator runs on
     `fold_in(split(key(seed))[0], c)`; the split uses `split(key(seed))[1]`.
     `progress(kept, total)` is called after each chunk."""
     from scope_jax.text.tokenizer import default_tokenizer
@@ -433,6 +440,8 @@ def build_dataset(
         "discarded_step_cap": n_capped,
         "discarded_fdc_cycle": n_cycles,
         "discard_rate": float((n_capped + n_cycles) / max(n_started, 1)),
+        # Copies of held-out task instances beyond their one trajectory (`split_by_task`).
+        "held_out_copies_dropped": int(index["dropped"].size),
         "chunks": chunk,
         "demos": demo_stats(demos),
         "subgoals": {name: subgoal_stats(sets[name], demos) for name in names},
@@ -449,6 +458,7 @@ def build_dataset(
         "seed": int(seed),
         "demo_config": _config_dict(config),
         "requested": {"train": n_train, "valid": n_valid, "test": n_test},
+        "split": SPLIT_RULE,
         "sizes": {name: splits[name].n for name in SPLITS},
         "max_steps": config.max_steps,
         "decompositions": list(names),

@@ -525,29 +525,37 @@ def task_instance_ids(demos: Demos) -> np.ndarray:
 
 
 def split_by_task(demos: Demos, key: jax.Array, n_valid: int, n_test: int) -> dict[str, np.ndarray]:
-    """Trajectory indices of a train / valid / test split by task instance: all
-    trajectories of one instance land in one split.  Instances are shuffled by `key`;
-    test, then valid, take whole instances until they hold at least `n_test` / `n_valid`
-    trajectories; the rest is train."""
+    """Trajectory indices of a train / valid / test split by task instance, the held-out
+    splits counted in distinct instances: instances are shuffled by `key`; test takes the
+    first `n_test` of them, valid the next `n_valid`, each with one trajectory per instance
+    (its first); train takes every trajectory of the rest.  `dropped` lists the other
+    trajectories of the held-out instances, which are in no split (an instance is never
+    in two).
+
+    Why instances and one trajectory each: a goal whose recipe tree has no alternatives and
+    no distractors has a single instance, so every trajectory of it is a copy of one game
+    (111 of the 397 goals, about 55 copies each in a 22,000-trajectory dataset).  Filling
+    the held-out splits by trajectories let six such instances take a third of a
+    1,000-game test split, all with goals the train split never has; one game per
+    distinct instance makes a test split of `n_test` different games."""
     ids = task_instance_ids(demos)
     n_instances = int(ids.max()) + 1 if ids.size else 0
-    if n_valid + n_test > ids.size:
-        raise ValueError(f"n_valid + n_test = {n_valid + n_test} exceeds {ids.size} trajectories")
+    if n_valid + n_test > 0 and n_valid + n_test >= n_instances:
+        raise ValueError(
+            f"n_valid + n_test = {n_valid + n_test} task instances leave none of the "
+            f"{n_instances} distinct ones for training"
+        )
     order = np.asarray(jax.random.permutation(key, n_instances))
-    sizes = np.bincount(ids, minlength=n_instances)[order]
-    filled = np.cumsum(sizes)
-    n_test_inst = int(np.searchsorted(filled, n_test)) + 1 if n_test > 0 else 0
-    # Valid counts from where test actually ended (test may overshoot by part of an
-    # instance), so it too holds at least n_valid trajectories.
-    test_end = int(filled[n_test_inst - 1]) if n_test_inst else 0
-    n_valid_inst = int(np.searchsorted(filled, test_end + n_valid)) + 1 - n_test_inst
-    n_valid_inst = n_valid_inst if n_valid > 0 else 0
     split = np.zeros(n_instances, np.int8)  # 0 train, 1 valid, 2 test
-    split[order[:n_test_inst]] = 2
-    split[order[n_test_inst : n_test_inst + n_valid_inst]] = 1
+    split[order[:n_test]] = 2
+    split[order[n_test : n_test + n_valid]] = 1
+    # The first trajectory of each instance (ids are 0..n-1, each present).
+    first = np.zeros(ids.size, bool)
+    first[np.unique(ids, return_index=True)[1]] = True
     per_trajectory = split[ids]
     return {
         "train": np.flatnonzero(per_trajectory == 0),
-        "valid": np.flatnonzero(per_trajectory == 1),
-        "test": np.flatnonzero(per_trajectory == 2),
+        "valid": np.flatnonzero((per_trajectory == 1) & first),
+        "test": np.flatnonzero((per_trajectory == 2) & first),
+        "dropped": np.flatnonzero((per_trajectory > 0) & ~first),
     }
