@@ -1,3 +1,4 @@
+# ruff: noqa: E402  (the imports follow the XLA_FLAGS line below)
 import atexit
 import json
 import os
@@ -7,7 +8,16 @@ import sys
 import tempfile
 import threading
 
-import jax
+# The suite is bound by XLA compilation, not by running what it compiles (measured on one
+# CEM iteration program: LLVM at -O0 compiles it in 30 s instead of 52 s and runs it in
+# 0.26 s instead of 0.19 s).  The tests check what the programs compute, which does not
+# depend on how hard LLVM optimises the machine code, so they compile at -O0; the HLO
+# passes, which decide the program's structure, stay on.  Set before JAX starts its
+# backend; the suite's subprocesses (the smoke runs, the sharded check) inherit it.
+TEST_XLA_FLAGS = "--xla_backend_optimization_level=0"
+os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + TEST_XLA_FLAGS).strip()
+
+import jax  # after XLA_FLAGS, which JAX reads when its backend starts
 import pytest
 
 from scope_jax.reference import reference_env, reference_tree
@@ -186,7 +196,8 @@ SHARDED_CHECK = os.path.join(os.path.dirname(__file__), "helpers", "sharded_chec
 
 
 def _start_sharded_check() -> subprocess.Popen:
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    flags = os.environ["XLA_FLAGS"] + " --xla_force_host_platform_device_count=4"
+    env = dict(os.environ, XLA_FLAGS=flags)
     return subprocess.Popen([sys.executable, SHARDED_CHECK], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)  # fmt: skip
 
