@@ -77,11 +77,20 @@ def test_no_update_when_nothing_succeeded_or_was_kept(setup):
     models, agent, starts, _, tables, world = setup
     config = dataclasses.replace(SMALL, keep_failed=0.0)
     init, iteration = cem.make_iteration(models, world, tables, config, "employee")
+    # An EMA apart from the parameters (as after some iterations), to see what it does.
     state = init(agent.employee)
+    state = state.replace(ema=jax.tree.map(lambda x: 0.5 * x, state.ema))
     failed = starts.replace(true=starts.true.at[:, 0].set(10**6))  # unreachable subgoals
     new_state, metrics = jax.jit(iteration)(state, agent, jax.random.key(3), failed)
     assert float(metrics["success"]) == 0.0 and int(metrics["updates"]) == 0
-    assert _equal(new_state.params, state.params) and _equal(new_state.ema, state.ema)
+    assert _equal(new_state.params, state.params) and _equal(new_state.opt_state, state.opt_state)
+    # The EMA still takes its step toward the (unchanged) parameters, once per iteration;
+    # to within rounding (XLA may fuse the two products into one multiply-add).
+    tau = config.ema_tau
+    for new, old, p in zip(*map(jax.tree.leaves, (new_state.ema, state.ema, state.params)),
+                           strict=True):  # fmt: skip
+        np.testing.assert_allclose(new, (1 - tau) * old + tau * p, rtol=1e-6, atol=1e-7)
+    assert not _equal(new_state.ema, state.ema)
     assert int(new_state.filled) == 0 and int(new_state.iteration) == 1
 
 
