@@ -12,9 +12,11 @@ test split and on ADaPT's 200 games; success, mean env steps and invalid-action 
 in Table 1, success split by the planner's plan length, and two floors over the same
 discrete actions (a uniform choice among all K, and among the mask's allowed ones).
 
-The test split is the cpu pipeline run's (`<root>/cpu/seed<k>/llm/data`, k = 0) when that
+Seed k's agent is scored on seed k's test split: the cpu pipeline run's
+(`<root>/cpu/seed<k>/llm/data`, the games Table 1's seed-k rows are scored on) when that
 dataset exists; otherwise `--test-games` reference tasks for seeds 1_000_000.. (sampled
-the way the pipeline's generator samples its task instances; the JSON says which).
+the way the pipeline's generator samples its task instances). The JSON's `test_source`
+says, per seed, which it was; Table 1 takes a seed's test cell only from its own split.
 
 The mask: rejax's PPO has no action-mask input, so the masked variant uses the env's
 `mask_in_obs` (the mask is the observation's tail) and a `DiscretePolicy` subclass that
@@ -183,51 +185,81 @@ def summary(solved, steps, invalid, plan_length) -> dict:
     }
 
 
-def eval_sets(env, root: str, test_games: int):
-    """{name: (pool, planner plan lengths)} and where the test split came from."""
+def held_out_source(root: str, seed: int) -> dict:
+    """Where seed `seed`'s test games come from: `{"kind": "pipeline", "seed", "data"}` (that
+    seed's cpu pipeline dataset) or `{"kind": "reference", "seed", "data"}` (no such dataset:
+    reference tasks)."""
+    data = os.path.join(common.run_folder(root, "cpu", seed, common.BASE_VARIANT), "data")
+    found = os.path.exists(os.path.join(data, "manifest.json"))
+    return {"kind": "pipeline" if found else "reference", "seed": seed, "data": data}
+
+
+def source_text(source) -> str:
+    """One line for the markdown: per seed, or the single string older files hold."""
+    if isinstance(source, str):
+        return source
+    parts = []
+    for seed, s in sorted(source.items(), key=lambda kv: int(kv[0])):
+        if s["kind"] == "pipeline":
+            what = f"its cpu pipeline test split ({s['data']})"
+        else:
+            what = f"reference tasks for seeds 1000000.. (no dataset at {s['data']})"
+        parts.append(f"seed {seed}: {what}")
+    return "; ".join(parts)
+
+
+def eval_sets(env, root: str, test_games: int, seeds=None):
+    """({seed: {name: (pool, planner plan lengths)}}, {seed: test source}): each seed's own
+    test split (see `held_out_source`) and ADaPT's 200 games (the same for every seed)."""
     import jax
 
-    from scope_jax.evaluation.baselines import planner_success  # noqa: F401 (same budget)
     from scope_jax.evaluation.games import adapt_path, load_games
     from scope_jax.gymnax import pool_from_tasks, reference_tasks
     from scope_jax.planning.planner import rollout_plan
     from scope_jax.world.compiled import default_book
 
     world, book = env.world, default_book()
-    data = os.path.join(common.run_folder(root, "cpu", 0, common.BASE_VARIANT), "data")
-    if os.path.exists(os.path.join(data, "manifest.json")):
-        from scope_jax import keys
-        from scope_jax.data.storage import load_dataset
-        from scope_jax.evaluation.games import as_task
-        from scope_jax.pipeline.starts import split_tasks
-
-        seed = keys.seed_for(0, "evaluation", keys.HELDOUT)  # the evaluation stage's games
-        test = as_task(split_tasks(load_dataset(data), "test", world, test_games, seed))
-        source = f"the cpu pipeline run's test split ({data}, seed 0, {test_games} games)"
-    else:
-        test = reference_tasks(world, np.arange(1_000_000, 1_000_000 + test_games))
-        last = 1_000_000 + test_games - 1
-        source = f"reference tasks for seeds 1000000..{last} (no dataset at {data})"
-    sets = {"test": test}
-    adapt = adapt_path("default")
-    if adapt is not None:
-        sets["adapt"] = load_games(adapt, book, world)[0]
     plans = jax.jit(jax.vmap(lambda t: rollout_plan(world, t, BUDGET).length))
-    out = {name: (pool_from_tasks(env, t), np.asarray(plans(t))) for name, t in sets.items()}
-    return out, source
+
+    def prepared(tasks):
+        return pool_from_tasks(env, tasks), np.asarray(plans(tasks))
+
+    adapt = adapt_path("default")
+    shared = {"adapt": prepared(load_games(adapt, book, world)[0])} if adapt else {}
+    sets, sources = {}, {}
+    for seed in SEEDS if seeds is None else seeds:
+        source = held_out_source(root, seed)
+        if source["kind"] == "pipeline":
+            from scope_jax import keys
+            from scope_jax.data.storage import load_dataset
+            from scope_jax.evaluation.games import as_task
+            from scope_jax.pipeline.starts import split_tasks
+
+            # The evaluation stage's games of that seed's run.
+            game_seed = keys.seed_for(seed, "evaluation", keys.HELDOUT)
+            dataset = load_dataset(source["data"])
+            test = as_task(split_tasks(dataset, "test", world, test_games, game_seed))
+        else:
+            test = reference_tasks(world, np.arange(1_000_000, 1_000_000 + test_games))
+        sets[seed] = {"test": prepared(test)} | shared
+        sources[str(seed)] = source
+    return sets, sources
 
 
 def evaluate(run, policy_params, sets) -> dict:
-    """{seed: {set: summary}}: `run(policy_params, pool, keys [S])` on every set, game keys
-    from each seed's key."""
+    """{seed: {set: summary}}: `run(policy_params, pool, keys [S])`, game keys from each
+    seed's key; seed k's row from its own sets (`sets[k]`: see `eval_sets`), so a pool that
+    every seed shares (ADaPT's) runs once."""
     import jax
 
     keys = jax.vmap(lambda seed: jax.random.fold_in(jax.random.key(seed), 1))(np.asarray(SEEDS))
     rows = {str(seed): {} for seed in SEEDS}
-    for name, (pool, lengths) in sets.items():
-        out = [np.asarray(x) for x in run(policy_params, pool, keys)]
-        for s, seed in enumerate(SEEDS):
-            rows[str(seed)][name] = summary(*(x[s] for x in out), lengths)
+    done = {}  # id(pool) -> outputs: one run per distinct pool
+    for s, seed in enumerate(SEEDS):
+        for name, (pool, lengths) in sets[seed].items():
+            if id(pool) not in done:
+                done[id(pool)] = [np.asarray(x) for x in run(policy_params, pool, keys)]
+            rows[str(seed)][name] = summary(*(x[s] for x in done[id(pool)]), lengths)
     return rows
 
 
@@ -335,7 +367,7 @@ def markdown(data: dict, meta: dict) -> str:
         lines.append(f"| {label} | {cells[0]} | {cells[1]} | {speed} |")
     lines += [
         "",
-        "Success by the planner's plan length (mean over seeds; games per bin):",
+        "Success by the planner's plan length (mean over seeds; games in the bin, all seeds):",
         "",
         "| setting | set | " + " | ".join(f"{lo}-{hi} steps" for lo, hi in PLAN_BINS) + " |",
         "|---|---|" + "---|" * len(PLAN_BINS),
@@ -348,15 +380,17 @@ def markdown(data: dict, meta: dict) -> str:
             cells = []
             for lo, hi in PLAN_BINS:
                 b = f"{lo}-{hi}"
-                games = seeds[0]["by_plan_length"][b]["games"]
-                vals = [s["by_plan_length"][b]["success"] for s in seeds]
+                # Each seed's own split: its bins hold different games (all seeds' count).
+                bins = [s["by_plan_length"][b] for s in seeds]
+                games = sum(x["games"] for x in bins)
+                vals = [x["success"] for x in bins if x["games"]]
                 cells.append("-" if games == 0 else f"{np.mean(vals):.3f} ({games})")
             lines.append(f"| {short} | {name} | " + " | ".join(cells) + " |")
     lines += [
         "",
         "Greedy: the argmax of the policy's (masked) logits; sampled: actions drawn from "
         "them; the random rows are the floor at the same budget over the same actions "
-        f"(per seed, game keys from the seed). Test split: {data['test_source']}. "
+        f"(per seed, game keys from the seed). Test split: {source_text(data['test_source'])}. "
         f"Settings: {data['settings']}; step budget {BUDGET}; training tasks: reference "
         f"seeds {data['train_seeds']}.",
         f"Git {data['git']['commit'][:10]} ({'dirty' if data['git']['dirty'] else 'clean'}), "

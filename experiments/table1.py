@@ -131,15 +131,39 @@ def ppo_file(results: str, preset: str) -> str:
     return os.path.join(results, f"ppo_flat_{preset}.json")
 
 
-def ppo_rows(results: str, preset: str, seed: int) -> dict:
-    """{row: {set: summary}} of `experiments/ppo_flat.py`'s result for one seed, if any."""
+def ppo_rows(results: str, preset: str, seed: int, root: str | None = None) -> dict:
+    """{row: {set: summary}} of `experiments/ppo_flat.py`'s result for one seed, if any.
+
+    The test cell is kept only where that seed's PPO agent was scored on this table's own
+    test split of the seed (`root`'s seed-`seed` dataset): on other games it would not be
+    comparable with the rows beside it. Files from before `ppo_flat.py` scored each seed on
+    its own split (`test_source` one string) were scored on seed 0's alone."""
     path = ppo_file(results, preset)
     if not os.path.exists(path):
         return {}
     with open(path) as fp:
-        variants = json.load(fp)["variants"]
-    return {row: variants[v]["per_seed"][str(seed)] for row, v in PPO_VARIANTS.items()
+        data = json.load(fp)
+    variants = data["variants"]
+    rows = {row: dict(variants[v]["per_seed"][str(seed)]) for row, v in PPO_VARIANTS.items()
             if str(seed) in variants.get(v, {}).get("per_seed", {})}  # fmt: skip
+    if rows and not ppo_scored_on_own_split(data.get("test_source"), root, preset, seed):
+        for row in rows.values():
+            row.pop("test", None)
+    return rows
+
+
+def ppo_scored_on_own_split(source, root: str | None, preset: str, seed: int) -> bool:
+    """Whether `ppo_flat.py`'s `test_source` says seed `seed` was scored on the test split
+    of `root`'s seed-`seed` dataset (any root when `root` is None)."""
+    if isinstance(source, str) or source is None:  # older files: seed 0's split, or unknown
+        return seed == 0 and isinstance(source, str) and source.startswith("the cpu pipeline")
+    mine = source.get(str(seed))
+    if not mine or mine.get("kind") != "pipeline" or mine.get("seed") != seed:
+        return False
+    if root is None:
+        return True
+    own = os.path.join(common.run_folder(root, preset, seed, common.BASE_VARIANT), "data")
+    return os.path.abspath(mine["data"]) == os.path.abspath(own)
 
 
 def ppo_made_by(results: str, preset: str) -> dict:
@@ -377,11 +401,16 @@ def main(argv=None) -> int:
         if found is None:
             print(f"seed {seed}: runs not finished, left out", file=sys.stderr)
             continue
-        ppo = ppo_rows(args.results, args.preset, seed)
+        ppo = ppo_rows(args.results, args.preset, seed, args.root)
         per_seed[seed] = found.rows | ppo
         made |= found.made_by
         if ppo:
             made[ppo_file(args.results, args.preset)] = ppo_made_by(args.results, args.preset)
+            if any("test" not in r for r in ppo.values()):
+                path = ppo_file(args.results, args.preset)
+                print(f"seed {seed}: the PPO rows' test cell left out: {path} did not score "
+                      f"seed {seed} on this table's test split (rerun "
+                      "experiments/ppo_flat.py with this --root)", file=sys.stderr)  # fmt: skip
         games[seed] = found.games
     if not per_seed:
         print("no seed has finished runs: nothing to tabulate", file=sys.stderr)

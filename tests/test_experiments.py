@@ -523,15 +523,56 @@ def test_table1_reads_the_ppo_rows_of_ppo_flat_and_checks_their_commit(tmp_path,
     variants = {v: {"per_seed": {"0": _sets(t, a)}} for v, (t, a) in
                 (("plain", (0.01, 0.02)), ("masked", (0.11, 0.12)))}  # fmt: skip
     ppo = results / "ppo_flat_smoke.json"
-    ppo.write_text(json.dumps({"variants": variants, "code": CLEAN}))
+    own = {"kind": "pipeline", "seed": 0, "data": str(root / "smoke" / "seed0" / "llm" / "data")}
+    ppo.write_text(json.dumps({"variants": variants, "code": CLEAN, "test_source": {"0": own}}))
     assert table1.main(_argv(root, results, 0)) == 0
     table = (results / "table1_smoke.md").read_text()
     assert "| flat PPO (rejax), no action mask | 0.010 (n=1) | 0.020 (n=1) | - |" in table
     assert "| flat PPO (rejax), with the action mask | 0.110 (n=1) | 0.120 (n=1) | - |" in table
+    # Scored on another seed's split, or another root's: the test cell is not comparable.
+    for other in ({**own, "seed": 1}, {**own, "data": str(tmp_path / "elsewhere")}):
+        ppo.write_text(json.dumps({"variants": variants, "code": CLEAN,
+                                   "test_source": {"0": other}}))  # fmt: skip
+        assert table1.main(_argv(root, results, 0)) == 0
+        table = (results / "table1_smoke.md").read_text()
+        assert "| flat PPO (rejax), no action mask | - | 0.020 (n=1) | - |" in table
+        assert "did not score seed 0 on this table's test split" in capsys.readouterr().err
+    ppo.write_text(json.dumps({"variants": variants, "code": CLEAN, "test_source": {"0": own}}))
     # A file from before `code` was recorded: its `git` record, here another commit.
     ppo.write_text(json.dumps({"variants": variants, "git": {"commit": "beef", "dirty": False}}))
     assert table1.main(_argv(root, results, 0)) == 2
     assert f"{ppo}: beef (clean tree)" in capsys.readouterr().err
+
+
+def test_ppo_flat_scores_each_seed_on_its_own_split_and_a_shared_set_once():
+    calls = []
+
+    def run(params, pool, keys):  # a made-up policy that solves the games marked 1
+        calls.append(pool)
+        solved = np.broadcast_to(pool, (len(ppo_flat.SEEDS), pool.size))
+        return solved, np.ones_like(solved), np.zeros_like(solved)
+
+    lengths = np.array([1, 1, 1, 1])
+    adapt = (np.array([1, 0, 0, 0]), lengths)
+    sets = {seed: {"test": (np.array([1] * seed + [0] * (4 - seed)), lengths), "adapt": adapt}
+            for seed in ppo_flat.SEEDS}  # fmt: skip
+    rows = ppo_flat.evaluate(run, None, sets)
+    for k in ppo_flat.SEEDS:  # seed k's split holds k solvable games of 4
+        assert rows[str(k)]["test"]["success"] == k / 4
+    assert all(rows[str(k)]["adapt"]["success"] == 0.25 for k in ppo_flat.SEEDS)
+    assert len(calls) == len(ppo_flat.SEEDS) + 1  # one run per test split, one for ADaPT
+
+
+def test_ppo_flat_says_per_seed_where_its_test_games_come_from(tmp_path):
+    data = tmp_path / "cpu" / "seed1" / "llm" / "data"
+    os.makedirs(data)
+    (data / "manifest.json").write_text("{}")
+    assert ppo_flat.held_out_source(str(tmp_path), 1) == {"kind": "pipeline", "seed": 1,
+                                                           "data": str(data)}  # fmt: skip
+    assert ppo_flat.held_out_source(str(tmp_path), 2)["kind"] == "reference"
+    text = ppo_flat.source_text({str(k): ppo_flat.held_out_source(str(tmp_path), k)
+                                 for k in (1, 2)})  # fmt: skip
+    assert text.startswith(f"seed 1: its cpu pipeline test split ({data}); seed 2: reference")
 
 
 def test_ppo_flat_table_gives_the_sample_std_and_none_for_one_seed():
