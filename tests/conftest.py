@@ -10,10 +10,12 @@ import threading
 
 # The suite is bound by XLA compilation, not by running what it compiles (measured on one
 # CEM iteration program: LLVM at -O0 compiles it in 30 s instead of 52 s and runs it in
-# 0.26 s instead of 0.19 s).  The tests check what the programs compute, which does not
-# depend on how hard LLVM optimises the machine code, so they compile at -O0; the HLO
-# passes, which decide the program's structure, stay on.  Set before JAX starts its
-# backend; the suite's subprocesses (the smoke runs, the sharded check) inherit it.
+# 0.26 s instead of 0.19 s; the whole suite 38 CPU-minutes instead of 47).  The tests
+# check what the programs compute, which does not depend on how hard LLVM optimises the
+# machine code, so they compile at -O0; the HLO passes, which decide the program's
+# structure, stay on.  (What -O0 does change is whether a * x + b * y is fused into one
+# multiply-add: a test that compares floats of two formulas bit for bit is wrong anyway.)
+# Set before JAX starts its backend; the subprocesses (smoke runs, sharded check) inherit it.
 TEST_XLA_FLAGS = "--xla_backend_optimization_level=0"
 os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + TEST_XLA_FLAGS).strip()
 

@@ -34,7 +34,8 @@ def test_vocabulary_is_deterministic_and_complete(tokenizer, book):
 
 def test_every_command_parses_to_its_recipe_and_round_trips(tables, tokenizer, book, world):
     parse_all = jax.jit(jax.vmap(lambda t: parse.parse_action(tables, t)))
-    tokens = jax.vmap(lambda c: render.render_command(tables, c, L))(jnp.arange(world.n_commands))
+    render_all = jax.jit(jax.vmap(lambda c: render.render_command(tables, c, L)))
+    tokens = render_all(jnp.arange(world.n_commands))
     actions = parse_all(tokens)
     n_items = len(book.items)
     for c, command in enumerate(book.commands):
@@ -51,7 +52,7 @@ def test_every_command_parses_to_its_recipe_and_round_trips(tables, tokenizer, b
         assert np.asarray(actions.input_counts[c])[: len(names)].tolist() == [
             i.count for i in recipe.inputs
         ]
-    again = parse_all(jax.vmap(lambda a: render.render_action(tables, a, L))(actions))
+    again = parse_all(jax.jit(jax.vmap(lambda a: render.render_action(tables, a, L)))(actions))
     assert _same(again, actions)
 
 
@@ -63,8 +64,8 @@ def test_every_get_round_trips(tables, book):
     actions = jax.vmap(
         lambda i, c: Action.make(ActionKind.GET, 0, 0, width=width).replace(item=i, count=c)
     )(jnp.asarray(gettable, jnp.int32), jnp.asarray(counts, jnp.int32))
-    tokens = jax.vmap(lambda a: render.render_action(tables, a, L))(actions)
-    back = jax.vmap(lambda t: parse.parse_action(tables, t))(tokens)
+    tokens = jax.jit(jax.vmap(lambda a: render.render_action(tables, a, L)))(actions)
+    back = jax.jit(jax.vmap(lambda t: parse.parse_action(tables, t)))(tokens)
     assert _same(back, actions)
     assert (np.asarray(back.kind) == ActionKind.GET).all()
 
@@ -79,8 +80,8 @@ def test_random_inventories_round_trip_up_to_the_length_limit(tables, book):
         counts[rng.choice(n, k, replace=False)] = rng.integers(1, MAX_NUMBER + 1, k)
         batch.append(counts)
     batch = jnp.asarray(np.stack(batch))
-    tokens = jax.vmap(lambda c: render.render_counts(tables, c, 64))(batch)
-    back, ok = jax.vmap(lambda t: parse.parse_counts(tables, t))(tokens)
+    tokens = jax.jit(jax.vmap(lambda c: render.render_counts(tables, c, 64)))(batch)
+    back, ok = jax.jit(jax.vmap(lambda t: parse.parse_counts(tables, t)))(tokens)
     used = np.asarray((tokens != 0).sum(1))
     fits = used < 64  # only inventories that fit are required to round-trip
     assert fits.mean() > 0.9
@@ -99,21 +100,23 @@ def test_unknown_words_and_junk_parse_to_unparseable_or_unknown(tables, tokenize
         "craft 1 stick": ActionKind.UNPARSEABLE,
         "inventory now": ActionKind.INVENTORY,
     }
-    for text, kind in cases.items():
-        lexed = lexer.lex(text)
-        tokens = jnp.asarray(lexed.tokens + [0] * (L - len(lexed.tokens)))
-        action = parse.parse_action(tables, tokens)
-        assert int(action.kind) == kind, text
-    # Random token soup never raises and always yields a defined kind.
+    written = [lexer.lex(text).tokens for text in cases]
+    written = np.asarray([t + [0] * (L - len(t)) for t in written], np.int32)
+    # ... and random token soup, which never raises and always yields a defined kind; one
+    # batch, one compiled parse.
     rng = np.random.default_rng(2)
-    soup = jnp.asarray(rng.integers(0, tokenizer.vocab_size, (500, L)), jnp.int32)
-    kinds = jax.vmap(lambda t: parse.parse_action(tables, t))(soup).kind
-    assert set(np.asarray(kinds).tolist()) <= set(int(k) for k in ActionKind)
+    soup = rng.integers(0, tokenizer.vocab_size, (500, L)).astype(np.int32)
+    parse_all = jax.jit(jax.vmap(lambda t: parse.parse_action(tables, t)))
+    kinds = np.asarray(parse_all(jnp.asarray(np.concatenate([written, soup]))).kind)
+    for text, kind, got in zip(cases, cases.values(), kinds[: len(cases)], strict=False):
+        assert got == kind, text
+    assert set(kinds[len(cases) :].tolist()) <= set(int(k) for k in ActionKind)
     assert tokenizer.name_tokens("oak  logs") == [UNK]
     assert tokenizer.name_tokens("oak logs") != [UNK]
 
 
 def test_subgoal_parse_rejects_tags_and_malformed_entries(tables, tokenizer):
+    parse_counts = jax.jit(lambda t: parse.parse_counts(tables, t))  # compiled once, not per op
     for text, ok in [
         ("2 stick, 1 oak planks", True),
         ("2 planks", False),
@@ -123,5 +126,5 @@ def test_subgoal_parse_rejects_tags_and_malformed_entries(tables, tokenizer):
     ]:
         ids = tokenizer.encode(text)
         tokens = jnp.asarray(ids + [0] * (L - len(ids)), jnp.int32)
-        _, good = parse.parse_counts(tables, tokens)
+        _, good = parse_counts(tokens)
         assert bool(good) == ok, text
