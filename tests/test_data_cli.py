@@ -55,6 +55,7 @@ def test_deterministic_for_a_seed_and_different_across_seeds(tmp_path, capsys):
         "llm",
         "hand",
         "wall time",
+        f"{dropped} other copies of those instances in no split",
     ):
         assert words in summary, words
     assert json.loads((tmp_path / "a" / MANIFEST).read_text())["stats"]["demos"]

@@ -495,6 +495,13 @@ def format_summary(manifest: dict) -> str:
     sizes = ", ".join(f"{k} {v}" for k, v in manifest["sizes"].items())
     lines = [
         f"trajectories: {stats['kept']} ({sizes}); started {stats['started']}",
+    ]
+    if "held_out_copies_dropped" in stats:  # manifests from before the instance split: none
+        lines.append(
+            f"held-out splits: one trajectory per distinct task instance; "
+            f"{stats['held_out_copies_dropped']} other copies of those instances in no split"
+        )
+    lines += [
         f"length: mean {demos['length_mean']:.2f}, max {demos['length_max']} "
         f"(cap {manifest['max_steps']})",
         f"injected actions: {demos['injected_share']:.2%} of steps; invalid: "
