@@ -19,7 +19,7 @@ MODELS = types.SimpleNamespace(length=30)  # the only field the scripted pieces 
 
 def _games(world, n=8):
     keys = jax.random.split(jax.random.key(3), n)
-    return jax.vmap(lambda k, g: tasks.sample_task(k, world, g))(keys, jnp.arange(n) * 37)
+    return jax.jit(jax.vmap(lambda k, g: tasks.sample_task(k, world, g)))(keys, jnp.arange(n) * 37)
 
 
 def test_a_fixed_sequence_guides_the_employee_and_a_zero_row_proposes_nothing(world, tokenizer):

@@ -21,7 +21,7 @@ def setup(tokenizer, world):
 def test_employee_rollout_in_the_ewm_jits_vmaps_and_repeats(setup):
     models, params, tables, world = setup
     keys = jax.random.split(jax.random.key(1), 4)
-    batch = jax.vmap(lambda k, g: tasks.sample_task(k, world, g))(keys, jnp.arange(4) * 50)
+    batch = jax.jit(jax.vmap(lambda k, g: tasks.sample_task(k, world, g)))(keys, jnp.arange(4) * 50)
     subgoal = jnp.zeros(world.n_items, jnp.int32).at[0].set(1)
 
     def one(key, task):

@@ -40,7 +40,9 @@ def _goal_manager(world):
 def test_planner_employee_reaches_the_goal_as_one_subgoal(world, tokenizer):
     tables = tokenizer.tables
     keys = jax.random.split(jax.random.key(0), 16)
-    batch = jax.vmap(lambda k, g: tasks.sample_task(k, world, g))(keys, jnp.arange(16) * 20)
+    batch = jax.jit(jax.vmap(lambda k, g: tasks.sample_task(k, world, g)))(
+        keys, jnp.arange(16) * 20
+    )
     run = jax.jit(
         jax.vmap(
             lambda k, t: rollout.manager_rollout(

@@ -21,7 +21,7 @@ def small_setup(tokenizer, world, preset_name: str, n: int):
     models = policies.Models.from_config(config)
     agent = policies.init_params(models, jax.random.key(0), tokenizer.tables)
     keys = jax.random.split(jax.random.key(1), n)
-    batch = jax.vmap(lambda k, g: tasks.sample_task(k, world, g))(keys, jnp.arange(n) * 70)
+    batch = jax.jit(jax.vmap(lambda k, g: tasks.sample_task(k, world, g)))(keys, jnp.arange(n) * 70)
     counts = jnp.zeros((n, world.n_items), jnp.int32)
     subgoal = counts.at[:, 0].set(1)
     starts = cem.Starts(prev_counts=counts, counts=counts, seen=subgoal, true=subgoal,
