@@ -44,12 +44,12 @@ def test_employee_rollout_in_the_ewm_jits_vmaps_and_repeats(setup):
 def test_ewm_rejects_unparseable_actions_without_the_network(setup, book):
     models, params, tables, world = setup
     task = tasks.make_task(book, world, "stick", ["craft 4 stick using 2 planks"])
-    state = core.reset(world, task)
+    state = jax.jit(core.reset)(world, task)
     transition = policies.ewm_transition(models, params, world, tables)
     tokens = jnp.zeros(models.length, jnp.int32).at[0].set(3)  # <unk>
     from scope_jax.text.parse import parse_action
 
-    action = parse_action(tables, tokens)
+    action = jax.jit(parse_action)(tables, tokens)
     assert int(action.kind) == ActionKind.UNPARSEABLE
     next_state, valid = jax.jit(transition)(jax.random.key(0), state, state, action, tokens)
     assert not bool(valid)
@@ -88,6 +88,7 @@ def test_exploring_manager_shows_its_random_subgoal_in_the_remapped_names(setup,
     manager = policies.manager_fn(models, params, tables, shown_to_true=mapping)
     explore = jax.jit(exploring_manager(manager, world, tables, 1.0, models.length, mapping))
     named = {book.items.index("minecraft:stick"), book.items.index("minecraft:oak_planks")}
+    parse = jax.jit(lambda t: parse_counts(tables, t))
     for k in range(6):
         tokens, seen, true, ok = explore(jax.random.key(k), view)
         (item,) = np.flatnonzero(np.asarray(true))
@@ -95,5 +96,5 @@ def test_exploring_manager_shows_its_random_subgoal_in_the_remapped_names(setup,
         # what is shown is the remapped name of the true item, and the text says it
         assert int(np.flatnonzero(np.asarray(seen))[0]) == int(np.flatnonzero(mapping == item)[0])
         assert int(item) != int(np.flatnonzero(np.asarray(seen))[0])  # remap-1.0 moves it
-        parsed, parsed_ok = parse_counts(tables, tokens)
+        parsed, parsed_ok = parse(tokens)
         assert bool(parsed_ok) and (np.asarray(parsed) == np.asarray(seen)).all()
