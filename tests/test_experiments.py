@@ -13,6 +13,7 @@ import pytest
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(__file__)), "experiments"))
 
 import common  # noqa: E402
+import compare_runs  # noqa: E402
 import figures  # noqa: E402
 import manager_rl  # noqa: E402
 import ppo_flat  # noqa: E402
@@ -1179,3 +1180,39 @@ def test_goal_coverage_splits_games_by_goal_seen_in_train_and_counts_instances()
     assert out["most_lost_goals"][0] == {"goal": "one", "lost": 3, "games": 3,
                                          "seen_in_train": False}  # fmt: skip
     assert [g["goal"] for g in out["most_lost_goals"]] == ["one", "three"]
+
+
+def _run_with_games(folder, solved, goals=None, commit="abc"):
+    os.makedirs(folder / "evaluation")
+    goals = goals or [f"goal {g}" for g in range(len(solved))]
+    rows = [{"game": g, "goal": goal, "success": bool(x), "subgoals": 1, "subgoals_reached": x}
+            for g, (x, goal) in enumerate(zip(solved, goals, strict=True))]  # fmt: skip
+    (folder / "evaluation" / "adapt_games.jsonl").write_text(
+        "".join(json.dumps(r) + "\n" for r in rows)
+    )
+    (folder / RESULTS_FILE).write_text(json.dumps({
+        "provenance": {"commit": commit, "dirty": False},
+        "run": {"preset": "smoke", "seed": 0, "subgoals": "llm"}}))  # fmt: skip
+
+
+def test_compare_runs_tests_two_runs_on_the_same_games_and_refuses_others(tmp_path, capsys):
+    a, b, other = tmp_path / "a", tmp_path / "b", tmp_path / "other"
+    _run_with_games(a, [1, 1, 0, 0, 0, 0, 1, 0])
+    _run_with_games(b, [1, 0, 1, 1, 1, 1, 1, 0], commit="def")  # wins 4 games, loses 1
+    results = tmp_path / "results"
+    argv = ["--a", str(a), "--b", str(b), "--set", "adapt", "--results", str(results)]
+    assert compare_runs.main(argv) == 0
+    data = json.loads((results / "compare_adapt.json").read_text())
+    assert data["a"]["success"] == 3 / 8 and data["b"]["success"] == 6 / 8
+    assert data["sign_test_b_vs_a"] == {"wins": 4, "losses": 1, "p_two_sided": 0.375}
+    assert data["bootstrap_b_over_a"]["difference"] == pytest.approx(3 / 8)
+    assert data["a"]["made_by"]["commit"] == "abc" and data["b"]["made_by"]["commit"] == "def"
+    table = (results / "compare_adapt.md").read_text()
+    assert "B solves 4 that A does not, A 1 that B does not, p = 0.38" in table
+    # Other games (a goal differs at game 2), or a run without the set: refused, named.
+    _run_with_games(other, [1] * 8, goals=[f"goal {g}" if g != 2 else "x" for g in range(8)])
+    assert compare_runs.main(["--a", str(a), "--b", str(other), "--results", str(results)]) == 2
+    assert "game 2" in capsys.readouterr().err
+    argv = ["--a", str(a), "--b", str(b), "--set", "test", "--results", str(results)]
+    assert compare_runs.main(argv) == 2
+    assert "test_games.jsonl not found" in capsys.readouterr().err
