@@ -28,12 +28,12 @@ import manager_rl  # noqa: E402
 
 def run_record(folder: str) -> dict:
     """What made a run: its `results.json` provenance (commit, tree) and preset."""
-    path = os.path.join(folder, "results.json")
-    if not os.path.exists(path):
-        return {"folder": folder, "made_by": common.made_by(None), "preset": None, "seed": None,
-                "subgoals": None}  # fmt: skip
-    with open(path) as fp:
-        data = json.load(fp)
+    from scope_jax.pipeline.run import RESULTS_FILE
+
+    path, data = os.path.join(folder, RESULTS_FILE), {}
+    if os.path.exists(path):  # an unfinished or older run: recorded as unknown
+        with open(path) as fp:
+            data = json.load(fp)
     run = data.get("run", {})
     return {"folder": folder, "made_by": common.made_by(data.get("provenance")),
             "preset": run.get("preset"), "seed": run.get("seed"),
@@ -77,8 +77,7 @@ def markdown(data: dict, meta: dict) -> str:
         f"p = {test['p_two_sided']:.2g}.",
         f"- B exceeds A: {common.claim_text(data['bootstrap_b_over_a'])}.",
         "",
-        common.bootstrap_description("in mean success, B minus A").replace(
-            "within each seed ", "").replace(", and the seeds are pooled", ""),
+        common.bootstrap_description("in mean success, B minus A (one pair of runs)"),
         "",
         common.provenance_line(meta),
     ])  # fmt: skip

@@ -208,7 +208,7 @@ def source_text(source) -> str:
     return "; ".join(parts)
 
 
-def eval_sets(env, root: str, test_games: int, seeds=None):
+def eval_sets(env, root: str, test_games: int):
     """({seed: {name: (pool, planner plan lengths)}}, {seed: test source}): each seed's own
     test split (see `held_out_source`) and ADaPT's 200 games (the same for every seed)."""
     import jax
@@ -227,7 +227,7 @@ def eval_sets(env, root: str, test_games: int, seeds=None):
     adapt = adapt_path("default")
     shared = {"adapt": prepared(load_games(adapt, book, world)[0])} if adapt else {}
     sets, sources = {}, {}
-    for seed in SEEDS if seeds is None else seeds:
+    for seed in SEEDS:
         source = held_out_source(root, seed)
         if source["kind"] == "pipeline":
             from scope_jax import keys

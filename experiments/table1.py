@@ -131,7 +131,7 @@ def ppo_file(results: str, preset: str) -> str:
     return os.path.join(results, f"ppo_flat_{preset}.json")
 
 
-def ppo_rows(results: str, preset: str, seed: int, root: str | None = None) -> dict:
+def ppo_rows(results: str, preset: str, seed: int, root: str) -> dict:
     """{row: {set: summary}} of `experiments/ppo_flat.py`'s result for one seed, if any.
 
     The test cell is kept only where that seed's PPO agent was scored on this table's own
@@ -152,16 +152,14 @@ def ppo_rows(results: str, preset: str, seed: int, root: str | None = None) -> d
     return rows
 
 
-def ppo_scored_on_own_split(source, root: str | None, preset: str, seed: int) -> bool:
+def ppo_scored_on_own_split(source, root: str, preset: str, seed: int) -> bool:
     """Whether `ppo_flat.py`'s `test_source` says seed `seed` was scored on the test split
-    of `root`'s seed-`seed` dataset (any root when `root` is None)."""
+    of `root`'s seed-`seed` dataset."""
     if isinstance(source, str) or source is None:  # older files: seed 0's split, or unknown
         return seed == 0 and isinstance(source, str) and source.startswith("the cpu pipeline")
     mine = source.get(str(seed))
     if not mine or mine.get("kind") != "pipeline" or mine.get("seed") != seed:
         return False
-    if root is None:
-        return True
     own = os.path.join(common.run_folder(root, preset, seed, common.BASE_VARIANT), "data")
     return os.path.abspath(mine["data"]) == os.path.abspath(own)
 
@@ -405,9 +403,9 @@ def main(argv=None) -> int:
         per_seed[seed] = found.rows | ppo
         made |= found.made_by
         if ppo:
-            made[ppo_file(args.results, args.preset)] = ppo_made_by(args.results, args.preset)
+            path = ppo_file(args.results, args.preset)
+            made[path] = ppo_made_by(args.results, args.preset)
             if any("test" not in r for r in ppo.values()):
-                path = ppo_file(args.results, args.preset)
                 print(f"seed {seed}: the PPO rows' test cell left out: {path} did not score "
                       f"seed {seed} on this table's test split (rerun "
                       "experiments/ppo_flat.py with this --root)", file=sys.stderr)  # fmt: skip

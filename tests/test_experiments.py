@@ -538,7 +538,6 @@ def test_table1_reads_the_ppo_rows_of_ppo_flat_and_checks_their_commit(tmp_path,
         table = (results / "table1_smoke.md").read_text()
         assert "| flat PPO (rejax), no action mask | - | 0.020 (n=1) | - |" in table
         assert "did not score seed 0 on this table's test split" in capsys.readouterr().err
-    ppo.write_text(json.dumps({"variants": variants, "code": CLEAN, "test_source": {"0": own}}))
     # A file from before `code` was recorded: its `git` record, here another commit.
     ppo.write_text(json.dumps({"variants": variants, "git": {"commit": "beef", "dirty": False}}))
     assert table1.main(_argv(root, results, 0)) == 2

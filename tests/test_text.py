@@ -108,7 +108,7 @@ def test_unknown_words_and_junk_parse_to_unparseable_or_unknown(tables, tokenize
     soup = rng.integers(0, tokenizer.vocab_size, (500, L)).astype(np.int32)
     parse_all = jax.jit(jax.vmap(lambda t: parse.parse_action(tables, t)))
     kinds = np.asarray(parse_all(jnp.asarray(np.concatenate([written, soup]))).kind)
-    for text, kind, got in zip(cases, cases.values(), kinds[: len(cases)], strict=False):
+    for (text, kind), got in zip(cases.items(), kinds[: len(cases)], strict=True):
         assert got == kind, text
     assert set(kinds[len(cases) :].tolist()) <= set(int(k) for k in ActionKind)
     assert tokenizer.name_tokens("oak  logs") == [UNK]
