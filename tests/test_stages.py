@@ -1,4 +1,5 @@
-"""The pipeline's stages end to end on a tiny dataset, skipping, exact resume, and the
+"""The pipeline's stages: what each imitation stage writes (on the session's smoke run),
+skipping, a refused budget and exact resume (one tiny stage in this process), and the
 evaluation functions on hand-made cases."""
 
 import dataclasses
@@ -51,16 +52,36 @@ def tiny_dataset():
 
 @pytest.fixture(scope="module")
 def pipeline(tiny_config, tiny_dataset, tmp_path_factory):
+    """The autoencoder stage of a tiny config, in this process: what the skip, budget and
+    resume tests below need (the other stages are checked on the session's smoke run)."""
     out = str(tmp_path_factory.mktemp("pipeline"))
     results = S.run_stages(tiny_config, tiny_dataset, out, seed=1, budget=BUDGET,
-                           progress=False)  # fmt: skip
+                           stages=("autoencoder",), progress=False)  # fmt: skip
     return out, results
 
 
-def test_every_stage_writes_its_checkpoint_and_metrics(pipeline):
+@pytest.fixture(scope="module")
+def smoke_stages(smoke_run):
+    """The imitation stages of the session's finished `scope-jax run --preset smoke`,
+    loaded from its folder (nothing is retrained): (folder, results, config).  Training
+    them again here would compile every stage's programs a second time."""
+    from scope_jax.pipeline.trained import load_run
+
+    run = load_run(smoke_run)
+    results = S.run_stages(run.config, run.dataset, smoke_run, run.identity["seed"], run.budget,
+                           progress=False)  # fmt: skip
+    return smoke_run, results, run.config
+
+
+def test_the_tiny_stage_trains_and_writes_its_checkpoint(pipeline):
     out, results = pipeline
+    assert list(results) == ["autoencoder"] and not results["autoencoder"].skipped
+    assert os.listdir(os.path.join(out, "autoencoder", "checkpoints"))
+
+
+def test_every_stage_writes_its_checkpoint_and_metrics(smoke_stages):
+    out, results, config = smoke_stages
     assert list(results) == list(S.IMITATION_STAGES)
-    assert not any(r.skipped for r in results.values())
     for name in ("autoencoder", "ewm", "employee"):
         folder = os.path.join(out, name)
         assert os.listdir(os.path.join(folder, "checkpoints"))
@@ -77,7 +98,7 @@ def test_every_stage_writes_its_checkpoint_and_metrics(pipeline):
     for key in ("train__state_id", "train__action_id", "valid__subgoal_id"):
         assert cache[key].min() >= 0 and cache[key].max() < cache["texts"].shape[0]
     assert np.unique(cache["texts"], axis=0).shape[0] == cache["texts"].shape[0]
-    assert cache["latents"].shape == (cache["texts"].shape[0], 16)
+    assert cache["latents"].shape == (cache["texts"].shape[0], config.autoencoder.latent_dim)
     lat = results["latents"].metrics["splits"]["train"]
     # The strict symbolic label agrees with the recorded validity of the demonstrations.
     assert lat["strict_label_differs_from_recorded"] == 0
@@ -101,26 +122,28 @@ def test_every_stage_writes_its_checkpoint_and_metrics(pipeline):
     assert gated["false_invalid"] >= alone["false_invalid"]
 
 
-def test_the_cached_state_latent_is_the_encoders(pipeline, tiny_dataset, tiny_config):
+def test_the_cached_state_latent_is_the_encoders(smoke_stages):
     """A Φ row's cached state latent equals encoding its rendered state afresh."""
-    _, results = pipeline
+    _, results, config = smoke_stages
     cache = results["latents"].outputs
     ae = results["autoencoder"].outputs
     from scope_jax.models.autoencoder import Autoencoder
 
     rows = cache["texts"][cache["train__state_id"][:8]].astype(np.int32)
-    fresh = np.asarray(Autoencoder(tiny_config.autoencoder).encode(ae, rows))
+    fresh = np.asarray(Autoencoder(config.autoencoder).encode(ae, rows))
     np.testing.assert_allclose(cache["latents"][cache["train__state_id"][:8]], fresh, atol=1e-5)
 
 
 def test_a_second_call_skips_finished_stages(pipeline, tiny_config, tiny_dataset):
+    """What a second call loads from the folder is what the first one trained."""
     out, first = pipeline
-    again = S.run_stages(tiny_config, tiny_dataset, out, seed=1, budget=BUDGET, progress=False)
+    again = S.run_stages(tiny_config, tiny_dataset, out, seed=1, budget=BUDGET,
+                         stages=("autoencoder",), progress=False)  # fmt: skip
     assert all(r.skipped for r in again.values())
     dump = lambda m: json.dumps(m, sort_keys=True)  # noqa: E731  (NaN == NaN as text)
-    assert dump(again["ewm"].metrics) == dump(first["ewm"].metrics)
-    same = jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), first["employee"].outputs,
-                        again["employee"].outputs)  # fmt: skip
+    assert dump(again["autoencoder"].metrics) == dump(first["autoencoder"].metrics)
+    same = jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), first["autoencoder"].outputs,
+                        again["autoencoder"].outputs)  # fmt: skip
     assert all(jax.tree.leaves(same))
 
 
