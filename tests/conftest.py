@@ -15,8 +15,13 @@ import threading
 # machine code, so they compile at -O0; the HLO passes, which decide the program's
 # structure, stay on.  (What -O0 does change is whether a * x + b * y is fused into one
 # multiply-add: a test that compares floats of two formulas bit for bit is wrong anyway.)
+# For the same reason the fusions are compiled by XLA's classic LLVM emitters, not its
+# MLIR fusion emitters (`--xla_cpu_use_fusion_emitters=false`): most of a program's compile
+# time was the MLIR pass pipelines each fusion runs (measured on one manager CEM iteration
+# at -O0: 24.5 CPU-s with them, 12.2 without; its model setup, mostly eager ops each
+# compiled alone, 21.7 -> 16.5).
 # Set before JAX starts its backend; the subprocesses (smoke runs, sharded check) inherit it.
-TEST_XLA_FLAGS = "--xla_backend_optimization_level=0"
+TEST_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
 os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + TEST_XLA_FLAGS).strip()
 
 import jax  # after XLA_FLAGS, which JAX reads when its backend starts

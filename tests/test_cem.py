@@ -42,6 +42,19 @@ def _equal(a, b):
     )
 
 
+def _assert_same_to_rounding(a, b):
+    """Integer leaves equal; float leaves equal to float32 rounding.  For two different
+    programs computing the same thing (XLA may order a sum's terms otherwise in each); a
+    different tuple, key or update would move the parameters by about the learning rate
+    (1e-4 a step), three orders above `atol`."""
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        x, y = np.asarray(x), np.asarray(y)
+        if np.issubdtype(x.dtype, np.floating):
+            np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-7)
+        else:
+            np.testing.assert_array_equal(x, y)
+
+
 def test_one_program_equals_the_python_loop(setup, keep_all):
     models, agent, starts, _, tables, world = setup
     config = KEEP_ALL
@@ -69,8 +82,11 @@ def test_one_program_equals_the_python_loop(setup, keep_all):
     assert float(metrics["success"]) == float(np.mean(np.asarray(stacked.reached)))
     assert int(metrics["weighted_tuples"]) == int(loop_metrics["weighted_tuples"]) > 0
     assert int(metrics["updates"]) == config.updates_per_rollout
-    assert _equal(new_state, loop_state)
-    assert not _equal(new_state.params, state.params)
+    _assert_same_to_rounding(new_state, loop_state)
+    # The update is far above the tolerance: a wrong update could not pass for rounding.
+    pairs = zip(jax.tree.leaves(new_state.params), jax.tree.leaves(state.params), strict=True)
+    moved = max(float(np.abs(np.asarray(x) - np.asarray(y)).max()) for x, y in pairs)
+    assert moved > 1e-5, moved
 
 
 def test_no_update_when_nothing_succeeded_or_was_kept(setup):
