@@ -93,9 +93,15 @@ def smoke_run(request, tmp_path_factory):
     modifyitems`).  Its XLA cache is the session's, so what it compiled is not compiled
     again here."""
     started = getattr(request.config, "_smoke_run", None)
-    if started is None:  # selected in a way the hooks did not see: run it now
-        return _run_here(tmp_path_factory, "smoke")
-    return _finished_run(*started)
+    if started is not None:
+        return _finished_run(*started)
+    # Under pytest-xdist, or selected in a way the hooks did not see: run it here, in this
+    # worker (whose other smoke-run tests then find its programs compiled), and start the
+    # second run in its own process as soon as this one is done.
+    out = _run_here(tmp_path_factory, "smoke")
+    if getattr(request.config, "_wants_second_smoke_run", False):
+        request.config._second_smoke_run = _start_smoke_run()
+    return out
 
 
 @pytest.fixture(scope="session")
@@ -131,10 +137,25 @@ def _uses_smoke_run(item) -> int:
     return 2 if "second_smoke_run" in names else int("smoke_run" in names)
 
 
+def _xdist_worker(config) -> bool:
+    """Whether this process is a pytest-xdist worker (`pytest -n 2 --dist loadgroup`)."""
+    return hasattr(config, "workerinput")
+
+
 def pytest_collection_modifyitems(session, config, items):
-    # The smoke runs' readers last (order otherwise kept), so that their processes have
-    # the rest of the suite's time to finish in.
-    items.sort(key=_uses_smoke_run)
+    if not _xdist_worker(config):
+        # The smoke runs' readers last (order otherwise kept), so that their processes
+        # have the rest of the suite's time to finish in.
+        items.sort(key=_uses_smoke_run)
+        return
+    # Under pytest-xdist each module is one group (its module fixtures are built once, in
+    # one worker) and the smoke runs' readers are one group, first: its worker builds the
+    # smoke run while the other works through the modules; the readers of the second run,
+    # last in the group, give that run the first group's time to finish in.
+    for item in items:
+        group = "smoke-run" if _uses_smoke_run(item) else item.module.__name__
+        item.add_marker(pytest.mark.xdist_group(group))
+    items.sort(key=lambda item: (not _uses_smoke_run(item), _uses_smoke_run(item) == 2))
 
 
 class _After:
@@ -211,6 +232,14 @@ def _start_sharded_check() -> subprocess.Popen:
 
 def pytest_collection_finish(session):
     if session.config.option.collectonly:  # nothing will run: start nothing
+        return
+    if _xdist_worker(session.config):
+        # Every worker collects every test, so a process started here would be started
+        # once per worker: the worker that runs the smoke-run group builds it (fixture
+        # `smoke_run`), the one that runs tests/test_parallel.py the sharded check.
+        session.config._wants_second_smoke_run = any(
+            _uses_smoke_run(item) == 2 for item in session.items
+        )
         return
     if any(item.nodeid.startswith("tests/test_parallel.py") for item in session.items):
         session.config._sharded_check = _start_sharded_check()
