@@ -87,11 +87,12 @@ def smoke_run(request, tmp_path_factory):
     """A finished `scope-jax run --preset smoke` folder, built once per session for every
     module that reads one (tests copy it before changing anything in it).
 
-    Built by a `scope-jax run` in its own process, started when collection selects a
-    test that needs it (`pytest_collection_finish`): it runs on the core the rest of the
-    suite leaves idle, and the tests that read it run last (`pytest_collection_
-    modifyitems`).  Its XLA cache is the session's, so what it compiled is not compiled
-    again here."""
+    In one pytest process: built by a `scope-jax run` in its own process, started when
+    collection selects a test that needs it (`pytest_collection_finish`): it runs on the
+    core the rest of the suite leaves idle, and the tests that read it run last
+    (`pytest_collection_modifyitems`).  Its XLA cache is the session's, so what it
+    compiled is not compiled again here.  Under pytest-xdist (the README's command): built
+    in the worker that runs the smoke-run group, first in its queue."""
     started = getattr(request.config, "_smoke_run", None)
     if started is not None:
         return _finished_run(*started)
