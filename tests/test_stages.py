@@ -18,16 +18,7 @@ from scope_jax.pipeline import stages as S
 from scope_jax.pipeline.graph import RESULT, StageMismatchError
 from scope_jax.presets import PRESETS
 
-BUDGET = budget.replace(PRESETS["smoke"].budget, employee={"rollout_modes": ("sampled",)})
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_command_width():
-    """One command-axis width (the tiny tasks list <= 27 commands): one compile per step
-    function instead of one per width bucket."""
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(batches, "COMMAND_WIDTHS", (32,))
-        yield
+BUDGET = PRESETS["smoke"].budget
 
 
 @pytest.fixture(scope="module")
