@@ -57,6 +57,24 @@ def run_folder(root: str, preset: str, seed: int, variant: str) -> str:
     return os.path.join(root, preset, f"seed{seed}", variant)
 
 
+ARCHIVE_MANIFEST = "archive.json"  # experiments/archive_runs.py's record of an archive
+
+
+def made_in_folder(root: str, preset: str, seed: int, variant: str) -> str:
+    """The folder a run was made in: where `experiments/archive_runs.py` copied it from
+    when `root` is such an archive (its files name the folders they were made in, as
+    `ppo_flat.py`'s `test_source` does), else the run folder itself."""
+    folder = run_folder(root, preset, seed, variant)
+    manifest = os.path.join(root, ARCHIVE_MANIFEST)
+    if os.path.exists(manifest):
+        with open(manifest) as fp:
+            runs = json.load(fp).get("runs", {})
+        made = runs.get(os.path.relpath(folder, root), {}).get("from")
+        if made:
+            return made
+    return folder
+
+
 def variant_run(root: str, preset: str, seed: int, variant: str, progress: bool = True,
                 resume: bool = True) -> dict:  # fmt: skip
     """The finished pipeline run of one decomposition (trained here unless already done)."""

@@ -160,7 +160,7 @@ def ppo_scored_on_own_split(source, root: str, preset: str, seed: int) -> bool:
     mine = source.get(str(seed))
     if not mine or mine.get("kind") != "pipeline" or mine.get("seed") != seed:
         return False
-    own = os.path.join(common.run_folder(root, preset, seed, common.BASE_VARIANT), "data")
+    own = os.path.join(common.made_in_folder(root, preset, seed, common.BASE_VARIANT), "data")
     return os.path.abspath(mine["data"]) == os.path.abspath(own)
 
 

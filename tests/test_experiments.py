@@ -12,6 +12,7 @@ import pytest
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(__file__)), "experiments"))
 
+import archive_runs  # noqa: E402
 import common  # noqa: E402
 import compare_runs  # noqa: E402
 import figures  # noqa: E402
@@ -542,6 +543,79 @@ def test_table1_reads_the_ppo_rows_of_ppo_flat_and_checks_their_commit(tmp_path,
     ppo.write_text(json.dumps({"variants": variants, "git": {"commit": "beef", "dirty": False}}))
     assert table1.main(_argv(root, results, 0)) == 2
     assert f"{ppo}: beef (clean tree)" in capsys.readouterr().err
+
+
+def test_an_archive_of_the_runs_tabulates_as_the_runs_do_and_keeps_only_small_files(
+    tmp_path, capsys
+):
+    """`archive_runs.py` copies what the tables read (and nothing of datasets, checkpoints,
+    links or big files); Table 1 from the archive equals Table 1 from the runs, with the PPO
+    rows' test cell kept through the archive's record of where each run was made."""
+    root, results, to = tmp_path / "runs", tmp_path / "results", tmp_path / "archive"
+    for seed in SEEDS:
+        _write_seed(root, seed)
+    llm = common.run_folder(str(root), "smoke", 0, "llm")
+    for part in ("data", os.path.join("employee", "checkpoints")):
+        os.makedirs(os.path.join(llm, part))
+    for name in (os.path.join("data", "manifest.json"), os.path.join("employee", "checkpoints",
+                 "meta.json"), os.path.join("latents", "latents.npz")):  # fmt: skip
+        os.makedirs(os.path.dirname(os.path.join(llm, name)), exist_ok=True)
+        with open(os.path.join(llm, name), "w") as fp:
+            fp.write("{}")
+    with open(os.path.join(llm, "employee", "metrics.jsonl"), "w") as fp:
+        fp.write('{"step": 1}\n')
+    with open(os.path.join(llm, "big.json"), "w") as fp:
+        fp.write("x" * 200_000)
+    hand = common.run_folder(str(root), "smoke", 0, "hand")
+    os.symlink(os.path.join(llm, "employee"), os.path.join(hand, "employee"))
+    os.makedirs(common.run_folder(str(root), "smoke", 1, "remap-0.5"))  # unfinished
+    own = {str(k): {"kind": "pipeline", "seed": k,
+                    "data": os.path.join(common.run_folder(str(root), "smoke", k, "llm"), "data")}
+           for k in SEEDS}  # fmt: skip
+    variants = {v: {"per_seed": {str(k): _sets(0.01, 0.02) for k in SEEDS}}
+                for v in ("plain", "masked")}  # fmt: skip
+    os.makedirs(results)
+    (results / "ppo_flat_smoke.json").write_text(
+        json.dumps({"variants": variants, "code": CLEAN, "test_source": own})
+    )
+    argv = ["--root", str(root), "--preset", "smoke", "--seeds", "0", "1", "--to", str(to),
+            "--max-mb", "0.1"]  # fmt: skip
+    assert archive_runs.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "not archived (unfinished): seed 1: remap-0.5" in out
+    assert f"left out (over 0.1 MB): {os.path.join(llm, 'big.json')}" in out
+    archived = to / "smoke" / "seed0" / "llm"
+    assert (archived / RESULTS_FILE).exists() and (archived / "employee" / "metrics.jsonl").exists()
+    assert (archived / "evaluation" / "test_games.jsonl").exists()
+    assert (to / "smoke" / "seed1" / table1.BASELINE_FILE).exists()
+    for absent in ("data", os.path.join("employee", "checkpoints"), "big.json",
+                   os.path.join("latents", "latents.npz")):  # fmt: skip
+        assert not (archived / absent).exists(), absent
+    assert not (to / "smoke" / "seed0" / "hand" / "employee").exists()  # a link: not copied
+    manifest = json.loads((to / archive_runs.MANIFEST).read_text())
+    assert manifest["runs"][os.path.join("smoke", "seed0", "llm")] == CLEAN | {"from": llm}
+    relative = os.path.join("smoke", "seed0", "llm", RESULTS_FILE)
+    assert manifest["files"][relative] == archive_runs.sha256(os.path.join(llm, RESULTS_FILE))
+    # Table 1 from the archive: the same table, PPO's test cells included.
+    tables = {}
+    for name, where in (("runs", root), ("archive", to)):
+        assert table1.main(_argv(where, results, 0, 1)) == 0
+        data = json.loads((results / "table1_smoke.json").read_text())
+        tables[name] = (data["table"], data["ordering"], data["by_plan_length"])
+    assert tables["archive"] == tables["runs"]
+    assert tables["archive"][0]["ppo"]["test"]["n"] == 2
+    # Again: nothing new to copy. A run of other contents under the same name: refused,
+    # before anything is copied.
+    assert archive_runs.main(argv) == 0
+    assert "0 files copied" in capsys.readouterr().out
+    with open(os.path.join(llm, RESULTS_FILE), "a") as fp:
+        fp.write(" ")
+    new = common.run_folder(str(root), "smoke", 1, "noqty")
+    _write_run(root, 1, "noqty", _sets(0.1, 0.1))
+    assert archive_runs.main(argv) == 2
+    err = capsys.readouterr().err
+    assert f"{to / relative} (from {os.path.join(llm, RESULTS_FILE)})" in err
+    assert not os.path.exists(common.run_folder(str(to), "smoke", 1, "noqty")), new
 
 
 def test_ppo_flat_scores_each_seed_on_its_own_split_and_a_shared_set_once():

@@ -1,0 +1,190 @@
+"""Keep a root of finished experiment runs as the small files the tables and figures read,
+so that a table over seeds trained in different sessions (or on different machines) can be
+made from the repository alone.
+
+    python experiments/archive_runs.py --root /work/runs/experiments-c3ecbdb --preset cpu \\
+        --seeds 0 1 --to experiments/runs/cpu-c3ecbdb
+    python experiments/table1.py --preset cpu --seeds 0 1 2 --no-train \\
+        --root experiments/runs/cpu-c3ecbdb
+
+A seed of the `cpu` preset takes about 1.5 h per core for Table 1 and 2 h for
+`subgoal_quality.py` here, more than a working session leaves beside other work; the runs'
+checkpoints and datasets (hundreds of MB) are not for a repository.  What `table1.py
+--no-train`, `subgoal_quality.py --no-train` and `figures.py` read is: each run's
+`results.json`, `run.json`, every stage's `result.json` and `metrics.jsonl`, the
+evaluation's per-game outcomes (`evaluation/<set>_games.jsonl`), Fig. 5's cached points
+(`fig5_points.json`, written by `figures.py` while the checkpoints exist) and each seed's
+`baseline_rows.json`.  Those are copied, with the layout kept (`<to>/<preset>/seed<k>/
+<variant>/...`), so `<to>` serves as those scripts' `--root`.
+
+Only finished runs (a `results.json`) are kept, and only what the run folder itself holds:
+linked stages (a variant's shared dataset, autoencoder and EWM are links to the `llm` run's)
+are kept once, where they are real.  Datasets (`data/`), checkpoints and the latent cache
+are left out, as is any file over `--max-mb`.  Archiving again adds what is new; a file
+that would replace an archived one with other contents is refused (exit 2, naming it), so
+an archive never mixes two runs of one seed and variant.  `<to>/archive.json` lists every
+file with its SHA-256, the commit and tree state of each run, and where it was copied from.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import shutil
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import common  # noqa: E402
+
+KEPT_SUFFIXES = (".json", ".jsonl", ".md")
+SKIPPED_DIRS = ("data", "checkpoints")  # datasets, orbax checkpoints (the latent cache is .npz)
+MANIFEST = common.ARCHIVE_MANIFEST
+FIG5_FILE = "fig5_points.json"
+TABLE1_VARIANTS = ("llm", "hand", "flat")  # the runs Fig. 5 evaluates
+
+
+class ArchiveError(Exception):
+    """An archive refused: it would replace an archived file with other contents."""
+
+
+def sha256(path: str) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as fp:
+        for block in iter(lambda: fp.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def kept_files(folder: str, max_bytes: int) -> tuple[list[str], list[str]]:
+    """(kept, left out) paths relative to `folder`: the small result files it really holds
+    (links, datasets, checkpoints and the latent cache left out; files over `max_bytes`
+    left out and named)."""
+    kept, left = [], []
+    for here, dirs, files in os.walk(folder):
+        dirs[:] = sorted(d for d in dirs if d not in SKIPPED_DIRS
+                         and not os.path.islink(os.path.join(here, d)))  # fmt: skip
+        for name in sorted(files):
+            path = os.path.join(here, name)
+            relative = os.path.relpath(path, folder)
+            if os.path.islink(path) or not name.endswith(KEPT_SUFFIXES):
+                continue
+            (kept if os.path.getsize(path) <= max_bytes else left).append(relative)
+    return kept, left
+
+
+def finished_runs(root: str, preset: str, seed: int) -> list[str]:
+    """The variant folders of one seed that hold a finished run (`results.json`)."""
+    from scope_jax.pipeline.run import RESULTS_FILE
+
+    folder = os.path.dirname(common.run_folder(root, preset, seed, "llm"))
+    if not os.path.isdir(folder):
+        return []
+    return sorted(v for v in os.listdir(folder)
+                  if os.path.isfile(os.path.join(folder, v, RESULTS_FILE)))  # fmt: skip
+
+
+def planned_copies(root: str, preset: str, seeds, to: str, max_bytes: int) -> dict:
+    """What archiving would do, nothing written: {pairs: [(source, target)], left_out,
+    unfinished, runs: {archive key: made_by | from}, fig5_missing}."""
+    from scope_jax.pipeline.run import RESULTS_FILE
+
+    plan = {"pairs": [], "left_out": [], "unfinished": [], "runs": {}, "fig5_missing": []}
+    for seed in seeds:
+        variants = finished_runs(root, preset, seed)
+        if not variants:
+            plan["unfinished"].append(f"seed {seed}: no finished run")
+            continue
+        seed_dir = os.path.dirname(common.run_folder(root, preset, seed, "llm"))
+        seed_to = os.path.dirname(common.run_folder(to, preset, seed, "llm"))
+        for name in sorted(os.listdir(seed_dir)):  # the seed's own files (baseline rows)
+            path = os.path.join(seed_dir, name)
+            if os.path.isfile(path) and not os.path.islink(path) and name.endswith(KEPT_SUFFIXES):
+                plan["pairs"].append((path, os.path.join(seed_to, name)))
+            elif os.path.isdir(path) and name not in variants:
+                plan["unfinished"].append(f"seed {seed}: {name} (no {RESULTS_FILE})")
+        for variant in variants:
+            folder = common.run_folder(root, preset, seed, variant)
+            target = common.run_folder(to, preset, seed, variant)
+            kept, left = kept_files(folder, max_bytes)
+            plan["pairs"] += [(os.path.join(folder, r), os.path.join(target, r)) for r in kept]
+            plan["left_out"] += [os.path.join(folder, r) for r in left]
+            with open(os.path.join(folder, RESULTS_FILE)) as fp:
+                made = common.made_by(json.load(fp).get("provenance"))
+            key = os.path.relpath(target, to)
+            plan["runs"][key] = made | {"from": os.path.abspath(folder)}
+            if variant in TABLE1_VARIANTS and not os.path.exists(os.path.join(folder, FIG5_FILE)):
+                plan["fig5_missing"].append(key)
+    return plan
+
+
+def archive(root: str, preset: str, seeds, to: str, max_bytes: int) -> dict:
+    """Copy the finished runs of `seeds` under `root` into `to` and update its manifest;
+    returns the plan (`planned_copies`) with how many files were `copied` and `unchanged`.
+    Refuses (ArchiveError, before copying anything) a file that would replace an archived
+    one with other contents."""
+    plan = planned_copies(root, preset, seeds, to, max_bytes)
+    digests = {target: sha256(source) for source, target in plan["pairs"]}
+    clashes = [f"{target} (from {source})" for source, target in plan["pairs"]
+               if os.path.exists(target) and sha256(target) != digests[target]]  # fmt: skip
+    if clashes:
+        raise ArchiveError("refusing to replace archived files with other contents (an "
+                           "archive holds one run per seed and variant: archive these to "
+                           "another --to):\n  " + "\n  ".join(clashes))  # fmt: skip
+    copied = 0
+    for source, target in plan["pairs"]:
+        if not os.path.exists(target):
+            os.makedirs(os.path.dirname(target), exist_ok=True)
+            shutil.copyfile(source, target)
+            copied += 1
+    manifest_path = os.path.join(to, MANIFEST)
+    manifest = {"files": {}, "runs": {}}
+    if os.path.exists(manifest_path):
+        with open(manifest_path) as fp:
+            manifest = json.load(fp)
+    manifest["files"] |= {os.path.relpath(t, to): d for t, d in digests.items()}
+    manifest["runs"] |= plan["runs"]
+    manifest["updated"] = common.now()
+    os.makedirs(to, exist_ok=True)
+    with open(manifest_path, "w") as fp:
+        json.dump(manifest, fp, indent=2, sort_keys=True)
+        fp.write("\n")
+    return plan | {"copied": copied, "unchanged": len(plan["pairs"]) - copied}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--root", required=True, help="the experiment runs' root")
+    parser.add_argument("--preset", default="cpu", choices=("smoke", "quick", "cpu", "paper"))
+    parser.add_argument("--seeds", type=int, nargs="+", required=True)
+    parser.add_argument("--to", required=True, help="the archive (serves as --root afterwards)")
+    parser.add_argument("--max-mb", type=float, default=4.0,
+                        help="files larger than this are left out and named")  # fmt: skip
+    args = parser.parse_args(argv)
+    began = time.perf_counter()
+    try:
+        done = archive(args.root, args.preset, args.seeds, args.to, int(args.max_mb * 2**20))
+    except ArchiveError as error:
+        print(f"archive_runs: {error}", file=sys.stderr)
+        return 2
+    for key, made in done["runs"].items():
+        print(f"archived: {key}: {common.commit_label(made)}")
+    for line in done["unfinished"]:
+        print(f"not archived (unfinished): {line}")
+    for path in done["left_out"]:
+        print(f"left out (over {args.max_mb} MB): {path}")
+    for key in done["fig5_missing"]:
+        print(f"no {FIG5_FILE} in {key}: run experiments/figures.py on the runs before their "
+              "checkpoints are gone, then archive again")  # fmt: skip
+    print(
+        f"{done['copied']} files copied, {done['unchanged']} already archived, "
+        f"{time.perf_counter() - began:.1f} s"
+    )
+    return 0 if done["runs"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
