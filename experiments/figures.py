@@ -156,12 +156,14 @@ def fig4(root: str, preset: str, seeds, variants, plt, results: str = common.RES
 
 def fig5(root: str, preset: str, seeds, variants, plt,
          results: str = common.RESULTS) -> tuple[str | None, dict]:  # fmt: skip
+    from scope_jax.pipeline.run import RESULTS_FILE
+
     fig, ax = plt.subplots(figsize=(5.6, 4.4))
     data = {}
     for variant in variants:
         for seed in seeds:
             folder = common.run_folder(root, preset, seed, variant)
-            if not os.path.exists(os.path.join(folder, "results.json")):
+            if not os.path.exists(os.path.join(folder, RESULTS_FILE)):
                 continue
             points = employee_checkpoint_points(folder)
             data[f"{variant}-seed{seed}"] = points

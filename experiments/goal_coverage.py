@@ -99,7 +99,9 @@ def coverage(goals, commands, success, random, lengths, train_goals, names) -> d
 
 def run_provenance(folder: str) -> dict | None:
     """The commit record of the run in `folder` (its results.json's "provenance")."""
-    path = os.path.join(folder, "results.json")
+    from scope_jax.pipeline.run import RESULTS_FILE
+
+    path = os.path.join(folder, RESULTS_FILE)
     if not os.path.exists(path):
         return None
     with open(path) as fp:
