@@ -12,10 +12,10 @@ A seed of the `cpu` preset takes about 1.5 h per core for Table 1 and 2 h for
 checkpoints and datasets (hundreds of MB) are not for a repository.  What `table1.py
 --no-train`, `subgoal_quality.py --no-train` and `figures.py` read is: each run's
 `results.json`, `run.json`, every stage's `result.json` and `metrics.jsonl`, the
-evaluation's per-game outcomes (`evaluation/<set>_games.jsonl`), Fig. 5's cached points
-(`fig5_points.json`, written by `figures.py` while the checkpoints exist) and each seed's
-`baseline_rows.json`.  Those are copied, with the layout kept (`<to>/<preset>/seed<k>/
-<variant>/...`), so `<to>` serves as those scripts' `--root`.
+evaluation's per-game outcomes (`evaluation/<set>_games.jsonl`), Figs. 4 and 5's cached
+checkpoint points (`fig4_points.json`, `fig5_points.json`, written by `figures.py` while the
+checkpoints exist) and each seed's `baseline_rows.json`.  Those are copied, with the layout
+kept (`<to>/<preset>/seed<k>/<variant>/...`), so `<to>` serves as those scripts' `--root`.
 
 Only finished runs (a `results.json`) are kept, and only what the run folder itself holds:
 linked stages (a variant's shared dataset, autoencoder and EWM are links to the `llm` run's)
@@ -39,12 +39,15 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import common  # noqa: E402
+import figures  # noqa: E402
 
 KEPT_SUFFIXES = (".json", ".jsonl", ".md")
 SKIPPED_DIRS = ("data", "checkpoints")  # datasets, orbax checkpoints (the latent cache is .npz)
 MANIFEST = common.ARCHIVE_MANIFEST
-FIG5_FILE = "fig5_points.json"
-TABLE1_VARIANTS = ("llm", "hand", "flat")  # the runs Fig. 5 evaluates
+# What figures.py computes from a run's checkpoints (Fig. 4's manager checkpoints, Fig. 5's
+# employee checkpoints) and caches in the run folder, for the runs it draws.
+POINTS_FILES = (figures.FIG4_FILE, figures.FIG5_FILE)
+TABLE1_VARIANTS = ("llm", "hand", "flat")
 
 
 class ArchiveError(Exception):
@@ -89,10 +92,10 @@ def finished_runs(root: str, preset: str, seed: int) -> list[str]:
 
 def planned_copies(root: str, preset: str, seeds, to: str, max_bytes: int) -> dict:
     """What archiving would do, nothing written: {pairs: [(source, target)], left_out,
-    unfinished, runs: {archive key: made_by | from}, fig5_missing}."""
+    unfinished, runs: {archive key: made_by | from}, points_missing: [(key, file)]}."""
     from scope_jax.pipeline.run import RESULTS_FILE
 
-    plan = {"pairs": [], "left_out": [], "unfinished": [], "runs": {}, "fig5_missing": []}
+    plan = {"pairs": [], "left_out": [], "unfinished": [], "runs": {}, "points_missing": []}
     for seed in seeds:
         variants = finished_runs(root, preset, seed)
         if not variants:
@@ -116,8 +119,9 @@ def planned_copies(root: str, preset: str, seeds, to: str, max_bytes: int) -> di
                 made = common.made_by(json.load(fp).get("provenance"))
             key = os.path.relpath(target, to)
             plan["runs"][key] = made | {"from": os.path.abspath(folder)}
-            if variant in TABLE1_VARIANTS and not os.path.exists(os.path.join(folder, FIG5_FILE)):
-                plan["fig5_missing"].append(key)
+            if variant in TABLE1_VARIANTS:
+                missing = [n for n in POINTS_FILES if not os.path.exists(os.path.join(folder, n))]
+                plan["points_missing"] += [(key, name) for name in missing]
     return plan
 
 
@@ -176,8 +180,8 @@ def main(argv=None) -> int:
         print(f"not archived (unfinished): {line}")
     for path in done["left_out"]:
         print(f"left out (over {args.max_mb} MB): {path}")
-    for key in done["fig5_missing"]:
-        print(f"no {FIG5_FILE} in {key}: run experiments/figures.py on the runs before their "
+    for key, name in done["points_missing"]:
+        print(f"no {name} in {key}: run experiments/figures.py on the runs before their "
               "checkpoints are gone, then archive again")  # fmt: skip
     print(
         f"{done['copied']} files copied, {done['unchanged']} already archived, "

@@ -4,9 +4,10 @@ says so in its title).
     python experiments/figures.py --preset cpu --seeds 0
 
   fig4_manager_rl_<preset>.png     manager success during its CEM: the MWM success of each
-                                   iteration (what the rollouts saw) and the held-out
-                                   success in the true env before and after, per variant;
-                                   the paper's final figure as a point
+                                   iteration (what the rollouts saw), the held-out success
+                                   in the true env at each kept checkpoint (per seed) and
+                                   before and after (over the seeds), per variant; the
+                                   paper's final figure as a point
   fig5_subgoal_vs_ultimate_<preset>.png
                                    subgoal success (held-out Φ0 starts) against ultimate
                                    success (held-out games, the run's final manager) for
@@ -15,8 +16,10 @@ says so in its title).
   fig6_subgoal_quality_<preset>.png
                                    (a) LLM subgoals with and without quantities, (b) the
                                    remapped-names variants against p, with the paper's points
-Fig. 5's points are computed once per run and cached in the run folder
-(`fig5_points.json`); the others read files the runs wrote.
+Fig. 4's checkpoint points and Fig. 5's points are computed once per run, while its
+checkpoints are on disk, and cached in the run folder (`fig4_points.json`,
+`fig5_points.json`: `experiments/archive_runs.py` keeps them); the rest is read from files
+the runs wrote.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import common  # noqa: E402
 
+FIG4_FILE = "fig4_points.json"
 FIG5_FILE = "fig5_points.json"
 PAPER_FINAL = {"llm": 0.56, "hand": 0.58, "flat": 0.28}
 PAPER_REMAP = {0.25: (0.29, 0.09), 1.0: (0.05, 0.02)}  # p: (subgoal, ultimate)
@@ -102,6 +106,34 @@ def employee_checkpoint_points(folder: str) -> list[dict]:
     return points
 
 
+def manager_checkpoint_points(folder: str, compute: bool = True) -> list[dict] | None:
+    """[{iteration, success, mwm_success, ...}] of the imitation manager (iteration 0) and of
+    each kept manager-CEM checkpoint, on the stage's held-out games in the true env and the
+    MWM, as the stage measures before and after (`manager_cem.checkpoint_success`).
+    Cached in the run folder (`fig4_points.json`); without the cache and `compute`, None."""
+    cache = os.path.join(folder, FIG4_FILE)
+    if os.path.exists(cache):
+        with open(cache) as fp:
+            return json.load(fp)
+    if not compute:
+        return None
+    from scope_jax.pipeline import manager_cem
+    from scope_jax.pipeline.graph import Context
+    from scope_jax.pipeline.stages import run_stages
+    from scope_jax.pipeline.trained import load_run
+
+    run = load_run(folder)
+    seed = run.identity["seed"]
+    loaded = run_stages(run.config, run.dataset, run.folder, seed, run.budget,
+                        manager_cem.STAGE.needs, progress=False)  # fmt: skip
+    inputs = {name: loaded[name].outputs for name in manager_cem.STAGE.needs}
+    ctx = Context(run.config, run.dataset, run.folder, seed, progress=False)
+    points = manager_cem.checkpoint_success(ctx, inputs, run.budget)
+    with open(cache, "w") as fp:
+        json.dump(points, fp, indent=2)
+    return points
+
+
 def _title(ax, text: str, preset: str):
     ax.set_title(f"{text}\n({preset} preset, CPU run)", fontsize=10)
 
@@ -113,10 +145,13 @@ def mean_std(groups) -> tuple[list[float], list[float | None]]:
     return [c["mean"] for c in cells], [c["std"] for c in cells]
 
 
-def fig4(root: str, preset: str, seeds, variants, plt, results: str = common.RESULTS) -> str | None:
-    """One colour per variant: each seed's MWM success per iteration (thin), and the
-    held-out true-env success before and after the CEM, mean ± sample std over the seeds
-    (no error bar with one seed)."""
+def fig4(root: str, preset: str, seeds, variants, plt, results: str = common.RESULTS,
+         checkpoints: bool = False) -> str | None:  # fmt: skip
+    """One colour per variant: each seed's MWM success per iteration on the rollouts' train
+    starts (thin), each seed's held-out true-env success at the kept checkpoints (dotted,
+    `manager_checkpoint_points`: from the run's cache, computed first with `checkpoints`),
+    and the held-out true-env success before and after the CEM, mean ± sample std over the
+    seeds (no error bar with one seed)."""
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     drawn = False
     for k, variant in enumerate(variants):
@@ -130,6 +165,12 @@ def fig4(root: str, preset: str, seeds, variants, plt, results: str = common.RES
             its = [r["iteration"] for r in records]
             ax.plot(its, [r["success"] for r in records], lw=0.8, alpha=0.8, color=colour,
                     label=None if before else f"{variant}: MWM success per iteration")  # fmt: skip
+            points = manager_checkpoint_points(folder, compute=checkpoints)
+            if points:
+                ax.plot([p["iteration"] for p in points], [p["success"] for p in points], ":",
+                        marker=".", lw=1.0, color=colour,
+                        label=None if before else f"{variant}: held-out, true env, "
+                        "at checkpoints (per seed)")  # fmt: skip
             before.append(result["heldout_true_env_before"]["success"])
             after.append(result["heldout_true_env_after"]["success"])
             last = max(last, its[-1])
@@ -233,6 +274,9 @@ def main(argv=None) -> int:
                         help="seeds whose checkpoints Fig. 5 evaluates (default: --seeds; "
                         "about 4 min per run and seed on this CPU the first time)")  # fmt: skip
     parser.add_argument("--variants", nargs="+", default=["llm", "hand", "flat"])
+    parser.add_argument("--no-checkpoints", action="store_true",
+                        help="Fig. 4 without measuring the manager's checkpoints where a run "
+                        "has no cached points (about 2 min per run on this CPU)")  # fmt: skip
     parser.add_argument("--root", default=common.DEFAULT_ROOT)
     parser.add_argument("--results", default=common.RESULTS, help="where the figures go")
     args = parser.parse_args(argv)
@@ -242,7 +286,8 @@ def main(argv=None) -> int:
     import matplotlib.pyplot as plt
 
     common.enable_compilation_cache(args.root)
-    written = [fig4(args.root, args.preset, args.seeds, args.variants, plt, args.results)]
+    written = [fig4(args.root, args.preset, args.seeds, args.variants, plt, args.results,
+                    checkpoints=not args.no_checkpoints)]  # fmt: skip
     fig5_seeds = args.seeds if args.fig5_seeds is None else args.fig5_seeds
     path5, data5 = fig5(args.root, args.preset, fig5_seeds, args.variants, plt, args.results)
     written += [path5, fig6(args.preset, plt, args.results)]

@@ -516,6 +516,22 @@ def test_fig4_draws_each_variant_over_its_seeds_and_nothing_without_runs(tmp_pat
     assert figures.fig4(str(root), "smoke", [1], ["llm"], plt, str(results)) is not None
     assert path == str(results / "fig4_manager_rl_smoke.png")
     assert np.ptp(plt.imread(path)) > 0
+    # A run with cached checkpoint points: drawn as its own dotted line; without the cache
+    # and without `checkpoints`, nothing is computed (these made-up runs could not be).
+    folder = common.run_folder(str(root), "smoke", 0, "llm")
+    assert figures.manager_checkpoint_points(folder, compute=False) is None
+    cached = [{"iteration": 0, "success": 0.3}, {"iteration": 2, "success": 0.5},
+              {"iteration": 3, "success": 0.35}]  # fmt: skip
+    with open(os.path.join(folder, figures.FIG4_FILE), "w") as fp:
+        json.dump(cached, fp)
+    axes = []
+    subplots = plt.subplots
+    monkeypatch.setattr(plt, "subplots", lambda **kw: axes.append(subplots(**kw)) or axes[-1])
+    assert figures.fig4(str(root), "smoke", [0, 1], ["llm"], plt, str(results)) is not None
+    dotted = [line for line in axes[0][1].get_lines() if line.get_linestyle() == ":"]
+    assert len(dotted) == 1  # seed 1 has no cached points
+    assert list(dotted[0].get_xdata()) == [0, 2, 3]
+    assert list(dotted[0].get_ydata()) == [0.3, 0.5, 0.35]
 
 
 def test_table1_reads_the_ppo_rows_of_ppo_flat_and_checks_their_commit(tmp_path, capsys):

@@ -125,6 +125,35 @@ def test_the_cached_state_latent_is_the_encoders(smoke_stages):
     np.testing.assert_allclose(cache["latents"][cache["train__state_id"][:8]], fresh, atol=1e-5)
 
 
+def test_the_managers_checkpoints_measure_as_the_stage_measured_before_and_after(smoke_run):
+    """`manager_cem.checkpoint_success` (Fig. 4's points) on the smoke run: iteration 0 is
+    the stage's own "before" and the last checkpoint its "after", figure for figure and game
+    for game, so the points between are measured as the stage measures."""
+    from scope_jax.pipeline import manager_cem
+    from scope_jax.pipeline.graph import Context
+    from scope_jax.pipeline.trained import load_run
+
+    run = load_run(smoke_run)
+    seed = run.identity["seed"]
+    loaded = S.run_stages(run.config, run.dataset, smoke_run, seed, run.budget,
+                          manager_cem.STAGE.needs, progress=False)  # fmt: skip
+    inputs = {name: loaded[name].outputs for name in manager_cem.STAGE.needs}
+    ctx = Context(run.config, run.dataset, smoke_run, seed, progress=False)
+    points = manager_cem.checkpoint_success(ctx, inputs, run.budget)
+    with open(os.path.join(smoke_run, manager_cem.NAME, RESULT)) as fp:
+        metrics = json.load(fp)["metrics"]
+    iterations = [p["iteration"] for p in points]
+    assert iterations[0] == 0 and iterations[-1] == metrics["iterations"] and len(points) >= 2
+    assert iterations == sorted(set(iterations))
+    for point, stage in ((points[0], "heldout_true_env_before"),
+                         (points[-1], "heldout_true_env_after")):  # fmt: skip
+        measured = metrics[stage]
+        for figure in ("success", "subgoal_success", "mwm_success", "mwm_solved", "solved"):
+            if figure in measured:
+                assert point[figure] == measured[figure], (stage, figure)
+        assert "mwm_success" in measured and "solved" in measured
+
+
 def test_a_second_call_skips_finished_stages(pipeline, tiny_config, tiny_dataset):
     """What a second call loads from the folder is what the first one trained."""
     out, first = pipeline

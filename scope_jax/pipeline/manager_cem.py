@@ -8,6 +8,7 @@ Outputs: the manager's parameters after CEM (the EMA the rollouts ran).
 from __future__ import annotations
 
 import dataclasses
+import os
 
 from scope_jax import keys, parallel
 from scope_jax.agents import cem
@@ -31,6 +32,8 @@ from scope_jax.pipeline.starts import (
     split_tasks,
 )
 from scope_jax.text.tokenizer import default_tokenizer
+from scope_jax.training.checkpoint import checkpoint_steps, restore_checkpoint
+from scope_jax.training.loops import CHECKPOINT_DIR
 from scope_jax.world.compiled import default_world
 
 NAME = "manager_cem"
@@ -87,18 +90,23 @@ def _setup(ctx, inputs, budget):
     return models, train_tasks, held_tasks, init(inputs["manager"]), iteration, demos
 
 
-def run(ctx, inputs, budget) -> StageOutput:
-    models, train_tasks, held_tasks, start_state, iteration, demos = _setup(ctx, inputs, budget)
-    tables, world = default_tokenizer().tables, default_world()
-    agent = agent_params(
+def _imitation_agent(inputs):
+    """The whole agent the stage starts from: the employee after its CEM, the imitation
+    manager."""
+    return agent_params(
         inputs["autoencoder"],
         inputs["ewm"]["params"],
         inputs["latents"],
         employee=inputs["employee_cem"],
         manager=inputs["manager"],
     )
-    eval_key = ctx.key_for(NAME, keys.MEASURE)
 
+
+def _measurer(ctx, inputs, budget, models, held_tasks):
+    """The stage's measure of an agent on its held-out games: the true env's success and
+    the MWM's on the same games, with one key."""
+    tables, world = default_tokenizer().tables, default_world()
+    eval_key = ctx.key_for(NAME, keys.MEASURE)
     mapping = shown_to_true(budget.decomposition, world.n_items)
 
     def measure(agent):
@@ -113,6 +121,30 @@ def run(ctx, inputs, budget) -> StageOutput:
             "mwm_minus_true_env": mwm - true_env["success"],
         }
 
+    return measure
+
+
+def checkpoint_success(ctx, inputs, budget) -> list[dict]:
+    """[{iteration, success, mwm_success, ...}]: the held-out measure of the imitation
+    manager (iteration 0) and of the manager of each CEM checkpoint still on disk (the EMA
+    its rollouts ran), measured as `run` measures before and after (the same games and
+    key), so iteration 0 and the last iteration repeat the stage's own figures."""
+    models, _, held_tasks, start_state, _, _ = _setup(ctx, inputs, budget)
+    measure = _measurer(ctx, inputs, budget, models, held_tasks)
+    agent = _imitation_agent(inputs)
+    points = [{"iteration": 0, **measure(agent)}]
+    directory = os.path.join(ctx.folder(NAME), CHECKPOINT_DIR)
+    for step in checkpoint_steps(directory):
+        state, _ = restore_checkpoint(directory, start_state, config=ctx.config.manager,
+                                      vocabulary=default_tokenizer().vocab, step=step)  # fmt: skip
+        points.append({"iteration": int(step), **measure(agent.replace(manager=state.ema))})
+    return points
+
+
+def run(ctx, inputs, budget) -> StageOutput:
+    models, train_tasks, held_tasks, start_state, iteration, demos = _setup(ctx, inputs, budget)
+    agent = _imitation_agent(inputs)
+    measure = _measurer(ctx, inputs, budget, models, held_tasks)
     loop = CEMRun.for_stage(ctx, NAME, "manager", budget.manager_cem.iterations,
                             ctx.config.manager, cem_config(budget, inputs), budget)  # fmt: skip
     state, metrics = loop.train(
