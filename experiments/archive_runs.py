@@ -90,12 +90,16 @@ def finished_runs(root: str, preset: str, seed: int) -> list[str]:
                   if os.path.isfile(os.path.join(folder, v, RESULTS_FILE)))  # fmt: skip
 
 
+BASELINE_FILE = "baseline_rows.json"  # table1.py's per-seed rows (written after its runs)
+
+
 def planned_copies(root: str, preset: str, seeds, to: str, max_bytes: int) -> dict:
     """What archiving would do, nothing written: {pairs: [(source, target)], left_out,
-    unfinished, runs: {archive key: made_by | from}, points_missing: [(key, file)]}."""
+    unfinished, runs: {archive key: made_by | from}, missing: [(where, file)]} (`missing`:
+    what figures.py and table1.py compute from checkpoints and would lack in the archive)."""
     from scope_jax.pipeline.run import RESULTS_FILE
 
-    plan = {"pairs": [], "left_out": [], "unfinished": [], "runs": {}, "points_missing": []}
+    plan = {"pairs": [], "left_out": [], "unfinished": [], "runs": {}, "missing": []}
     for seed in seeds:
         variants = finished_runs(root, preset, seed)
         if not variants:
@@ -106,9 +110,13 @@ def planned_copies(root: str, preset: str, seeds, to: str, max_bytes: int) -> di
         for name in sorted(os.listdir(seed_dir)):  # the seed's own files (baseline rows)
             path = os.path.join(seed_dir, name)
             if os.path.isfile(path) and not os.path.islink(path) and name.endswith(KEPT_SUFFIXES):
-                plan["pairs"].append((path, os.path.join(seed_to, name)))
+                big = os.path.getsize(path) > max_bytes
+                (plan["left_out"].append(path) if big
+                 else plan["pairs"].append((path, os.path.join(seed_to, name))))  # fmt: skip
             elif os.path.isdir(path) and name not in variants:
                 plan["unfinished"].append(f"seed {seed}: {name} (no {RESULTS_FILE})")
+        if set(TABLE1_VARIANTS) <= set(variants) and BASELINE_FILE not in os.listdir(seed_dir):
+            plan["missing"].append((os.path.relpath(seed_to, to), BASELINE_FILE))
         for variant in variants:
             folder = common.run_folder(root, preset, seed, variant)
             target = common.run_folder(to, preset, seed, variant)
@@ -121,39 +129,69 @@ def planned_copies(root: str, preset: str, seeds, to: str, max_bytes: int) -> di
             plan["runs"][key] = made | {"from": os.path.abspath(folder)}
             if variant in TABLE1_VARIANTS:
                 missing = [n for n in POINTS_FILES if not os.path.exists(os.path.join(folder, n))]
-                plan["points_missing"] += [(key, name) for name in missing]
+                plan["missing"] += [(key, name) for name in missing]
     return plan
+
+
+def _read_manifest(to: str) -> dict:
+    path = os.path.join(to, MANIFEST)
+    if not os.path.exists(path):
+        return {"files": {}, "runs": {}}
+    with open(path) as fp:
+        return json.load(fp)
+
+
+def _clashes(plan: dict, digests: dict, manifest: dict, to: str) -> list[str]:
+    """Every archived file or run the plan would replace with another: a file on disk or in
+    the manifest with other contents, a run recorded as made by another commit or tree."""
+    out = []
+    for source, target in plan["pairs"]:
+        recorded = manifest["files"].get(os.path.relpath(target, to))
+        on_disk = sha256(target) if os.path.exists(target) else None
+        if any(d is not None and d != digests[target] for d in (recorded, on_disk)):
+            out.append(f"{target} (from {source})")
+    for key, made in plan["runs"].items():
+        before = manifest["runs"].get(key)
+        if before and {k: before.get(k) for k in ("commit", "dirty")} != common.made_by(made):
+            out.append(f"{key}: archived from {common.commit_label(before)}, now "
+                       f"{common.commit_label(made)}")  # fmt: skip
+    return out
 
 
 def archive(root: str, preset: str, seeds, to: str, max_bytes: int) -> dict:
     """Copy the finished runs of `seeds` under `root` into `to` and update its manifest;
     returns the plan (`planned_copies`) with how many files were `copied` and `unchanged`.
     Refuses (ArchiveError, before copying anything) a file that would replace an archived
-    one with other contents."""
+    one with other contents (on disk, or recorded in the manifest though deleted since) and
+    a run archived before from another commit; a file that changes while it is copied is
+    refused too, and nothing of it is left in the archive."""
     plan = planned_copies(root, preset, seeds, to, max_bytes)
+    manifest = _read_manifest(to)
     digests = {target: sha256(source) for source, target in plan["pairs"]}
-    clashes = [f"{target} (from {source})" for source, target in plan["pairs"]
-               if os.path.exists(target) and sha256(target) != digests[target]]  # fmt: skip
+    clashes = _clashes(plan, digests, manifest, to)
     if clashes:
-        raise ArchiveError("refusing to replace archived files with other contents (an "
+        raise ArchiveError("refusing to replace archived files or runs with others (an "
                            "archive holds one run per seed and variant: archive these to "
                            "another --to):\n  " + "\n  ".join(clashes))  # fmt: skip
     copied = 0
     for source, target in plan["pairs"]:
-        if not os.path.exists(target):
-            os.makedirs(os.path.dirname(target), exist_ok=True)
-            shutil.copyfile(source, target)
-            copied += 1
-    manifest_path = os.path.join(to, MANIFEST)
-    manifest = {"files": {}, "runs": {}}
-    if os.path.exists(manifest_path):
-        with open(manifest_path) as fp:
-            manifest = json.load(fp)
+        if os.path.exists(target):
+            continue
+        os.makedirs(os.path.dirname(target), exist_ok=True)
+        partial = target + ".partial"
+        shutil.copyfile(source, partial)
+        if sha256(partial) != digests[target]:  # written to while we archive
+            os.remove(partial)
+            raise ArchiveError(f"{source} changed while it was archived (is a script still "
+                               "writing it?); archive again when it is done")  # fmt: skip
+        os.replace(partial, target)
+        copied += 1
     manifest["files"] |= {os.path.relpath(t, to): d for t, d in digests.items()}
-    manifest["runs"] |= plan["runs"]
+    for key, made in plan["runs"].items():  # a run keeps the folder it was first copied from
+        manifest["runs"].setdefault(key, made)
     manifest["updated"] = common.now()
     os.makedirs(to, exist_ok=True)
-    with open(manifest_path, "w") as fp:
+    with open(os.path.join(to, MANIFEST), "w") as fp:
         json.dump(manifest, fp, indent=2, sort_keys=True)
         fp.write("\n")
     return plan | {"copied": copied, "unchanged": len(plan["pairs"]) - copied}
@@ -180,8 +218,9 @@ def main(argv=None) -> int:
         print(f"not archived (unfinished): {line}")
     for path in done["left_out"]:
         print(f"left out (over {args.max_mb} MB): {path}")
-    for key, name in done["points_missing"]:
-        print(f"no {name} in {key}: run experiments/figures.py on the runs before their "
+    for where, name in done["missing"]:
+        script = "table1.py" if name == BASELINE_FILE else "figures.py"
+        print(f"no {name} in {where}: run experiments/{script} on the runs before their "
               "checkpoints are gone, then archive again")  # fmt: skip
     print(
         f"{done['copied']} files copied, {done['unchanged']} already archived, "

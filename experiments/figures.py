@@ -54,13 +54,25 @@ def _result(folder: str, stage: str) -> dict | None:
         return json.load(fp)["metrics"]
 
 
-def employee_checkpoint_points(folder: str) -> list[dict]:
+def _has_checkpoints(folder: str, stage: str) -> bool:
+    """Whether the run still holds `stage`'s checkpoints (an archive of it does not)."""
+    from scope_jax.training.loops import CHECKPOINT_DIR
+
+    directory = os.path.join(folder, stage, CHECKPOINT_DIR)
+    return os.path.isdir(directory) and bool(os.listdir(directory))
+
+
+def employee_checkpoint_points(folder: str) -> list[dict] | None:
     """[{iteration, subgoal_success, success}] for the imitation employee and each kept
-    employee-CEM checkpoint, measured as the stages measure (same starts, games, keys)."""
+    employee-CEM checkpoint, measured as the stages measure (same starts, games, keys).
+    Cached in the run folder; None without the cache where the checkpoints are gone (a run
+    archived by `archive_runs.py` without its points)."""
     cache = os.path.join(folder, FIG5_FILE)
     if os.path.exists(cache):
         with open(cache) as fp:
             return json.load(fp)
+    if not _has_checkpoints(folder, "employee_cem"):
+        return None
 
     from scope_jax import keys
     from scope_jax.agents import cem
@@ -110,12 +122,15 @@ def manager_checkpoint_points(folder: str, compute: bool = True) -> list[dict] |
     """[{iteration, success, mwm_success, ...}] of the imitation manager (iteration 0) and of
     each kept manager-CEM checkpoint, on the stage's held-out games in the true env and the
     MWM, as the stage measures before and after (`manager_cem.checkpoint_success`).
-    Cached in the run folder (`fig4_points.json`); without the cache and `compute`, None."""
+    Cached in the run folder (`fig4_points.json`); None without the cache where `compute`
+    is off or the checkpoints are gone (a run archived without its points). Raises
+    RuntimeError when iteration 0 or the last iteration differs from the stage's own before
+    and after (the points would then not be the stage's measure)."""
     cache = os.path.join(folder, FIG4_FILE)
     if os.path.exists(cache):
         with open(cache) as fp:
             return json.load(fp)
-    if not compute:
+    if not compute or not _has_checkpoints(folder, "manager_cem"):
         return None
     from scope_jax.pipeline import manager_cem
     from scope_jax.pipeline.graph import Context
@@ -129,6 +144,13 @@ def manager_checkpoint_points(folder: str, compute: bool = True) -> list[dict] |
     inputs = {name: loaded[name].outputs for name in manager_cem.STAGE.needs}
     ctx = Context(run.config, run.dataset, run.folder, seed, progress=False)
     points = manager_cem.checkpoint_success(ctx, inputs, run.budget)
+    stage = _result(folder, manager_cem.NAME)
+    for point, measured in ((points[0], "heldout_true_env_before"),
+                            (points[-1], "heldout_true_env_after")):  # fmt: skip
+        if point["success"] != stage[measured]["success"]:
+            raise RuntimeError(f"{folder}: the manager at iteration {point['iteration']} scores "
+                               f"{point['success']}, the stage's {measured} "
+                               f"{stage[measured]['success']}")  # fmt: skip
     with open(cache, "w") as fp:
         json.dump(points, fp, indent=2)
     return points
@@ -155,7 +177,7 @@ def fig4(root: str, preset: str, seeds, variants, plt, results: str = common.RES
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     drawn = False
     for k, variant in enumerate(variants):
-        colour, before, after, last = f"C{k}", [], [], 0
+        colour, before, after, last, dotted = f"C{k}", [], [], 0, False
         for seed in seeds:
             folder = common.run_folder(root, preset, seed, variant)
             records = _records(os.path.join(folder, "manager_cem", "metrics.jsonl"))
@@ -169,8 +191,9 @@ def fig4(root: str, preset: str, seeds, variants, plt, results: str = common.RES
             if points:
                 ax.plot([p["iteration"] for p in points], [p["success"] for p in points], ":",
                         marker=".", lw=1.0, color=colour,
-                        label=None if before else f"{variant}: held-out, true env, "
+                        label=None if dotted else f"{variant}: held-out, true env, "
                         "at checkpoints (per seed)")  # fmt: skip
+                dotted = True
             before.append(result["heldout_true_env_before"]["success"])
             after.append(result["heldout_true_env_after"]["success"])
             last = max(last, its[-1])
@@ -207,6 +230,10 @@ def fig5(root: str, preset: str, seeds, variants, plt,
             if not os.path.exists(os.path.join(folder, RESULTS_FILE)):
                 continue
             points = employee_checkpoint_points(folder)
+            if points is None:
+                print(f"Fig. 5: {folder} has neither {FIG5_FILE} nor its employee CEM "
+                      "checkpoints: left out", file=sys.stderr)  # fmt: skip
+                continue
             data[f"{variant}-seed{seed}"] = points
             xs = [p["subgoal_success"] for p in points]
             ys = [p["success"] for p in points]

@@ -189,7 +189,9 @@ def held_out_source(root: str, seed: int) -> dict:
     """Where seed `seed`'s test games come from: `{"kind": "pipeline", "seed", "data"}` (that
     seed's cpu pipeline dataset) or `{"kind": "reference", "seed", "data"}` (no such dataset:
     reference tasks)."""
-    data = os.path.join(common.run_folder(root, "cpu", seed, common.BASE_VARIANT), "data")
+    data = os.path.abspath(
+        os.path.join(common.run_folder(root, "cpu", seed, common.BASE_VARIANT), "data")
+    )
     found = os.path.exists(os.path.join(data, "manifest.json"))
     return {"kind": "pipeline" if found else "reference", "seed": seed, "data": data}
 

@@ -584,6 +584,9 @@ def test_an_archive_of_the_runs_tabulates_as_the_runs_do_and_keeps_only_small_fi
         fp.write("x" * 200_000)
     hand = common.run_folder(str(root), "smoke", 0, "hand")
     os.symlink(os.path.join(llm, "employee"), os.path.join(hand, "employee"))
+    points = [{"iteration": 0, "subgoal_success": 0.5, "success": 0.4}]
+    with open(os.path.join(llm, figures.FIG5_FILE), "w") as fp:  # Fig. 5's cache, seed 0 llm
+        json.dump(points, fp)
     os.makedirs(common.run_folder(str(root), "smoke", 1, "remap-0.5"))  # unfinished
     own = {str(k): {"kind": "pipeline", "seed": k,
                     "data": os.path.join(common.run_folder(str(root), "smoke", k, "llm"), "data")}
@@ -599,6 +602,8 @@ def test_an_archive_of_the_runs_tabulates_as_the_runs_do_and_keeps_only_small_fi
     assert archive_runs.main(argv) == 0
     out = capsys.readouterr().out
     assert "not archived (unfinished): seed 1: remap-0.5" in out
+    assert f"no {figures.FIG4_FILE} in {os.path.join('smoke', 'seed0', 'llm')}" in out
+    assert f"no {figures.FIG5_FILE} in {os.path.join('smoke', 'seed0', 'llm')}" not in out
     assert f"left out (over 0.1 MB): {os.path.join(llm, 'big.json')}" in out
     archived = to / "smoke" / "seed0" / "llm"
     assert (archived / RESULTS_FILE).exists() and (archived / "employee" / "metrics.jsonl").exists()
@@ -620,6 +625,18 @@ def test_an_archive_of_the_runs_tabulates_as_the_runs_do_and_keeps_only_small_fi
         tables[name] = (data["table"], data["ordering"], data["by_plan_length"])
     assert tables["archive"] == tables["runs"]
     assert tables["archive"][0]["ppo"]["test"]["n"] == 2
+    # Figs. 4-5 from the archive: what is cached is drawn, the rest left out (no checkpoint
+    # to measure), nothing is loaded.
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path, drawn = figures.fig5(str(to), "smoke", [0, 1], ["llm", "hand"], plt, str(results))
+    assert path and drawn == {"llm-seed0": points}
+    archived_hand = common.run_folder(str(to), "smoke", 0, "hand")
+    assert f"Fig. 5: {archived_hand} has neither" in capsys.readouterr().err
+    assert figures.manager_checkpoint_points(str(archived), compute=True) is None
     # Again: nothing new to copy. A run of other contents under the same name: refused,
     # before anything is copied.
     assert archive_runs.main(argv) == 0
@@ -632,6 +649,10 @@ def test_an_archive_of_the_runs_tabulates_as_the_runs_do_and_keeps_only_small_fi
     err = capsys.readouterr().err
     assert f"{to / relative} (from {os.path.join(llm, RESULTS_FILE)})" in err
     assert not os.path.exists(common.run_folder(str(to), "smoke", 1, "noqty")), new
+    # An archived file deleted since: the manifest still holds what it was.
+    os.remove(to / relative)
+    assert archive_runs.main(argv) == 2
+    assert not (to / relative).exists()
 
 
 def test_ppo_flat_scores_each_seed_on_its_own_split_and_a_shared_set_once():
