@@ -29,7 +29,6 @@ file with its SHA-256, the commit and tree state of each run, and where it was c
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 import shutil
@@ -55,11 +54,9 @@ class ArchiveError(Exception):
 
 
 def sha256(path: str) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fp:
-        for block in iter(lambda: fp.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+    from scope_jax.data.storage import file_sha256
+
+    return file_sha256(path)
 
 
 def kept_files(folder: str, max_bytes: int) -> tuple[list[str], list[str]]:

@@ -90,7 +90,8 @@ def _split_arrays(split: Split) -> dict[str, np.ndarray]:
     return arrays
 
 
-def _sha256(path: str) -> str:
+def file_sha256(path: str) -> str:
+    """The SHA-256 of a file's bytes (hex), read in blocks."""
     digest = hashlib.sha256()
     with open(path, "rb") as fp:
         for block in iter(lambda: fp.read(1 << 22), b""):
@@ -119,7 +120,7 @@ def save_dataset(dataset: Dataset, path: str, overwrite: bool = False) -> str:
             manifest["files"][name] = {
                 "file": f"{name}.npz",
                 "bytes": os.path.getsize(file),
-                "sha256": _sha256(file),
+                "sha256": file_sha256(file),
             }
         with open(os.path.join(tmp, MANIFEST), "w") as fp:
             json.dump(manifest, fp, indent=2, sort_keys=True)
@@ -253,7 +254,7 @@ def load_dataset(
         file = os.path.join(path, entry["file"])
         if not os.path.exists(file):
             raise DatasetError(f"{file} is missing")
-        if verify and _sha256(file) != entry["sha256"]:
+        if verify and file_sha256(file) != entry["sha256"]:
             raise DatasetError(f"{file} does not match its sha256 in the manifest (damaged)")
         with np.load(file) as arrays:
             out[name] = _unpack_split({k: arrays[k] for k in arrays.files}, manifest, file)
