@@ -303,7 +303,8 @@ def main(argv=None) -> int:
     parser.add_argument("--variants", nargs="+", default=["llm", "hand", "flat"])
     parser.add_argument("--no-checkpoints", action="store_true",
                         help="Fig. 4 without measuring the manager's checkpoints where a run "
-                        "has no cached points (about 2 min per run on this CPU)")  # fmt: skip
+                        "has no cached points (about 26 min per run on this CPU, two "
+                        "runs side by side)")  # fmt: skip
     parser.add_argument("--root", default=common.DEFAULT_ROOT)
     parser.add_argument("--results", default=common.RESULTS, help="where the figures go")
     args = parser.parse_args(argv)
@@ -318,9 +319,19 @@ def main(argv=None) -> int:
     fig5_seeds = args.seeds if args.fig5_seeds is None else args.fig5_seeds
     path5, data5 = fig5(args.root, args.preset, fig5_seeds, args.variants, plt, args.results)
     written += [path5, fig6(args.preset, plt, args.results)]
-    if data5:
+    if data5:  # the points, the code that drew them and the commit of each run they came from
+        from scope_jax.pipeline.run import RESULTS_FILE
+        from scope_jax.provenance import code_version
+
+        made = {}
+        for key in data5:
+            variant, seed = key.rsplit("-seed", 1)
+            with open(os.path.join(common.run_folder(args.root, args.preset, int(seed), variant),
+                                   RESULTS_FILE)) as fp:  # fmt: skip
+                made[key] = common.made_by(json.load(fp).get("provenance"))
+        record = {**code_version(), "runs_made_by": made, "points": data5}
         with open(os.path.join(args.results, f"fig5_points_{args.preset}.json"), "w") as fp:
-            json.dump(data5, fp, indent=2)
+            json.dump(record, fp, indent=2)
     for path in written:
         if path:
             print(f"written: {path}")
