@@ -1,5 +1,6 @@
-"""Regenerate the results sections of README.md and experiments/README.md from the committed
-result files, so that no number in a README is copied by hand.
+"""Regenerate the results sections of README.md, experiments/README.md and
+experiments/FINDINGS.md from the committed result files, so that no number in them is
+copied by hand.
 
     python experiments/readme_tables.py            # rewrite the sections in place
     python experiments/readme_tables.py --check    # exit 1 if a README is out of date
@@ -29,7 +30,8 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common  # noqa: E402
 
 READMES = (os.path.join(os.path.dirname(common.HERE), "README.md"),
-           os.path.join(common.HERE, "README.md"))  # fmt: skip
+           os.path.join(common.HERE, "README.md"),
+           os.path.join(common.HERE, "FINDINGS.md"))  # fmt: skip
 OPEN, CLOSE = "<!-- results:{} -->", "<!-- /results:{} -->"
 _NAME = r"[A-Za-z0-9_.-]+"
 SECTION = re.compile(rf"<!-- results:(?P<name>{_NAME}) -->\n?(?P<body>.*?)"
@@ -97,8 +99,8 @@ def render(text: str, readme_dir: str, results: str = common.RESULTS,
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("readmes", nargs="*", default=list(READMES),
-                        help="the files to regenerate (default: README.md and "
-                        "experiments/README.md)")  # fmt: skip
+                        help="the files to regenerate (default: README.md, "
+                        "experiments/README.md and experiments/FINDINGS.md)")  # fmt: skip
     parser.add_argument("--results", default=common.RESULTS, help="where the result files are")
     parser.add_argument("--check", action="store_true",
                         help="change nothing; exit 1 if a README is out of date")  # fmt: skip
