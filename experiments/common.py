@@ -43,6 +43,17 @@ DATASET_SUBGOALS = ("llm", "hand", "flat", "noqty", "remap-0.25", "remap-0.5", "
 BASE_VARIANT = "llm"
 
 
+def _code_at_start() -> dict:
+    from scope_jax.provenance import code_version
+
+    return dict(code_version())
+
+
+# The commit and tree state of the code when the script started (this module is imported
+# first): a commit made while a long script runs does not relabel what it writes.
+CODE_AT_START = _code_at_start()
+
+
 def enable_compilation_cache(root: str) -> None:
     """A persistent XLA cache under `root`: the variants compile the same programs, and a
     cached executable is the same program (results unchanged, compile time saved)."""
@@ -147,14 +158,14 @@ def load_agent(folder: str, games: int, manager_stage: str = "manager") -> Loade
 
 def provenance(argv, started: str, began: float, preset: str | None = None) -> dict:
     """What a result file records of its making: the command, the date it started, the wall
-    time, the machine, the commit and tree state of the tabulating code (`code`) and the
-    preset in full (`preset_full`; None for a script whose presets are its own)."""
+    time, the machine, the commit and tree state of the tabulating code when the script
+    started (`code`, `CODE_AT_START`) and the preset in full (`preset_full`; None for a
+    script whose presets are its own)."""
     import time
 
     import jax
 
     from scope_jax.presets import get_preset, preset_dict
-    from scope_jax.provenance import code_version
 
     return {
         "command": "python " + " ".join(map(shlex.quote, [sys.argv[0], *(argv or sys.argv[1:])])),
@@ -162,7 +173,7 @@ def provenance(argv, started: str, began: float, preset: str | None = None) -> d
         "wall_s": time.perf_counter() - began,
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__} "
                    f"on {jax.default_backend()}",
-        "code": dict(code_version()),
+        "code": dict(CODE_AT_START),
         "preset_full": None if preset is None else preset_dict(get_preset(preset)),
     }  # fmt: skip
 

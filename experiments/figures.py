@@ -321,7 +321,6 @@ def main(argv=None) -> int:
     written += [path5, fig6(args.preset, plt, args.results)]
     if data5:  # the points, the code that drew them and the commit of each run they came from
         from scope_jax.pipeline.run import RESULTS_FILE
-        from scope_jax.provenance import code_version
 
         made = {}
         for key in data5:
@@ -329,7 +328,7 @@ def main(argv=None) -> int:
             with open(os.path.join(common.run_folder(args.root, args.preset, int(seed), variant),
                                    RESULTS_FILE)) as fp:  # fmt: skip
                 made[key] = common.made_by(json.load(fp).get("provenance"))
-        record = {**code_version(), "runs_made_by": made, "points": data5}
+        record = {**common.CODE_AT_START, "runs_made_by": made, "points": data5}
         with open(os.path.join(args.results, f"fig5_points_{args.preset}.json"), "w") as fp:
             json.dump(record, fp, indent=2)
     for path in written:

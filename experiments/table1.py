@@ -79,7 +79,6 @@ def baseline_rows(root: str, preset: str, seed: int) -> dict:
     from scope_jax.pipeline.setup import rollout_models, rollout_width
     from scope_jax.pipeline.starts import split_tasks
     from scope_jax.pipeline.trained import load_run
-    from scope_jax.provenance import code_version
     from scope_jax.text.tokenizer import default_tokenizer
     from scope_jax.world.compiled import default_book, default_world
 
@@ -121,7 +120,7 @@ def baseline_rows(root: str, preset: str, seed: int) -> dict:
             solved = common.solved_games(rows[row][name]["solved"], path).success
             rows[row][name]["success_by_plan_length"] = success_by_plan_length(solved, lengths)
     rows["seconds"] = time.perf_counter() - began
-    rows["provenance"] = dict(code_version())
+    rows["provenance"] = dict(common.CODE_AT_START)
     with open(path, "w") as fp:
         json.dump(rows, fp, indent=2, sort_keys=True)
     return rows

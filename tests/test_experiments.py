@@ -782,6 +782,18 @@ def test_manager_rl_weaker_start_redoes_the_manager_on_fewer_examples(tmp_path):
     assert select.select_over_greedy and select.kept_failure_weight == 0.0
 
 
+def test_a_result_file_records_the_code_as_it_was_when_the_script_started(monkeypatch):
+    # A commit made while a long script runs must not relabel what it writes: the code
+    # version is read once, when `common` is imported (the scripts' first import).
+    import scope_jax.provenance
+
+    later = {"commit": "0" * 40, "dirty": True}
+    assert common.CODE_AT_START != later
+    monkeypatch.setattr(scope_jax.provenance, "code_version", lambda: later)
+    meta = common.provenance([], common.now(), 0.0)
+    assert meta["code"] == common.CODE_AT_START
+
+
 def test_readme_tables_regenerates_the_marked_sections_and_checks_them(tmp_path, capsys):
     results, docs = tmp_path / "experiments" / "results", tmp_path / "experiments"
     results.mkdir(parents=True)
