@@ -306,3 +306,35 @@ def test_make_gives_a_steppable_env_on_the_reference_tasks():
     obs, state, reward, done, info = env.step(jax.random.key(1), state, 0, params)
     assert obs.shape == (env.layout.size,) and info["action_mask"].shape == (env.num_actions,)
     assert int(state.time) == 1 and not bool(done)
+
+
+def _readme_rejax_example() -> str:
+    """The README's "Use it with your RL library" code block, as a user copies it."""
+    import os
+    import re
+
+    readme = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                          "README.md")  # fmt: skip
+    with open(readme) as fp:
+        text = fp.read()
+    section = text.split("## Use it with your RL library", 1)[1]
+    return re.search(r"```python\n(.*?)```", section, re.S).group(1)
+
+
+def test_the_readme_trains_rejax_ppo_on_the_env_with_no_adapter(capsys):
+    """The README's rejax example, run as written but for a smaller budget: PPO.create on
+    `make("TextCraft-v0")` and three seeds vmapped in one jitted program, no glue code.
+    Skipped where rejax (`pip install -e '.[rl]'`) is not installed."""
+    pytest.importorskip("rejax")
+    code = _readme_rejax_example()
+    budget = "settings = dict(total_timesteps=262_144, num_envs=64, num_steps=64, eval_freq=65_536)"
+    assert budget in code and "PPO.create(env=env, env_params=params" in code
+    code = code.replace(budget, "settings = dict(total_timesteps=1024, num_envs=8, "
+                                "num_steps=16, eval_freq=512)")  # fmt: skip
+    scope: dict = {}
+    exec(compile(code, "README.md", "exec"), scope)
+    returns = np.asarray(scope["returns"])
+    assert returns.shape[0] == 3 and returns.ndim == 3  # seeds, evaluations, episodes
+    assert ((returns >= 0) & (returns <= 1)).all()  # a game's return is its success
+    printed = capsys.readouterr().out.strip().splitlines()
+    assert len(printed) >= 3  # one row of mean returns per seed
