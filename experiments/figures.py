@@ -133,16 +133,8 @@ def manager_checkpoint_points(folder: str, compute: bool = True) -> list[dict] |
     if not compute or not _has_checkpoints(folder, "manager_cem"):
         return None
     from scope_jax.pipeline import manager_cem
-    from scope_jax.pipeline.graph import Context
-    from scope_jax.pipeline.stages import run_stages
-    from scope_jax.pipeline.trained import load_run
 
-    run = load_run(folder)
-    seed = run.identity["seed"]
-    loaded = run_stages(run.config, run.dataset, run.folder, seed, run.budget,
-                        manager_cem.STAGE.needs, progress=False)  # fmt: skip
-    inputs = {name: loaded[name].outputs for name in manager_cem.STAGE.needs}
-    ctx = Context(run.config, run.dataset, run.folder, seed, progress=False)
+    run, ctx, inputs = common.stage_inputs(folder, manager_cem)
     points = manager_cem.checkpoint_success(ctx, inputs, run.budget)
     stage = _result(folder, manager_cem.NAME)
     for point, measured in ((points[0], "heldout_true_env_before"),

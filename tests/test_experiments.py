@@ -937,6 +937,41 @@ def test_ewm_agreement_tabulates_both_decisions_and_the_valid_rejected_share():
     assert "| -3.00 (calibrated) | sampled | 100 | 0.200 | 0.810 | 0.050 | 0.250 | 0.920 " in text
 
 
+def test_mwm_agreement_rows_give_the_gap_and_the_games_each_side_alone_solves(tmp_path):
+    import mwm_agreement
+
+    true_env = {"games": 4, "success": 0.5, "subgoal_success": 0.6, "solved": "1100"}
+    # The MWM solves game 2 that the world does not, and loses games 0 and 1.
+    row = mwm_agreement.gap_row(true_env, {"mwm_success": 0.25, "mwm_solved": "0010",
+                                           "options": {"revert_unreached": False}})  # fmt: skip
+    assert row["minus_true_env"] == -0.25 and not row["within_target"]
+    assert row["sign_test"]["wins"] == 1 and row["sign_test"]["losses"] == 2
+    close = mwm_agreement.gap_row(true_env, {"mwm_success": 0.5, "mwm_solved": "1010",
+                                             "options": {}})  # fmt: skip
+    assert close["within_target"] and close["minus_true_env"] == 0.0
+    with pytest.raises(ValueError, match="3 MWM games against 4"):
+        mwm_agreement.gap_row(true_env, {"mwm_success": 0.0, "mwm_solved": "000", "options": {}})
+    # The stage's own figures must be repeated game for game, else the script refuses.
+    stage = tmp_path / "run" / "manager_cem"
+    stage.mkdir(parents=True)
+    before = {"solved": "1100", "mwm_solved": "1010"}
+    (stage / "result.json").write_text(json.dumps({"metrics": {"heldout_true_env_before": before}}))
+    mwm_agreement.check_against_stage(str(tmp_path / "run"), true_env, {"mwm_solved": "1010"})
+    with pytest.raises(RuntimeError, match="the MWM's held-out games differ"):
+        mwm_agreement.check_against_stage(str(tmp_path / "run"), true_env, {"mwm_solved": "0010"})
+    data = {
+        "true_env": true_env,
+        "folder": "run",
+        "rows": {"no-revert": row, "preset": close},
+        "command": "python experiments/mwm_agreement.py --run run",
+        "machine": "cpu",
+        "wall_s": 60.0,
+    }
+    text = mwm_agreement.table(data)
+    assert "| no-revert | an unreached subgoal keeps what its episode did | 0.250 | -0.250 " in text
+    assert "| 1 / 2, 1 | no |" in text and "| preset |" in text
+
+
 def test_employee_budget_folder_links_only_what_the_employee_needs(tmp_path):
     import employee_budget
 

@@ -154,6 +154,34 @@ def test_the_managers_checkpoints_measure_as_the_stage_measured_before_and_after
         assert "mwm_success" in measured and "solved" in measured
 
 
+def test_the_world_model_variants_start_from_the_stages_own_before_figures(smoke_run):
+    """`manager_cem.world_model_variants` (experiments/mwm_agreement.py) on the smoke run:
+    its true env and its MWM without changed options are the stage's own "before" figures
+    game for game, and each variant runs the options it names."""
+    from scope_jax.pipeline import manager_cem
+    from scope_jax.pipeline.graph import Context
+    from scope_jax.pipeline.trained import load_run
+
+    run = load_run(smoke_run)
+    seed = run.identity["seed"]
+    loaded = S.run_stages(run.config, run.dataset, smoke_run, seed, run.budget,
+                          manager_cem.STAGE.needs, progress=False)  # fmt: skip
+    inputs = {name: loaded[name].outputs for name in manager_cem.STAGE.needs}
+    ctx = Context(run.config, run.dataset, smoke_run, seed, progress=False)
+    variants = {"preset": {}, "no-revert": {"revert_unreached": False},
+                "true-env-rules": {"world_model": "true_env"}}  # fmt: skip
+    out = manager_cem.world_model_variants(ctx, inputs, run.budget, variants)
+    with open(os.path.join(smoke_run, manager_cem.NAME, RESULT)) as fp:
+        before = json.load(fp)["metrics"]["heldout_true_env_before"]
+    assert out["true_env"]["solved"] == before["solved"]
+    assert out["true_env"]["success"] == before["success"]
+    assert out["preset"]["mwm_solved"] == before["mwm_solved"]
+    assert out["preset"]["mwm_success"] == before["mwm_success"] and out["preset"]["options"] == {}
+    assert out["no-revert"]["options"] == {"revert_unreached": False}
+    assert out["true-env-rules"]["options"] == {"world_model": "true_env"}
+    assert all(len(out[n]["mwm_solved"]) == len(before["solved"]) for n in variants)
+
+
 def test_a_second_call_skips_finished_stages(pipeline, tiny_config, tiny_dataset):
     """What a second call loads from the folder is what the first one trained."""
     out, first = pipeline

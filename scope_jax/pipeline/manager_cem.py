@@ -102,19 +102,28 @@ def _imitation_agent(inputs):
     )
 
 
+def _mwm_measurer(ctx, budget, models, held_tasks, config):
+    """`agent -> (success, solved)` in the MWM of `config` on the stage's held-out games,
+    with the stage's measuring key."""
+    tables, world = default_tokenizer().tables, default_world()
+    eval_key = ctx.key_for(NAME, keys.MEASURE)
+    mapping = shown_to_true(budget.decomposition, world.n_items)
+    return lambda agent: mwm_success(
+        models, agent, world, tables, config, held_tasks, eval_key, mapping
+    )
+
+
 def _measurer(ctx, inputs, budget, models, held_tasks):
     """The stage's measure of an agent on its held-out games: the true env's success and
     the MWM's on the same games, with one key."""
     tables, world = default_tokenizer().tables, default_world()
     eval_key = ctx.key_for(NAME, keys.MEASURE)
-    mapping = shown_to_true(budget.decomposition, world.n_items)
+    in_mwm = _mwm_measurer(ctx, budget, models, held_tasks, cem_config(budget, inputs))
 
     def measure(agent):
         true_env = hierarchical_success(models, agent, world, tables, held_tasks, eval_key, budget)
         # The same games in the MWM: how far the world model's verdict is from the world's.
-        mwm, mwm_solved = mwm_success(
-            models, agent, world, tables, cem_config(budget, inputs), held_tasks, eval_key, mapping
-        )
+        mwm, mwm_solved = in_mwm(agent)
         return true_env | {
             "mwm_success": mwm,
             "mwm_solved": mwm_solved,
@@ -122,6 +131,28 @@ def _measurer(ctx, inputs, budget, models, held_tasks):
         }
 
     return measure
+
+
+def world_model_variants(ctx, inputs, budget, variants: dict[str, dict]) -> dict:
+    """Where the MWM's verdict departs from the world's, option by option: the imitation
+    manager on the stage's held-out games (the same games, key and models as its before
+    figure) in the true env (`"true_env"`: the evaluation's measure) and in the MWM of the
+    stage's CEM options with each variant's replaced (`{name: {option: value}}`, e.g.
+    `{"no_revert": {"revert_unreached": False}}`; `{}` is the stage's own MWM). Returns
+    `{"true_env": measure, name: {"mwm_success", "mwm_solved", "options"}}`."""
+    models, _, held_tasks, _, _, _ = _setup(ctx, inputs, budget)
+    agent = _imitation_agent(inputs)
+    tables, world = default_tokenizer().tables, default_world()
+    eval_key = ctx.key_for(NAME, keys.MEASURE)
+    out = {"true_env": hierarchical_success(models, agent, world, tables, held_tasks,
+                                            eval_key, budget)}  # fmt: skip
+    base = cem_config(budget, inputs)
+    for name, options in variants.items():
+        config = dataclasses.replace(base, **options)
+        success, solved = _mwm_measurer(ctx, budget, models, held_tasks, config)(agent)
+        out[name] = {"mwm_success": success, "mwm_solved": solved,
+                     "options": {k: getattr(config, k) for k in options}}  # fmt: skip
+    return out
 
 
 def checkpoint_success(ctx, inputs, budget) -> list[dict]:
