@@ -7,10 +7,15 @@ mean ± sample std.
 Reads the result files `run_preset.py` writes (`experiments/results/run_<preset>_
 <subgoals>_seed<k>.json`, one per seed) and, where the run folder each names is still on
 this machine, its per-game outcomes, for the paired test of "the agent beats the random
-agent" (`common.paired_bootstrap`).  Refuses to combine runs made by different commits or
+agent" (`common.paired_bootstrap`).  With `--root`, reads the runs of an experiment root
+instead (`<root>/<preset>/seed<k>/<subgoals>/`, as `table1.py` makes them and
+`archive_runs.py` keeps them), per-game outcomes included:
+
+    python experiments/seeds.py --preset cpu --seeds 0 1 2 --root experiments/runs/cpu-c3ecbdb \
+        --tag c3ecbdb  Refuses to combine runs made by different commits or
 by a dirty tree unless `--allow-mixed-commits` (the result then says so).
 
-Writes `experiments/results/seeds_<preset>_<subgoals>.{json,md}`.
+Writes `experiments/results/seeds_<preset>_<subgoals>[_<tag>].{json,md}`.
 """
 
 from __future__ import annotations
@@ -59,6 +64,36 @@ def load_runs(results: str, preset: str, subgoals: str, seeds) -> dict[int, dict
     return runs
 
 
+def load_root_runs(root: str, preset: str, subgoals: str, seeds) -> dict[int, dict]:
+    """The runs of an experiment root in the shape of `run_preset.py`'s files: each run
+    folder's results.json and timings.json, and the folder itself (its per-game outcomes)."""
+    from scope_jax.pipeline.run import RESULTS_FILE, TIMINGS_FILE
+
+    runs, missing = {}, []
+    for seed in seeds:
+        folder = common.run_folder(root, preset, seed, subgoals)
+        path = os.path.join(folder, RESULTS_FILE)
+        if not os.path.exists(path):
+            missing.append(path)
+            continue
+        with open(path) as fp:
+            results = json.load(fp)
+        timings_path = os.path.join(folder, TIMINGS_FILE)
+        timings = {}
+        if os.path.exists(timings_path):
+            with open(timings_path) as fp:
+                timings = json.load(fp)
+        runs[seed] = {"out": folder, "results": results, "timings": timings}
+    if missing:
+        raise RefusedError(f"no finished run: {', '.join(missing)}")
+    for seed, data in runs.items():
+        run = data["results"]["run"]
+        if (run["preset"], run["subgoals"], run["seed"]) != (preset, subgoals, seed):
+            raise RefusedError(f"{data['out']} holds the run {run}, not {preset} / "
+                               f"{subgoals} / seed {seed}")  # fmt: skip
+    return runs
+
+
 def one_preset(runs: dict[int, dict], allow: bool) -> dict:
     """The preset in full that every run recorded: runs under different budgets are
     refused (unless `allow`, and then the first seed's is returned)."""
@@ -72,11 +107,19 @@ def one_preset(runs: dict[int, dict], allow: bool) -> dict:
     return first
 
 
+def run_wall_s(timings: dict) -> float:
+    """The run's wall time: its stages' (and the dataset's) walls summed, each from the
+    call that finished it, so that a resumed run counts every stage once; a timings file
+    without per-stage walls gives its call's total."""
+    stages = [v for k, v in timings.items() if isinstance(v, float) and k != "total_this_call"]
+    return sum(stages) if stages else float(timings.get("total_this_call") or 0.0)
+
+
 def seed_figures(data: dict) -> dict:
     """The figures of one seed's run that the table reads (None where the run lacks one)."""
     stages = data["results"]["stages"]
     sets = _get(stages, "evaluation", "sets") or {}
-    row = {"wall_min": (_get(data, "timings", "total_this_call") or 0.0) / 60}
+    row = {"wall_min": run_wall_s(data.get("timings") or {}) / 60}
     for name in SETS:
         ours, random = sets.get(name, {}), sets.get(name, {}).get("random_agent", {})
         row[name] = {
@@ -244,7 +287,8 @@ def table(preset, subgoals, rows, summary, tests, goals, commits, meta) -> str:
         lines.append(f"| {goal['target']} | {measured} | {'yes' if goal['met'] else '**no**'} |")
     lines += ["", "Std is the sample std (ddof = 1) over the seeds, n the number of seeds. "
               "The manager CEM's sign test is exact and two-sided over the held-out games "
-              "whose outcome differs.", "", common.commits_line(commits), "",
+              "whose outcome differs. Wall: the run's stages' walls summed, each from the call "
+              "that finished it.", "", common.commits_line(commits), "",
               common.provenance_line(meta)]  # fmt: skip
     return "\n".join(lines) + "\n"
 
@@ -256,11 +300,21 @@ def main(argv=None) -> int:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--results", default=RESULTS, help="where the run files are read and "
                         "the table written (default: experiments/results)")  # fmt: skip
+    parser.add_argument(
+        "--root",
+        default=None,
+        help="read the runs of this experiment root "
+        "(<root>/<preset>/seed<k>/<subgoals>/) instead of the run files",
+    )
+    parser.add_argument("--tag", default="", help="suffix of the written file's name")
     common.add_mixed_commits_flag(parser)
     args = parser.parse_args(argv)
     started, began = common.now(), time.perf_counter()
     try:
-        runs = load_runs(args.results, args.preset, args.subgoals, args.seeds)
+        if args.root is None:
+            runs = load_runs(args.results, args.preset, args.subgoals, args.seeds)
+        else:
+            runs = load_root_runs(args.root, args.preset, args.subgoals, args.seeds)
         commits = common.check_commits(
             {f"seed {s}": common.made_by(_get(d, "results", "provenance"))
              for s, d in runs.items()}, args.allow_mixed_commits)  # fmt: skip
@@ -274,10 +328,12 @@ def main(argv=None) -> int:
     goals = targets(rows, summary)
     meta = common.provenance(argv, started, began) | {"preset_full": preset_full}
     data = {**meta, "preset": args.preset, "subgoals": args.subgoals, "seeds": sorted(rows),
+            "root": args.root,
             "per_seed": rows, "summary": summary, "beats_random": tests, "targets": goals,
             **commits}  # fmt: skip
     text = table(args.preset, args.subgoals, rows, summary, tests, goals, commits, meta)
-    common.write_results(f"seeds_{args.preset}_{args.subgoals}", data, text, args.results)
+    stem = f"seeds_{args.preset}_{args.subgoals}" + (f"_{args.tag}" if args.tag else "")
+    common.write_results(stem, data, text, args.results)
     return 0
 
 

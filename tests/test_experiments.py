@@ -1097,6 +1097,36 @@ def test_seeds_table_gives_the_sample_std_and_judges_each_target(tmp_path):
     assert "| mean ± std (n=2) | 0.550 ± 0.071 |" in md and "not tested" in md
 
 
+def test_seeds_table_reads_an_experiment_root_with_its_per_game_outcomes(tmp_path):
+    """`--root`: the runs of an experiment root (table1.py's layout, or its archive), with
+    the per-game outcomes the run files lack, so that "beats the random agent" is tested;
+    the wall is the stages' walls summed (a resumed run's last call skipped them)."""
+    root, results = tmp_path / "root", tmp_path / "results"
+    results.mkdir()
+    for seed, test in ((0, 0.6), (1, 0.5)):
+        _seed_run_file(results, seed, test, 0.7, 0.0)
+        data = json.loads(open(seeds.run_file(str(results), "cpu", "llm", seed)).read())
+        folder = root / "cpu" / f"seed{seed}" / "llm"
+        (folder / "evaluation").mkdir(parents=True)
+        (folder / RESULTS_FILE).write_text(json.dumps(data["results"]))
+        (folder / "timings.json").write_text(json.dumps(
+            {"autoencoder": 600.0, "manager_cem": 1200.0 + 60 * seed, "total_this_call": 5.0,
+             "devices": 1, "skipped": ["autoencoder", "manager_cem"]}))  # fmt: skip
+        for name, rate in (("test", test), ("adapt", 0.7)):
+            lines = [json.dumps({"success": c == "1"}) for c in _solved(rate)]
+            (folder / "evaluation" / f"{name}_games.jsonl").write_text("\n".join(lines) + "\n")
+    argv = ["--seeds", "0", "1", "--root", str(root), "--results", str(results), "--tag", "x"]
+    assert seeds.main(argv) == 0
+    data = json.loads((results / "seeds_cpu_llm_x.json").read_text())
+    assert data["root"] == str(root) and data["seeds"] == [0, 1]
+    assert data["summary"]["wall_min"]["values"] == [30.0, 31.0]
+    assert data["summary"]["test"]["success"]["mean"] == pytest.approx(0.55)
+    for name in ("test", "adapt"):  # 0.5-0.7 against the random agent's 0.2, per game
+        assert data["beats_random"][name] is not None
+        assert data["beats_random"][name]["p_one_sided"] < 0.01
+    assert seeds.main([*argv[:1], "0", "1", "2", *argv[3:]]) == 2  # seed 2 is not there
+
+
 def test_seeds_table_refuses_mixed_commits_other_presets_and_missing_seeds(tmp_path, capsys):
     _seed_run_file(tmp_path, 0, 0.6, 0.7, 0.0)
     _seed_run_file(tmp_path, 1, 0.6, 0.7, 0.0, made_by={"commit": "beef" * 10, "dirty": False})
