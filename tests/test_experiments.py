@@ -1127,6 +1127,36 @@ def test_seeds_table_reads_an_experiment_root_with_its_per_game_outcomes(tmp_pat
     assert seeds.main([*argv[:1], "0", "1", "2", *argv[3:]]) == 2  # seed 2 is not there
 
 
+def test_variant_run_waits_for_the_shared_stages_then_runs_as_variant_run_does(
+    tmp_path, monkeypatch
+):
+    import threading
+
+    import variant_run
+
+    from scope_jax.pipeline import run as run_module
+
+    calls = []
+    monkeypatch.setattr(run_module, "run_pipeline", lambda *a, **k: calls.append((a, k)) or {})
+    base = tmp_path / "cpu" / "seed2" / "llm"
+    with pytest.raises(TimeoutError, match="no ewm/result.json"):
+        variant_run.run_variant(str(tmp_path), "cpu", 2, "hand", poll_s=0.01, timeout_s=0.05)
+    assert calls == []  # nothing ran before the shared stages were there
+
+    def finish_shared():
+        (base / "ewm").mkdir(parents=True)
+        (base / "ewm" / "result.json").write_text("{}")
+
+    threading.Timer(0.1, finish_shared).start()
+    variant_run.run_variant(str(tmp_path), "cpu", 2, "hand", poll_s=0.01, timeout_s=5)
+    ((args, kwargs),) = calls
+    assert args == ("cpu", str(tmp_path / "cpu" / "seed2" / "hand"), 2, "hand")
+    assert kwargs["share_from"] == str(base) and kwargs["resume"] is True
+    assert kwargs["dataset_subgoals"] == common.DATASET_SUBGOALS
+    variant_run.run_variant(str(tmp_path), "cpu", 2, "llm", poll_s=0.01, timeout_s=0.05)
+    assert calls[1][1]["share_from"] is None  # the llm run makes them itself
+
+
 def test_seeds_table_refuses_mixed_commits_other_presets_and_missing_seeds(tmp_path, capsys):
     _seed_run_file(tmp_path, 0, 0.6, 0.7, 0.0)
     _seed_run_file(tmp_path, 1, 0.6, 0.7, 0.0, made_by={"commit": "beef" * 10, "dirty": False})
