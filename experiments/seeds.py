@@ -56,11 +56,18 @@ def load_runs(results: str, preset: str, subgoals: str, seeds) -> dict[int, dict
                          f"{subgoals} --seed {s}" for s in seeds
                          if run_file(results, preset, subgoals, s) in missing)  # fmt: skip
         raise RefusedError(f"no result file for: {', '.join(missing)} (made by: {made})")
+    return _checked_identity(runs, preset, subgoals,
+                             lambda seed: run_file(results, preset, subgoals, seed))  # fmt: skip
+
+
+def _checked_identity(runs: dict[int, dict], preset: str, subgoals: str, where) -> dict:
+    """`runs`, once each seed's run is the preset, decomposition and seed asked for
+    (`where(seed)` names the file in the refusal)."""
     for seed, data in runs.items():
         run = data["results"]["run"]
         if (run["preset"], run["subgoals"], run["seed"]) != (preset, subgoals, seed):
-            raise RefusedError(f"{run_file(results, preset, subgoals, seed)} holds the run "
-                               f"{run}, not {preset} / {subgoals} / seed {seed}")  # fmt: skip
+            raise RefusedError(f"{where(seed)} holds the run {run}, not {preset} / "
+                               f"{subgoals} / seed {seed}")  # fmt: skip
     return runs
 
 
@@ -86,12 +93,7 @@ def load_root_runs(root: str, preset: str, subgoals: str, seeds) -> dict[int, di
         runs[seed] = {"out": folder, "results": results, "timings": timings}
     if missing:
         raise RefusedError(f"no finished run: {', '.join(missing)}")
-    for seed, data in runs.items():
-        run = data["results"]["run"]
-        if (run["preset"], run["subgoals"], run["seed"]) != (preset, subgoals, seed):
-            raise RefusedError(f"{data['out']} holds the run {run}, not {preset} / "
-                               f"{subgoals} / seed {seed}")  # fmt: skip
-    return runs
+    return _checked_identity(runs, preset, subgoals, lambda seed: runs[seed]["out"])
 
 
 def one_preset(runs: dict[int, dict], allow: bool) -> dict:
