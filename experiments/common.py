@@ -89,11 +89,18 @@ def made_in_folder(root: str, preset: str, seed: int, variant: str) -> str:
 def variant_run(root: str, preset: str, seed: int, variant: str, progress: bool = True,
                 resume: bool = True) -> dict:  # fmt: skip
     """The finished pipeline run of one decomposition (trained here unless already done)."""
+    if variant != BASE_VARIANT:
+        variant_run(root, preset, seed, BASE_VARIANT, progress, resume)
+    return variant_pipeline(root, preset, seed, variant, progress, resume)
+
+
+def variant_pipeline(root: str, preset: str, seed: int, variant: str, progress: bool = True,
+                     resume: bool = True) -> dict:  # fmt: skip
+    """The pipeline call of one decomposition's run: every dataset decomposition, and a
+    variant other than the base linking the base run's shared stages (which must exist)."""
     from scope_jax.pipeline.run import run_pipeline
 
     base = run_folder(root, preset, seed, BASE_VARIANT)
-    if variant != BASE_VARIANT:
-        variant_run(root, preset, seed, BASE_VARIANT, progress, resume)
     return run_pipeline(
         preset, run_folder(root, preset, seed, variant), seed, variant, resume=resume,
         progress=progress, dataset_subgoals=DATASET_SUBGOALS,

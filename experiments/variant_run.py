@@ -8,9 +8,8 @@ finishing the whole `llm` run first, so that two cores run two variants at once.
 
 The `llm` run makes the shared stages first (about 20 min of one core at the cpu preset);
 the waiting variant then links them (`run.link_shared`) and trains the rest.  The run is
-the same `run_pipeline` call as `common.variant_run`'s (the same preset, seed, variant,
-dataset decompositions and shared stages), so its files are the same as the sequential
-scripts'; `table1.py --no-train` then tabulates them.
+the same pipeline call as `common.variant_run`'s (`common.variant_pipeline`), so its files
+are the same as the sequential scripts'; `table1.py --no-train` then tabulates them.
 """
 
 from __future__ import annotations
@@ -39,16 +38,10 @@ def wait_for_shared(base: str, poll_s: float = 30.0, timeout_s: float | None = N
 
 def run_variant(root: str, preset: str, seed: int, variant: str, progress: bool = True,
                 poll_s: float = 30.0, timeout_s: float | None = None) -> dict:  # fmt: skip
-    from scope_jax.pipeline.run import run_pipeline
-
-    base = common.run_folder(root, preset, seed, common.BASE_VARIANT)
     if variant != common.BASE_VARIANT:
-        wait_for_shared(base, poll_s, timeout_s)
-    return run_pipeline(
-        preset, common.run_folder(root, preset, seed, variant), seed, variant, resume=True,
-        progress=progress, dataset_subgoals=common.DATASET_SUBGOALS,
-        share_from=None if variant == common.BASE_VARIANT else base,
-    )  # fmt: skip
+        wait_for_shared(common.run_folder(root, preset, seed, common.BASE_VARIANT), poll_s,
+                        timeout_s)  # fmt: skip
+    return common.variant_pipeline(root, preset, seed, variant, progress)
 
 
 def main(argv=None) -> int:
