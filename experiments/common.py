@@ -163,23 +163,6 @@ def load_agent(folder: str, games: int, manager_stage: str = "manager") -> Loade
                        ctx=ctx)  # fmt: skip
 
 
-def stage_inputs(folder: str, stage) -> tuple:
-    """(run, ctx, inputs) of the finished run in `folder` for a stage module (e.g.
-    `scope_jax.pipeline.manager_cem`): the loaded run, the stage context of its own seed and
-    the outputs of the stages it needs, loaded as the stage loaded them (nothing retrained:
-    `run_stages` loads finished stages)."""
-    from scope_jax.pipeline.graph import Context
-    from scope_jax.pipeline.stages import run_stages
-    from scope_jax.pipeline.trained import load_run
-
-    run = load_run(folder)
-    seed = run.identity["seed"]
-    loaded = run_stages(run.config, run.dataset, run.folder, seed, run.budget,
-                        stage.STAGE.needs, progress=False)  # fmt: skip
-    inputs = {name: loaded[name].outputs for name in stage.STAGE.needs}
-    return run, Context(run.config, run.dataset, run.folder, seed, progress=False), inputs
-
-
 def provenance(argv, started: str, began: float, preset: str | None = None) -> dict:
     """What a result file records of its making: the command, the date it started, the wall
     time, the machine, the commit and tree state of the tabulating code when the script

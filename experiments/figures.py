@@ -133,8 +133,9 @@ def manager_checkpoint_points(folder: str, compute: bool = True) -> list[dict] |
     if not compute or not _has_checkpoints(folder, "manager_cem"):
         return None
     from scope_jax.pipeline import manager_cem
+    from scope_jax.pipeline.trained import stage_inputs
 
-    run, ctx, inputs = common.stage_inputs(folder, manager_cem)
+    run, ctx, inputs = stage_inputs(folder, manager_cem)
     points = manager_cem.checkpoint_success(ctx, inputs, run.budget)
     stage = _result(folder, manager_cem.NAME)
     for point, measured in ((points[0], "heldout_true_env_before"),

@@ -122,9 +122,10 @@ def main(argv=None) -> int:
     if not os.path.exists(os.path.join(args.run, "manager_cem", "result.json")):
         parser.error(f"{args.run} holds no run with a finished manager_cem stage")
     from scope_jax.pipeline import manager_cem
+    from scope_jax.pipeline.trained import stage_inputs
 
     started, began = common.now(), time.perf_counter()
-    run, ctx, inputs = common.stage_inputs(args.run, manager_cem)
+    run, ctx, inputs = stage_inputs(args.run, manager_cem)
     variants = {name: VARIANTS[name][1] for name in args.variants}
     measured = manager_cem.world_model_variants(ctx, inputs, run.budget, variants)
     true_env = measured.pop("true_env")

@@ -125,28 +125,14 @@ def test_the_cached_state_latent_is_the_encoders(smoke_stages):
     np.testing.assert_allclose(cache["latents"][cache["train__state_id"][:8]], fresh, atol=1e-5)
 
 
-def _manager_cem_inputs(folder):
-    """(run, ctx, inputs) of the finished run in `folder` for the manager CEM stage, loaded
-    as the stage loads them (nothing retrained)."""
-    from scope_jax.pipeline import manager_cem
-    from scope_jax.pipeline.graph import Context
-    from scope_jax.pipeline.trained import load_run
-
-    run = load_run(folder)
-    seed = run.identity["seed"]
-    loaded = S.run_stages(run.config, run.dataset, folder, seed, run.budget,
-                          manager_cem.STAGE.needs, progress=False)  # fmt: skip
-    inputs = {name: loaded[name].outputs for name in manager_cem.STAGE.needs}
-    return run, Context(run.config, run.dataset, folder, seed, progress=False), inputs
-
-
 def test_the_managers_checkpoints_measure_as_the_stage_measured_before_and_after(smoke_run):
     """`manager_cem.checkpoint_success` (Fig. 4's points) on the smoke run: iteration 0 is
     the stage's own "before" and the last checkpoint its "after", figure for figure and game
     for game, so the points between are measured as the stage measures."""
     from scope_jax.pipeline import manager_cem
+    from scope_jax.pipeline.trained import stage_inputs
 
-    run, ctx, inputs = _manager_cem_inputs(smoke_run)
+    run, ctx, inputs = stage_inputs(smoke_run, manager_cem)
     points = manager_cem.checkpoint_success(ctx, inputs, run.budget)
     with open(os.path.join(smoke_run, manager_cem.NAME, RESULT)) as fp:
         metrics = json.load(fp)["metrics"]
@@ -167,8 +153,9 @@ def test_the_world_model_variants_start_from_the_stages_own_before_figures(smoke
     its true env and its MWM without changed options are the stage's own "before" figures
     game for game, and each variant runs the options it names."""
     from scope_jax.pipeline import manager_cem
+    from scope_jax.pipeline.trained import stage_inputs
 
-    run, ctx, inputs = _manager_cem_inputs(smoke_run)
+    run, ctx, inputs = stage_inputs(smoke_run, manager_cem)
     variants = {"preset": {}, "no-revert": {"revert_unreached": False},
                 "true-env-rules": {"world_model": "true_env"}}  # fmt: skip
     out = manager_cem.world_model_variants(ctx, inputs, run.budget, variants)

@@ -138,3 +138,18 @@ def stage_outputs(run: TrainedRun, name: str):
         progress=False,
     )
     return results[name].outputs
+
+
+def stage_inputs(folder: str, stage) -> tuple:
+    """(run, ctx, inputs) of the finished run in `folder` for a stage module (e.g.
+    `scope_jax.pipeline.manager_cem`): the loaded run, the stage context of its own seed and
+    the outputs of the stages it needs, loaded as the stage loaded them (nothing retrained:
+    `run_stages` loads finished stages)."""
+    from scope_jax.pipeline.graph import Context
+
+    run = load_run(folder)
+    seed = run.identity["seed"]
+    loaded = run_stages(run.config, run.dataset, run.folder, seed, run.budget,
+                        stage.STAGE.needs, progress=False)  # fmt: skip
+    inputs = {name: loaded[name].outputs for name in stage.STAGE.needs}
+    return run, Context(run.config, run.dataset, run.folder, seed, progress=False), inputs
