@@ -703,6 +703,45 @@ def test_success_by_plan_length_buckets():
         success_by_plan_length([1, 0], [3])
 
 
+def test_planner_steps_per_subgoal_counts_only_the_planners_actions_since_the_last_reached():
+    """A subgoal spans the planner's actions from the last reached boundary to its own: the
+    injected action is not counted, a subgoal held when the previous one is reached spans
+    0, one never reached spans 0 and the next one starts from the last reached boundary."""
+    from scope_jax.evaluation.reports import planner_steps_per_subgoal
+
+    injected = np.zeros((2, 12), bool)
+    injected[0, 1] = True  # demo 0: action 1 is a random one
+    length = [6, 10]
+    boundaries = [[3, 3, -1, 6], [10, -1, -1, -1]]
+    exists = [[True] * 4, [True, False, False, False]]
+    plan, segments = planner_steps_per_subgoal(injected, length, boundaries, exists)
+    assert plan.tolist() == [5, 10]
+    assert segments.tolist() == [[2, 0, 0, 3], [10, 0, 0, 0]]
+
+
+def test_subgoal_fit_and_budget_use_by_plan_length():
+    """The fit: a demo with more subgoals than the manager's proposals is over budget, one
+    with a subgoal longer than an employee episode is too long. The use: a failed game that
+    made and reached every allowed proposal spent the budget; one that stopped short or
+    left a proposal unreached did not."""
+    from scope_jax.evaluation.reports import budget_use, subgoal_fit
+
+    fit = subgoal_fit([5, 10], [[2, 0, 0, 3], [10, 0, 0, 0]], [4, 1], rollout_steps=8,
+                      subgoal_budget=3)  # fmt: skip
+    assert fit["5-8"] == {"demos": 1, "subgoals": 4.0, "over_budget": 1.0, "too_long": 0.0,
+                          "longest": 3.0}  # fmt: skip
+    assert fit["9-16"] == {"demos": 1, "subgoals": 1.0, "over_budget": 0.0, "too_long": 1.0,
+                           "longest": 10.0}  # fmt: skip
+    assert fit["3-4"]["demos"] == 0 and fit["3-4"]["too_long"] is None
+    use = budget_use(success=[1, 0, 0, 0], subgoals=[2, 10, 10, 4], reached=[2, 10, 3, 4],
+                     plan_length=[3, 5, 6, 17], subgoal_budget=10)  # fmt: skip
+    assert use["3-4"] == {"games": 1, "success": 1.0, "failed": 0, "budget_spent": None,
+                          "reached": None}  # fmt: skip
+    assert use["5-8"] == {"games": 2, "success": 0.0, "failed": 2, "budget_spent": 0.5,
+                          "reached": 6.5}  # fmt: skip
+    assert use["17+"]["budget_spent"] == 0.0 and use["17+"]["reached"] == 4.0
+
+
 def test_goal_coverage_splits_by_goal_seen_in_train_and_counts_distinct_instances():
     """Games of a goal the train goals lack are "unseen"; an instance is the goal with its
     set of commands (slot order and padding ignored), and the instance-weighted success

@@ -13,7 +13,11 @@ agent's evaluation (SCOPE, its ablations, the random agent) and to hand-made tra
   made, or repeated (the same text as an earlier parsed proposal of the same game);
 * `goal_coverage`: success on games whose goal the training data has or lacks, and over
   distinct task instances (a split by task instance puts a goal with a single instance
-  whole into one split, ~50 copies of one task).
+  whole into one split, ~50 copies of one task);
+* `planner_steps_per_subgoal` / `subgoal_fit`: whether a decomposition's true subgoals fit
+  the agent's budget (a subgoal within one employee episode's steps, a game within the
+  manager's proposals), per plan-length bucket of the demonstrations;
+* `budget_use`: how the agent's failed games spent the manager's proposals.
 """
 
 from __future__ import annotations
@@ -109,6 +113,88 @@ def proposal_report(trace) -> dict:
     for name, mask in proposal_flags(trace).items():
         out[name] = int(mask.sum())
         out[f"{name}_share"] = _rate(mask.sum(), proposals)
+    return out
+
+
+def _bucket_masks(length, buckets=PLAN_BUCKETS):
+    """{bucket name: [N] mask} of the plan lengths in each bucket (the last unbounded)."""
+    length = np.asarray(length).reshape(-1)
+    return {bucket_name(low, high): (length >= low) & (length <= (np.inf if high is None
+                                                                  else high))
+            for low, high in buckets}  # fmt: skip
+
+
+def planner_steps_per_subgoal(injected, length, boundaries, exists):
+    """([S] planner steps, [S, K] planner steps of each true subgoal) of S demonstrations.
+
+    `injected` [S, T] marks the random actions the data pipeline mixes into a demonstration,
+    `length` [S] its steps; `boundaries` [S, K] the paper's i_k (the state index, i.e. the
+    count of actions taken, at which subgoal k is first held; -1: never reached) and
+    `exists` [S, K] the subgoal slots in use (`SubgoalSet.padded`). Subgoal k spans the
+    actions from the last reached boundary before it (0 for the first) to i_k; only the
+    planner's actions count, as the employee needs those and not the injected ones. A
+    subgoal never reached, or already held when the previous one is, spans 0 steps."""
+    injected = np.asarray(injected).astype(bool)
+    length = np.asarray(length).reshape(-1).astype(np.int64)
+    boundaries = np.asarray(boundaries).astype(np.int64)
+    exists = np.asarray(exists).astype(bool)
+    s, t = injected.shape
+    planner = ~injected & (np.arange(t)[None, :] < length[:, None])
+    # before[b, i]: planner actions among the first i actions of demonstration b.
+    before = np.concatenate([np.zeros((s, 1), np.int64), np.cumsum(planner, axis=1)], axis=1)
+    reached = exists & (boundaries >= 0)
+    at = np.take_along_axis(before, np.clip(np.where(reached, boundaries, 0), 0, t), axis=1)
+    # The start of subgoal k: the count at the last reached boundary before it.
+    start = np.maximum.accumulate(np.where(reached, at, 0), axis=1)
+    start = np.concatenate([np.zeros((s, 1), np.int64), start[:, :-1]], axis=1)
+    return planner.sum(axis=1), np.where(reached, at - start, 0)
+
+
+def subgoal_fit(plan_steps, segments, n_subgoals, rollout_steps: int, subgoal_budget: int,
+                buckets=PLAN_BUCKETS) -> dict:  # fmt: skip
+    """{bucket: figures} of how one decomposition's true subgoals fit the agent's budget,
+    the demonstrations bucketed by their planner steps: "demos"; "subgoals" (mean per
+    demonstration); "over_budget" (share with more subgoals than the manager may propose);
+    "too_long" (share with a subgoal spanning more planner steps than one employee episode
+    takes); "longest" (mean over demonstrations of their longest subgoal's steps). From
+    `planner_steps_per_subgoal`'s output and the decomposition's [S] subgoal counts."""
+    segments = np.asarray(segments)
+    n_subgoals = np.asarray(n_subgoals).reshape(-1)
+    longest = segments.max(axis=1) if segments.shape[1] else np.zeros(len(n_subgoals), int)
+    out = {}
+    for name, mask in _bucket_masks(plan_steps, buckets).items():
+        demos = int(mask.sum())
+        out[name] = {
+            "demos": demos,
+            "subgoals": float(n_subgoals[mask].mean()) if demos else None,
+            "over_budget": _rate((n_subgoals[mask] > subgoal_budget).sum(), demos),
+            "too_long": _rate((longest[mask] > rollout_steps).sum(), demos),
+            "longest": float(longest[mask].mean()) if demos else None,
+        }
+    return out
+
+
+def budget_use(success, subgoals, reached, plan_length, subgoal_budget: int,
+               buckets=PLAN_BUCKETS) -> dict:  # fmt: skip
+    """{bucket: figures} of how an agent's games used the manager's proposals, per bucket of
+    the planner's plan length: "games", "success", "failed"; of the failed games, the share
+    that made every proposal the budget allows and reached every one ("budget_spent": the
+    manager ran out of proposals, not the employee of steps) and the mean number of
+    proposals they reached ("reached"). Per game: solved, proposals made, proposals
+    reached (the evaluation's per-game rows)."""
+    success = np.asarray(success).astype(bool).reshape(-1)
+    subgoals, reached = np.asarray(subgoals).reshape(-1), np.asarray(reached).reshape(-1)
+    spent = (subgoals >= subgoal_budget) & (reached == subgoals)
+    out = {}
+    for name, mask in _bucket_masks(plan_length, buckets).items():
+        failed = mask & ~success
+        out[name] = {
+            "games": int(mask.sum()),
+            "success": _rate(success[mask].sum(), mask.sum()),
+            "failed": int(failed.sum()),
+            "budget_spent": _rate(spent[failed].sum(), failed.sum()),
+            "reached": float(reached[failed].mean()) if failed.any() else None,
+        }
     return out
 
 
