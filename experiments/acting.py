@@ -32,13 +32,6 @@ VARIANTS = {
                          "budget)", {"resample_repeats": True}),
     "no-resample": ("the manager's proposals are never redrawn (not even unparseable or "
                     "already-held ones)", {"resample_proposals": False}),
-    # Budget probes (not the paper's acting; `subgoal_fit.py` says why to try them): does a
-    # decomposition lose its long plans to the budget rather than to the agent?
-    "proposals-20": ("the manager may propose 20 subgoals a game instead of 10 (a "
-                     "hand-engineered decomposition of a 17+ step plan has about 19)",
-                     {"subgoal_budget": 20}),
-    "steps-16": ("the employee takes up to 16 steps on each subgoal instead of 8 (most LLM "
-                 "subgoals of a 17+ step plan span more than 8)", {"rollout_steps": 16}),
 }  # fmt: skip
 
 
