@@ -257,6 +257,18 @@ def made_by(record) -> dict:
     return {"commit": record.get("commit"), "dirty": record.get("dirty")}
 
 
+def run_made_by(folder: str) -> dict:
+    """{commit, dirty} of the pipeline run in `folder` (its results.json's "provenance";
+    None for both when it records none)."""
+    from scope_jax.pipeline.run import RESULTS_FILE
+
+    path = os.path.join(folder, RESULTS_FILE)
+    if not os.path.exists(path):
+        return made_by(None)
+    with open(path) as fp:
+        return made_by(json.load(fp).get("provenance"))
+
+
 def commit_label(entry: dict) -> str:
     if not entry.get("commit"):
         return UNKNOWN_COMMIT

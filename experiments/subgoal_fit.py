@@ -28,7 +28,6 @@ Writes `experiments/results/subgoal_fit_<preset>[_<tag>].{json,md}`.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -85,16 +84,6 @@ def test_plan_lengths(dataset, preset: str, seed: int):
     return plan_lengths(world, task), [book.items[int(g)] for g in np.asarray(task.goal)]
 
 
-def run_made_by(folder: str) -> dict:
-    from scope_jax.pipeline.run import RESULTS_FILE
-
-    path = os.path.join(folder, RESULTS_FILE)
-    if not os.path.exists(path):
-        return common.made_by(None)
-    with open(path) as fp:
-        return common.made_by(json.load(fp).get("provenance"))
-
-
 def agents_use(outcomes: str, preset: str, seed: int, variants, lengths, goals,
                subgoal_budget: int) -> tuple[dict, dict, list[str]]:  # fmt: skip
     """({variant: reports.budget_use}, {folder: made_by}, variants without outcomes)."""
@@ -113,7 +102,7 @@ def agents_use(outcomes: str, preset: str, seed: int, variants, lengths, goals,
                              "from the seed's dataset (another split or dataset)")  # fmt: skip
         use[variant] = budget_use(games.success, games.subgoals, games.reached, lengths,
                                   subgoal_budget)  # fmt: skip
-        made[folder] = run_made_by(folder)
+        made[folder] = common.run_made_by(folder)
     return use, made, missing
 
 

@@ -1433,3 +1433,25 @@ def test_compare_runs_tests_two_runs_on_the_same_games_and_refuses_others(tmp_pa
     argv = ["--a", str(a), "--b", str(b), "--set", "test", "--results", str(results)]
     assert compare_runs.main(argv) == 2
     assert "test_games.jsonl not found" in capsys.readouterr().err
+
+
+def test_budget_probe_reads_budgets_as_proposals_by_steps_and_names_a_bad_one():
+    import argparse
+
+    import budget_probe
+
+    assert budget_probe.parse_budget("20x8") == (20, 8)
+    assert budget_probe.budget_name((10, 16)) == "10x16"
+    with pytest.raises(argparse.ArgumentTypeError, match="PxS.*'20'"):
+        budget_probe.parse_budget("20")
+    with pytest.raises(argparse.ArgumentTypeError, match="'0x8'"):
+        budget_probe.parse_budget("0x8")
+
+
+def test_subgoal_fit_averages_seeds_and_leaves_out_empty_buckets():
+    import subgoal_fit
+
+    per_seed = [{"3-4": {"x": 0.5}, "17+": {"x": None}}, {"3-4": {"x": 1.0}, "17+": {"x": 0.2}}]
+    out = subgoal_fit.mean_over_seeds(per_seed, ("x",))
+    assert out["3-4"]["x"]["mean"] == 0.75 and out["3-4"]["x"]["n"] == 2
+    assert out["17+"]["x"]["values"] == [0.2] and out["17+"]["x"]["std"] is None
