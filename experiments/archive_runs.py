@@ -19,8 +19,10 @@ kept (`<to>/<preset>/seed<k>/<variant>/...`), so `<to>` serves as those scripts'
 
 Only finished runs (a `results.json`) are kept, and only what the run folder itself holds:
 linked stages (a variant's shared dataset, autoencoder and EWM are links to the `llm` run's)
-are kept once, where they are real.  Datasets (`data/`), checkpoints and the latent cache
-are left out, as is any file over `--max-mb`.  Archiving again adds what is new; a file
+are kept once, where they are real, except where the run they link into is unfinished (an
+`llm` run stopped once its shared stages were done): those are kept with the variant.
+Datasets (`data/`), checkpoints and the latent cache are left out, as is any file over
+`--max-mb`.  Archiving again adds what is new; a file
 that would replace an archived one with other contents is refused (exit 2, naming it), so
 an archive never mixes two runs of one seed and variant.  `<to>/archive.json` lists every
 file with its SHA-256, the commit and tree state of each run, and where it was copied from.
@@ -76,6 +78,24 @@ def kept_files(folder: str, max_bytes: int) -> tuple[list[str], list[str]]:
     return kept, left
 
 
+def links_to_unfinished_runs(folder: str) -> list[str]:
+    """The linked stages of a run folder (a variant's shared autoencoder, EWM, ...) whose
+    link points into a run that has no `results.json`: an `llm` run stopped once its shared
+    stages were done. Those stages are archived with the variant that used them, since no
+    finished run will archive them where they are real (datasets are still left out)."""
+    from scope_jax.pipeline.run import RESULTS_FILE
+
+    out = []
+    for name in sorted(os.listdir(folder)):
+        path = os.path.join(folder, name)
+        if name in SKIPPED_DIRS or not (os.path.islink(path) and os.path.isdir(path)):
+            continue
+        owner = os.path.dirname(os.path.realpath(path))
+        if not os.path.isfile(os.path.join(owner, RESULTS_FILE)):
+            out.append(name)
+    return out
+
+
 def finished_runs(root: str, preset: str, seed: int) -> list[str]:
     """The variant folders of one seed that hold a finished run (`results.json`)."""
     from scope_jax.pipeline.run import RESULTS_FILE
@@ -118,6 +138,10 @@ def planned_copies(root: str, preset: str, seeds, to: str, max_bytes: int) -> di
             folder = common.run_folder(root, preset, seed, variant)
             target = common.run_folder(to, preset, seed, variant)
             kept, left = kept_files(folder, max_bytes)
+            for stage in links_to_unfinished_runs(folder):
+                linked, big = kept_files(os.path.join(folder, stage), max_bytes)
+                kept += [os.path.join(stage, r) for r in linked]
+                left += [os.path.join(stage, r) for r in big]
             plan["pairs"] += [(os.path.join(folder, r), os.path.join(target, r)) for r in kept]
             plan["left_out"] += [os.path.join(folder, r) for r in left]
             with open(os.path.join(folder, RESULTS_FILE)) as fp:

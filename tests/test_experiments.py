@@ -1455,3 +1455,31 @@ def test_subgoal_fit_averages_seeds_and_leaves_out_empty_buckets():
     out = subgoal_fit.mean_over_seeds(per_seed, ("x",))
     assert out["3-4"]["x"]["mean"] == 0.75 and out["3-4"]["x"]["n"] == 2
     assert out["17+"]["x"]["values"] == [0.2] and out["17+"]["x"]["std"] is None
+
+
+def test_an_archive_keeps_a_variants_shared_stages_where_they_link_into_an_unfinished_run(
+    tmp_path,
+):
+    """A variant whose autoencoder links into an `llm` run that was stopped after its shared
+    stages gets that stage archived with it (nothing else would archive it); a link into a
+    finished run is still left to that run's own copy, and datasets are never kept."""
+    root = tmp_path / "runs"
+    llm = common.run_folder(str(root), "smoke", 0, "llm")
+    hand = common.run_folder(str(root), "smoke", 0, "hand")
+    for stage in ("autoencoder", "data"):
+        os.makedirs(os.path.join(llm, stage))
+        with open(os.path.join(llm, stage, "result.json"), "w") as fp:
+            fp.write("{}")
+    os.makedirs(os.path.join(hand, "evaluation"))
+    for stage in ("autoencoder", "data"):
+        os.symlink(os.path.join(llm, stage), os.path.join(hand, stage))
+    with open(os.path.join(hand, RESULTS_FILE), "w") as fp:
+        json.dump({"provenance": CLEAN}, fp)
+    assert archive_runs.links_to_unfinished_runs(hand) == ["autoencoder"]
+    plan = archive_runs.planned_copies(str(root), "smoke", [0], str(tmp_path / "a"), 10**6)
+    targets = {os.path.relpath(t, tmp_path / "a") for _, t in plan["pairs"]}
+    assert os.path.join("smoke", "seed0", "hand", "autoencoder", "result.json") in targets
+    assert not any("data" in t.split(os.sep) or "llm" in t.split(os.sep) for t in targets)
+    with open(os.path.join(llm, RESULTS_FILE), "w") as fp:  # the llm run finished after all
+        json.dump({"provenance": CLEAN}, fp)
+    assert archive_runs.links_to_unfinished_runs(hand) == []
