@@ -1,6 +1,11 @@
 """Where a result came from: the git commit of the code (and whether its tree was dirty),
-the package versions, the Python version.  Every results file records it, so that a figure
-can be traced to the code that made it."""
+the package versions, the Python version and the CPU.  Every results file records it, so
+that a figure can be traced to the code that made it.
+
+The CPU is there because XLA compiles for the host's instruction set: the same commit, key
+and dataset train to other floats on another CPU model (measured: an autoencoder retrained
+on an Intel Xeon differs from the same run made on an AMD EPYC from its first epoch), so
+"same key, same numbers, bit for bit" holds per CPU model, not across machines."""
 
 from __future__ import annotations
 
@@ -50,7 +55,21 @@ def package_versions() -> dict:
     return versions
 
 
+@functools.lru_cache(maxsize=1)
+def cpu_model() -> str:
+    """The host CPU's model name (`/proc/cpuinfo`; `platform.processor()` elsewhere)."""
+    try:
+        with open("/proc/cpuinfo") as fp:
+            for line in fp:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def provenance() -> dict:
-    """The code version, package versions and Python version (no time: results files that
-    must be identical run to run can hold it)."""
-    return {**code_version(), "packages": package_versions(), "python": platform.python_version()}
+    """The code version, package versions, Python version and CPU model (no time: results
+    files that must be identical run to run can hold it)."""
+    return {**code_version(), "packages": package_versions(), "python": platform.python_version(),
+            "cpu": cpu_model()}  # fmt: skip

@@ -68,7 +68,8 @@ def test_every_stage_finishes_and_the_run_writes_its_results(finished, capsys):
     assert "task instance counted once, test split" in table
     # What made the run: the preset in full and the code's version.
     assert results["preset"]["name"] == "smoke" and results["preset"]["budget"]["sampled_retry"]
-    assert set(results["provenance"]) >= {"commit", "dirty", "packages", "python"}
+    assert set(results["provenance"]) >= {"commit", "dirty", "packages", "python", "cpu"}
+    assert isinstance(results["provenance"]["cpu"], str) and results["provenance"]["cpu"]
 
 
 def test_rerun_skips_every_stage_and_gives_the_same_results(finished):
