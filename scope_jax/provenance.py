@@ -3,9 +3,11 @@ the package versions, the Python version and the CPU.  Every results file record
 that a figure can be traced to the code that made it.
 
 The CPU is there because XLA compiles for the host's instruction set: the same commit, key
-and dataset train to other floats on another CPU model (measured: an autoencoder retrained
-on an Intel Xeon differs from the same run made on an AMD EPYC from its first epoch), so
-"same key, same numbers, bit for bit" holds per CPU model, not across machines."""
+and dataset can train to other floats on another machine (measured: an autoencoder
+retrained on an Intel Xeon differs from its first epoch from the same run made in an earlier
+session on another machine, whose CPU the run did not record; this workplace lends both
+Intel Xeon and AMD EPYC machines), so "same key, same numbers, bit for bit" is a promise
+per machine, and a figure must say which machine made it."""
 
 from __future__ import annotations
 
