@@ -13,9 +13,11 @@ stage's (its identity holds them), so a linked run (`acting.py`'s way) cannot ch
 them; here the trained agent is evaluated directly (`pipeline.trained.load_run`).
 
 `--min-plan` keeps only the test games whose planner plan has at least that many steps
-(the long plans the budget can bind on; fewer games, less time). The run's own budget is
-always played first and must repeat the evaluation stage's per-game outcomes on those
-games, or the script stops: otherwise a difference could be the subset, not the budget.
+(the long plans the budget can bind on; fewer games, less time), each game with its own key
+of the evaluation stage's batch (`evaluation.hierarchical.game_keys`). The run's own
+budget is always played first and must repeat the evaluation stage's per-game outcomes on
+those games, the agent's and the random agent's, or the script stops: otherwise a
+difference could be the subset, not the budget.
 Per budget: success (all kept games and by plan length) beside the random agent at the
 same budget, proposals made a game, how failed games spent their proposals
 (`reports.budget_use`), and an exact sign test against the run's own budget over the
@@ -27,6 +29,7 @@ Writes `experiments/results/budget_probe_<preset>_seed<k>[_<tag>].{json,md}`.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -58,33 +61,30 @@ def solved_string(success) -> str:
     return "".join("1" if s else "0" for s in success)
 
 
-def play(run, task, lengths, proposals: int, steps: int) -> dict:
-    """The run's agent and the random agent on `task` at one budget, with the evaluation
-    stage's key."""
+def play(run, task, lengths, game_keys, proposals: int, steps: int) -> dict:
+    """The run's agent and the random agent on `task` at one budget, each game with its key
+    in the evaluation stage's batch (`game_keys`)."""
     import numpy as np
 
-    from scope_jax import keys
     from scope_jax.evaluation.baselines import random_agent_success
     from scope_jax.evaluation.games import evaluate_games, game_rows
     from scope_jax.evaluation.reports import budget_use, success_by_plan_length
     from scope_jax.pipeline.budget import acting
-    from scope_jax.pipeline.evaluation import NAME
     from scope_jax.pipeline.setup import rollout_models, rollout_width
     from scope_jax.text.tokenizer import default_tokenizer
     from scope_jax.world.compiled import default_world
 
     world, tables = default_world(), default_tokenizer().tables
     models = rollout_models(run.config, rollout_width(run.config, task.commands))
-    key = keys.key_for(run.identity["seed"], NAME, keys.MEASURE)
     began = time.perf_counter()
-    summary, trace = evaluate_games(models, run.agent, world, tables, task, key, proposals,
+    summary, trace = evaluate_games(models, run.agent, world, tables, task, game_keys, proposals,
                                     steps, decomposition=run.budget.decomposition,
                                     **acting(run.budget))  # fmt: skip
     rows = game_rows(trace)
     success = np.array([r["success"] for r in rows], bool)
     subgoals = np.array([r["subgoals"] for r in rows])
     reached = np.array([r["subgoals_reached"] for r in rows])
-    random = random_agent_success(models, world, tables, task, key, proposals, steps, lengths)
+    random = random_agent_success(models, world, tables, task, game_keys, proposals, steps, lengths)
     return {
         "proposals": proposals,
         "employee_steps": steps,
@@ -181,9 +181,13 @@ def main(argv=None) -> int:
     recorded = common.read_games(args.run, "test")
     if recorded is None:
         parser.error(f"{args.run} has no evaluation/test_games.jsonl")
+    with open(os.path.join(args.run, "evaluation", "result.json")) as fp:
+        random_solved = json.load(fp)["metrics"]["sets"]["test"]["random_agent"]["solved"]
     keep = np.flatnonzero(lengths >= args.min_plan)
     if keep.size == 0:
         parser.error(f"no test game has a plan of {args.min_plan} steps or more")
+    # Each kept game keeps its key in the evaluation stage's batch of all the test games.
+    game_keys = jax.random.split(keys.key_for(seed, NAME, keys.MEASURE), lengths.size)[keep]
     task = jax.tree.map(lambda x: x[keep], task)
     lengths = lengths[keep]
     own = (b.subgoal_budget, b.rollout_steps)
@@ -191,16 +195,20 @@ def main(argv=None) -> int:
     rows = {}
     for proposals, steps in budgets:
         name = budget_name((proposals, steps))
-        rows[name] = play(run, task, lengths, proposals, steps)
+        rows[name] = play(run, task, lengths, game_keys, proposals, steps)
         if (proposals, steps) == own:
-            expected = solved_string(recorded.success[keep])
-            if rows[name]["solved"] != expected:
-                differ = sum(a != b for a, b in zip(rows[name]["solved"], expected, strict=True))
-                raise SystemExit(
-                    f"{args.run}: at its own budget {name} the agent does not repeat the "
-                    f"evaluation stage on the kept games ({differ} of {keep.size} differ): "
-                    "a subset changes the games' keys, so the probe would not be paired"
-                )
+            recorded_random = "".join(random_solved[i] for i in keep)
+            for who, got, expected in (
+                ("agent", rows[name]["solved"], solved_string(recorded.success[keep])),
+                ("random agent", rows[name]["random_solved"], recorded_random),
+            ):
+                if got != expected:
+                    differ = sum(a != b for a, b in zip(got, expected, strict=True))
+                    raise SystemExit(
+                        f"{args.run}: at its own budget {name} the {who} does not repeat the "
+                        f"evaluation stage on the kept games ({differ} of {keep.size} "
+                        "differ), so the probe would not be paired"
+                    )
         else:
             rows[name]["sign_test"] = manager_rl.sign_test(rows[budget_name(own)]["solved"],
                                                            rows[name]["solved"])  # fmt: skip

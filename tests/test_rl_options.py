@@ -199,6 +199,36 @@ def small(tokenizer, world):
     return models, agent, starts, task_starts, tokenizer.tables
 
 
+def test_a_subset_of_games_given_the_batchs_keys_plays_as_it_did_in_the_batch(small, world):
+    """Per-game keys (`hierarchical.game_keys`): the random agent on games 0 and 2 of a
+    batch, given the batch's keys at those games, plays them as in the batch; given one
+    key instead, the games get other draws."""
+    from scope_jax.evaluation.baselines import random_employee
+    from scope_jax.evaluation.games import as_task
+    from scope_jax.evaluation.hierarchical import game_keys, make_evaluate
+
+    models, _, _, task_starts, tables = small
+    tasks = as_task(jax.tree.map(lambda x: jnp.concatenate([x, x, x]), task_starts))
+    n = int(tasks.goal.shape[0])
+    proposals = jnp.zeros((n, 3, world.n_items), jnp.int32)
+    proposals = proposals.at[jnp.arange(n), :, tasks.goal].set(1)
+    run = jax.jit(make_evaluate(world, policies.fixed_sequence_manager(models, tables),
+                                random_employee(world, tables, models.length), 3, 4))  # fmt: skip
+    key = jax.random.key(3)
+    whole = run(key, tasks, proposals)
+    pick = np.array([0, n - 1])
+    part = lambda x: x[pick]  # noqa: E731
+    kept = run(jax.random.split(key, n)[pick], jax.tree.map(part, tasks), proposals[pick])
+    for name in ("employee_tokens", "steps", "invalid", "success"):
+        expected = np.asarray(getattr(whole, name))[pick]
+        np.testing.assert_array_equal(np.asarray(getattr(kept, name)), expected, err_msg=name)
+    other = run(key, jax.tree.map(part, tasks), proposals[pick])
+    assert not np.array_equal(np.asarray(other.employee_tokens),
+                              np.asarray(whole.employee_tokens)[pick])  # fmt: skip
+    with pytest.raises(ValueError, match="2 per-game keys for a batch of 3 games"):
+        game_keys(jax.random.split(key, 2), 3)
+
+
 def test_a_manager_episode_begins_with_the_start_inventory(small, world):
     models, agent, _, task_starts, tables = small
     config = cem.manager_cem(subgoal_budget=1, max_steps=1, exploration=0.0)

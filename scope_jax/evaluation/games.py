@@ -110,7 +110,9 @@ def evaluate_games(
     **acting,
 ):
     """(summary with timings, trace) of the agent on a batch of games: compiled ahead of
-    time (its own figure), then one timed batched run and a few timed single games."""
+    time (its own figure), then one timed batched run and a few timed single games. `key`:
+    one key, or one per game (`hierarchical.game_keys`: a subset of another batch's games
+    plays each game as it played there)."""
     evaluate = agent_evaluate(
         models, world, tables, subgoal_budget, employee_steps, decomposition, **acting
     )
@@ -122,10 +124,12 @@ def evaluate_games(
     trace = jax.block_until_ready(compiled(agent, key, task))
     batched_s = time.perf_counter() - t0
     one = lambda i: jax.tree.map(lambda x: x[i : i + 1], task)  # noqa: E731
-    single = evaluate.lower(agent, key, one(0)).compile()
+    # Per-game keys (`hierarchical.game_keys`) time each single game with its own key.
+    key_of = (lambda i: key) if key.ndim == 0 else (lambda i: key[i : i + 1])  # noqa: E731
+    single = evaluate.lower(agent, key_of(0), one(0)).compile()
     t0 = time.perf_counter()
     for i in range(min(single_games, n)):
-        jax.block_until_ready(single(agent, key, one(i)))
+        jax.block_until_ready(single(agent, key_of(i), one(i)))
     single_s = (time.perf_counter() - t0) / max(min(single_games, n), 1)
     summary = summarize(trace) | {
         "seconds_batched": batched_s,

@@ -43,7 +43,7 @@ def make_evaluate(world: World, manager, employee, budget: int = 10, employee_st
         )  # fmt: skip
 
     def evaluate(key, tasks: Task, proposals=None):
-        keys = jax.random.split(key, tasks.goal.shape[0])
+        keys = game_keys(key, tasks.goal.shape[0])
         if tasks.goal.shape[0] == 1:
             # One game runs unbatched, so a finished subgoal or game skips the rest of its
             # work (`lax.cond` only branches outside vmap).
@@ -53,6 +53,18 @@ def make_evaluate(world: World, manager, employee, budget: int = 10, employee_st
         return jax.vmap(one)(keys, tasks, proposals)
 
     return evaluate
+
+
+def game_keys(key, n: int):
+    """The per-game keys of a batch of `n` games: `key` split `n` ways, or `key` itself when
+    it already is `n` typed keys. So a subset of a batch's games, given the batch's keys at
+    those games (`jax.random.split(key, N)[index]`), plays each game with the draws it had
+    in the whole batch."""
+    if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key) and key.ndim == 1:
+        if key.shape[0] != n:
+            raise ValueError(f"{key.shape[0]} per-game keys for a batch of {n} games")
+        return key
+    return jax.random.split(key, n)
 
 
 def summarize(trace) -> dict:
