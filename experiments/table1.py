@@ -177,9 +177,11 @@ class SeedRows(NamedTuple):
     games: dict  # {row: {set: common.Games}}: per-game outcomes, where recorded
 
 
-def seed_rows(root: str, preset: str, seed: int, train: bool, progress: bool) -> SeedRows | None:
+def seed_rows(root: str, preset: str, seed: int, train: bool, progress: bool,
+              partial: bool = False) -> SeedRows | None:  # fmt: skip
     """The rows of one seed, what made them and their per-game outcomes, or None if its
-    runs are not all finished."""
+    runs are not all finished. With `partial`, a seed gives the rows of its finished runs
+    (the baseline rows need its `hand` run), None only when it has none."""
     from scope_jax.pipeline.run import RESULTS_FILE
 
     rows, made, games = {}, {}, {}
@@ -189,6 +191,8 @@ def seed_rows(root: str, preset: str, seed: int, train: bool, progress: bool) ->
             common.variant_run(root, preset, seed, variant, progress=progress)
         results = os.path.join(folder, RESULTS_FILE)
         if not os.path.exists(results):
+            if partial:
+                continue
             return None
         with open(results) as fp:
             summary = json.load(fp)
@@ -196,6 +200,10 @@ def seed_rows(root: str, preset: str, seed: int, train: bool, progress: bool) ->
         made[folder] = common.made_by(summary.get("provenance"))
         found = {name: common.read_games(folder, name) for name in rows[variant]}
         games[variant] = {name: g for name, g in found.items() if g is not None}
+    if not rows:
+        return None
+    if partial and "hand" not in rows and not os.path.exists(baseline_file(root, preset, seed)):
+        return SeedRows(rows, made, games)
     baseline = baseline_rows(root, preset, seed)
     path = baseline_file(root, preset, seed)
     made[path] = common.made_by(baseline.get("provenance"))
@@ -340,11 +348,19 @@ def _split_lines(split: dict) -> list[str]:
         def mean(entry):
             return "-" if entry is None else f"{entry['mean']:.3f}"
 
+        most = max(_seeds_in(cells) for _, cells in rows)
         for key, cells in rows:
-            lines.append(f"| {labels[key]} | " + " | ".join(
+            n = _seeds_in(cells)  # a row over fewer seeds than the others says so
+            label = labels[key] + ("" if n == most else f" (n={n})")
+            lines.append(f"| {label} | " + " | ".join(
                 f"{mean(cells[b]['success'])} / {mean(cells[b]['random'])}"
                 for b in PLAN_BUCKETS) + " |")  # fmt: skip
     return lines
+
+
+def _seeds_in(cells: dict) -> int:
+    """The seeds a row's plan-length cells are over (the most of any bucket)."""
+    return max((c["success"] or {}).get("n", 0) for c in cells.values())
 
 
 def markdown(table: dict, preset: str, seeds: list[int], meta: dict, order: dict | None = None,
@@ -389,15 +405,26 @@ def main(argv=None) -> int:
     parser.add_argument("--results", default=common.RESULTS, help="where the table goes")
     parser.add_argument("--quiet", action="store_true")
     common.add_mixed_commits_flag(parser)
+    parser.add_argument("--partial-seeds", action="store_true",
+                        help="with --no-train: a seed missing some runs gives the rows it has "
+                             "(each cell says its n; a claim is tested on the seeds both of "
+                             "its rows have)")  # fmt: skip
     args = parser.parse_args(argv)
+    if args.partial_seeds and not args.no_train:
+        parser.error("--partial-seeds tabulates what exists: use it with --no-train")
     began, started = time.perf_counter(), common.now()
     common.enable_compilation_cache(args.root)
     per_seed, made, games = {}, {}, {}
     for seed in args.seeds:
-        found = seed_rows(args.root, args.preset, seed, not args.no_train, not args.quiet)
+        found = seed_rows(args.root, args.preset, seed, not args.no_train, not args.quiet,
+                          partial=args.partial_seeds)  # fmt: skip
         if found is None:
             print(f"seed {seed}: runs not finished, left out", file=sys.stderr)
             continue
+        lacking = [v for v in TRAINED if v not in found.rows]
+        if lacking:
+            print(f"seed {seed}: no finished {', '.join(lacking)} run: its rows left out",
+                  file=sys.stderr)  # fmt: skip
         ppo = ppo_rows(args.results, args.preset, seed, args.root)
         per_seed[seed] = found.rows | ppo
         made |= found.made_by

@@ -328,7 +328,8 @@ def test_table1_splits_each_row_by_plan_length_beside_the_random_agent(tmp_path)
     assert "| games (summed over the seeds) | 20 | 40 | 60 | 0 |" in table
     row = "| SCOPE (LLM subgoals) | 0.600 / 0.500 | 0.600 / 0.075 | 0.400 / 0.000 | - / - |"
     assert row in table
-    row = "| SCOPE without manager RL (fixed hand-engineered sequences) | 0.900 / 0.400 |"
+    # Its split is recorded on one seed of the two: the row says so.
+    row = "| SCOPE without manager RL (fixed hand-engineered sequences) (n=1) | 0.900 / 0.400 |"
     assert row in table
 
 
@@ -1483,3 +1484,27 @@ def test_an_archive_keeps_a_variants_shared_stages_where_they_link_into_an_unfin
     with open(os.path.join(llm, RESULTS_FILE), "w") as fp:  # the llm run finished after all
         json.dump({"provenance": CLEAN}, fp)
     assert archive_runs.links_to_unfinished_runs(hand) == []
+
+
+def test_table1_with_partial_seeds_gives_each_row_its_own_seeds(tmp_path, capsys):
+    """Seed 1 without its flat run: left out whole by default; with --partial-seeds it gives
+    its other rows, the flat row is over seed 0 alone (n=1, marked in the plan-length split)
+    and a claim with the flat row is tested on seed 0 only."""
+    import shutil
+
+    root, results = tmp_path / "runs", tmp_path / "results"
+    for seed in SEEDS:
+        _write_seed(root, seed)
+    shutil.rmtree(common.run_folder(str(root), "smoke", 1, "flat"))
+    assert table1.main(_argv(root, results, 0, 1)) == 0
+    assert json.loads((results / "table1_smoke.json").read_text())["seeds"] == [0]
+    assert "seed 1: runs not finished, left out" in capsys.readouterr().err
+    assert table1.main(_argv(root, results, 0, 1, extra=("--partial-seeds",))) == 0
+    assert "seed 1: no finished flat run: its rows left out" in capsys.readouterr().err
+    data = json.loads((results / "table1_smoke.json").read_text())
+    assert data["table"]["llm"]["test"]["n"] == 2 and data["table"]["flat"]["test"]["n"] == 1
+    assert data["table"]["hand"]["test"]["mean"] == (0.38 + 0.36) / 2
+    claims = {(c["higher"], c["lower"]): c for c in data["ordering"]["test"]}
+    assert claims[("llm", "flat")]["seeds"] == [0] and claims[("hand", "llm")]["seeds"] == [0, 1]
+    with pytest.raises(SystemExit):
+        table1.main(["--preset", "smoke", "--partial-seeds", "--root", str(root)])
