@@ -291,8 +291,9 @@ def ordering(table: dict, games: dict[int, dict] | None = None) -> dict:
             a, b = table.get(higher, {}).get(set_name), table.get(lower, {}).get(set_name)
             if not a or not b:
                 continue
-            difference = a["mean"] - b["mean"]
             seeds = sorted(set(a["seeds"]) & set(b["seeds"]))
+            # The means over the seeds both rows have (rows can differ: --partial-seeds).
+            difference = _mean_over(a, seeds) - _mean_over(b, seeds)
             missing = [f"{row} (seed {s})" for s in seeds for row in (higher, lower)
                        if set_name not in games.get(s, {}).get(row, {})]  # fmt: skip
             test = None
@@ -311,17 +312,27 @@ def ordering(table: dict, games: dict[int, dict] | None = None) -> dict:
     return out
 
 
-def _ordering_lines(order: dict) -> list[str]:
+def _mean_over(entry: dict, seeds) -> float:
+    """The mean of an aggregated cell's values over `seeds` (of its own)."""
+    values = [v for k, v in zip(entry["seeds"], entry["values"], strict=True) if k in seeds]
+    return sum(values) / len(values)
+
+
+def _ordering_lines(order: dict, seeds: list[int] | None = None) -> list[str]:
     lines = ["", "The paper's ordering (hand ≥ LLM > non-hierarchical > without manager RL), "
-                 "each claim on our means and by the test below:", ""]  # fmt: skip
+                 "each claim on our means over the seeds both its rows have and by the test "
+                 "below:", ""]  # fmt: skip
     for set_name, claims in order.items():
         lines.append(f"- {set_name}:" + ("" if claims else " not measured"))
         for c in claims:
             relation = {">=": "≥", ">": ">"}[c["relation"]]
             test = common.claim_text(c["test"], c["untested"] or "not tested")
+            fewer = seeds is not None and c["seeds"] != sorted(seeds)
+            over = f", seed{'s' if len(c['seeds']) > 1 else ''} " + ", ".join(
+                map(str, c["seeds"])) if fewer else ""  # fmt: skip
             lines.append(f"  - {LABELS[c['higher']]} {relation} {LABELS[c['lower']]}: "
                          f"{'holds' if c['holds'] else 'does not hold'} on the means "
-                         f"({c['difference']:+.3f}); bootstrap: {test}")  # fmt: skip
+                         f"({c['difference']:+.3f}{over}); bootstrap: {test}")  # fmt: skip
     lines += ["", common.bootstrap_description()]
     return lines
 
@@ -380,7 +391,7 @@ def markdown(table: dict, preset: str, seeds: list[int], meta: dict, order: dict
     for label, paper in ADAPT_ROWS:
         lines.append(f"| {label} (paper's Table 2) | - | - | {paper} |")
     lines += _split_lines(split or {})
-    lines += _ordering_lines(ordering(table) if order is None else order)
+    lines += _ordering_lines(ordering(table) if order is None else order, seeds)
     if runs is not None:
         lines += ["", common.commits_line(runs)]
     lines += ["", common.provenance_line(meta)]

@@ -1508,3 +1508,7 @@ def test_table1_with_partial_seeds_gives_each_row_its_own_seeds(tmp_path, capsys
     assert claims[("llm", "flat")]["seeds"] == [0] and claims[("hand", "llm")]["seeds"] == [0, 1]
     with pytest.raises(SystemExit):
         table1.main(["--preset", "smoke", "--partial-seeds", "--root", str(root)])
+    # The claim's means are over its seeds too, and its line names them.
+    flat0 = SEEDS[0]["flat"][0]
+    assert claims[("llm", "flat")]["difference"] == pytest.approx(SEEDS[0]["llm"][0] - flat0)
+    assert "(+0.040, seed 0)" in (results / "table1_smoke.md").read_text()
