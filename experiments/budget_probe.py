@@ -166,17 +166,14 @@ def main(argv=None) -> int:
     import numpy as np
 
     from scope_jax import keys
-    from scope_jax.evaluation.games import as_task
     from scope_jax.evaluation.reports import plan_lengths
-    from scope_jax.pipeline.evaluation import NAME
-    from scope_jax.pipeline.starts import split_tasks
+    from scope_jax.pipeline.evaluation import NAME, test_games
     from scope_jax.pipeline.trained import load_run
     from scope_jax.world.compiled import default_world
 
     run = load_run(args.run)
     world, b, seed = default_world(), run.budget, run.identity["seed"]
-    task = as_task(split_tasks(run.dataset, "test", world, b.evaluation.test_games,
-                               keys.seed_for(seed, NAME, keys.HELDOUT)))  # fmt: skip
+    task = test_games(run.dataset, world, seed, b.evaluation.test_games)
     lengths = plan_lengths(world, task)
     recorded = common.read_games(args.run, "test")
     if recorded is None:

@@ -97,37 +97,22 @@ def coverage(goals, commands, success, random, lengths, train_goals, names) -> d
     return out
 
 
-def run_provenance(folder: str) -> dict | None:
-    """The commit record of the run in `folder` (its results.json's "provenance")."""
-    from scope_jax.pipeline.run import RESULTS_FILE
-
-    path = os.path.join(folder, RESULTS_FILE)
-    if not os.path.exists(path):
-        return None
-    with open(path) as fp:
-        return json.load(fp).get("provenance")
-
-
 def measure_run(folder: str) -> dict:
     import numpy as np
 
-    from scope_jax import keys
-    from scope_jax.evaluation.games import adapt_path, as_task, load_games
+    from scope_jax.evaluation.games import adapt_path, load_games
     from scope_jax.evaluation.reports import plan_lengths
-    from scope_jax.pipeline.graph import Context
-    from scope_jax.pipeline.starts import split_tasks
+    from scope_jax.pipeline.evaluation import test_games
     from scope_jax.pipeline.trained import load_run
     from scope_jax.world.compiled import default_book, default_world
 
     run = load_run(folder)
     world, book = default_world(), default_book()
-    ctx = Context(run.config, run.dataset, run.folder, run.identity["seed"], progress=False)
     with open(os.path.join(folder, "evaluation", "result.json")) as fp:
         evaluation = json.load(fp)["metrics"]["sets"]
     train_goals = {int(g) for g in np.asarray(run.dataset["train"].demos.tasks(world).goal)}
     # Each set's tasks, with the goal names its per-game rows record.
-    test = as_task(split_tasks(run.dataset, "test", world, run.budget.evaluation.test_games,
-                               ctx.seed_for("evaluation", keys.HELDOUT)))  # fmt: skip
+    test = test_games(run.dataset, world, run.identity["seed"], run.budget.evaluation.test_games)
     tasks = {"test": (test, [book.items[int(g)] for g in np.asarray(test.goal)])}
     path = adapt_path(run.budget.evaluation.adapt_file)
     if path is not None and "adapt" in evaluation:
@@ -149,7 +134,7 @@ def measure_run(folder: str) -> dict:
                               randoms.success, plan_lengths(world, task), train_goals,
                               book.items)  # fmt: skip
     return {"folder": folder, "seed": run.identity["seed"], "preset": run.identity["preset"],
-            "made_by": common.made_by(run_provenance(folder)), "train_goals": len(train_goals),
+            "made_by": common.run_made_by(folder), "train_goals": len(train_goals),
             "sets": sets}  # fmt: skip
 
 

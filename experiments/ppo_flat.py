@@ -232,15 +232,12 @@ def eval_sets(env, root: str, test_games: int):
     for seed in SEEDS:
         source = held_out_source(root, seed)
         if source["kind"] == "pipeline":
-            from scope_jax import keys
             from scope_jax.data.storage import load_dataset
-            from scope_jax.evaluation.games import as_task
-            from scope_jax.pipeline.starts import split_tasks
+            from scope_jax.pipeline.evaluation import test_games as evaluation_test_games
 
             # The evaluation stage's games of that seed's run.
-            game_seed = keys.seed_for(seed, "evaluation", keys.HELDOUT)
             dataset = load_dataset(source["data"])
-            test = as_task(split_tasks(dataset, "test", world, test_games, game_seed))
+            test = evaluation_test_games(dataset, world, seed, test_games)
         else:
             test = reference_tasks(world, np.arange(1_000_000, 1_000_000 + test_games))
         sets[seed] = {"test": prepared(test)} | shared

@@ -70,17 +70,14 @@ def test_plan_lengths(dataset, preset: str, seed: int):
     evaluation stage builds them."""
     import numpy as np
 
-    from scope_jax import keys
-    from scope_jax.evaluation.games import as_task
     from scope_jax.evaluation.reports import plan_lengths
+    from scope_jax.pipeline.evaluation import test_games
     from scope_jax.pipeline.run import run_budget
-    from scope_jax.pipeline.starts import split_tasks
     from scope_jax.world.compiled import default_book, default_world
 
     world, book = default_world(), default_book()
     budget = run_budget(preset, common.BASE_VARIANT)
-    task = as_task(split_tasks(dataset, "test", world, budget.evaluation.test_games,
-                               keys.seed_for(seed, "evaluation", keys.HELDOUT)))  # fmt: skip
+    task = test_games(dataset, world, seed, budget.evaluation.test_games)
     return plan_lengths(world, task), [book.items[int(g)] for g in np.asarray(task.goal)]
 
 

@@ -73,11 +73,11 @@ def baseline_rows(root: str, preset: str, seed: int) -> dict:
     records the code that computed it (`provenance`)."""
     from scope_jax import keys
     from scope_jax.evaluation import baselines
-    from scope_jax.evaluation.games import adapt_path, as_task, load_games
+    from scope_jax.evaluation.games import adapt_path, load_games
     from scope_jax.evaluation.reports import plan_lengths, success_by_plan_length
     from scope_jax.pipeline.budget import HELDOUT
+    from scope_jax.pipeline.evaluation import test_games
     from scope_jax.pipeline.setup import rollout_models, rollout_width
-    from scope_jax.pipeline.starts import split_tasks
     from scope_jax.pipeline.trained import load_run
     from scope_jax.text.tokenizer import default_tokenizer
     from scope_jax.world.compiled import default_book, default_world
@@ -90,9 +90,7 @@ def baseline_rows(root: str, preset: str, seed: int) -> dict:
     run = load_run(common.run_folder(root, preset, seed, "hand"))
     world, tables, book = default_world(), default_tokenizer().tables, default_book()
     b = run.budget
-    test_seed = keys.seed_for(seed, "evaluation", keys.HELDOUT)
-    sets = {"test": as_task(split_tasks(run.dataset, "test", world, b.evaluation.test_games,
-                                        test_seed))}  # fmt: skip
+    sets = {"test": test_games(run.dataset, world, seed, b.evaluation.test_games)}
     adapt = adapt_path(b.evaluation.adapt_file)
     if adapt is not None:
         sets["adapt"] = load_games(adapt, book, world)[0]

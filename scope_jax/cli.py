@@ -287,10 +287,10 @@ def _trace(args) -> int:
     import jax
 
     from scope_jax import keys
-    from scope_jax.evaluation.games import agent_evaluate, as_task, format_trace
+    from scope_jax.evaluation.games import agent_evaluate, format_trace
     from scope_jax.pipeline.budget import acting
+    from scope_jax.pipeline.evaluation import test_games
     from scope_jax.pipeline.setup import rollout_models, rollout_width
-    from scope_jax.pipeline.starts import split_tasks
     from scope_jax.pipeline.trained import evaluate_file
     from scope_jax.text.tokenizer import default_tokenizer
     from scope_jax.world.compiled import default_book, default_world
@@ -309,9 +309,8 @@ def _trace(args) -> int:
             return 2
         n = len(rows)
     else:
-        seed = keys.seed_for(run.identity["seed"], "evaluation", keys.HELDOUT)
-        starts = split_tasks(run.dataset, "test", world, run.budget.evaluation.test_games, seed)
-        task = as_task(starts)
+        task = test_games(run.dataset, world, run.identity["seed"],
+                          run.budget.evaluation.test_games)  # fmt: skip
         n = int(task.goal.shape[0])
         if not 0 <= args.game < n:
             print(f"error: --game must be in 0..{n - 1} (the test split's games)", file=sys.stderr)

@@ -44,6 +44,13 @@ def _write_jsonl(path: str, rows: list[dict]) -> None:
     os.replace(tmp, path)
 
 
+def test_games(dataset, world, seed: int, n: int | None) -> Task:
+    """The stage's generated test games for a run of `seed`: `n` tasks of the dataset's test
+    split (all with None), drawn with the stage's held-out seed, in the order the stage plays
+    them (and writes `test_games.jsonl`)."""
+    return as_task(split_tasks(dataset, "test", world, n, keys.seed_for(seed, NAME, keys.HELDOUT)))
+
+
 def run(ctx, inputs, budget) -> StageOutput:
     agent = agent_params(
         inputs["autoencoder"],
@@ -55,10 +62,7 @@ def run(ctx, inputs, budget) -> StageOutput:
     tokenizer, world, book = default_tokenizer(), default_world(), default_book()
     folder = ctx.folder(NAME)
     sets: dict[str, tuple[Task, list[dict] | None]] = {}
-    test = split_tasks(
-        ctx.dataset, "test", world, budget.evaluation.test_games, ctx.seed_for(NAME, keys.HELDOUT)
-    )
-    test_task = as_task(test)
+    test_task = test_games(ctx.dataset, world, ctx.seed, budget.evaluation.test_games)
     # Each game's goal in its row, as the ADaPT rows have theirs: two runs' rows can then
     # be checked to be the same games before they are compared game by game.
     goals = [{"goal": book.items[int(g)]} for g in np.asarray(test_task.goal)]
