@@ -144,8 +144,7 @@ def planned_copies(root: str, preset: str, seeds, to: str, max_bytes: int) -> di
                 left += [os.path.join(stage, r) for r in big]
             plan["pairs"] += [(os.path.join(folder, r), os.path.join(target, r)) for r in kept]
             plan["left_out"] += [os.path.join(folder, r) for r in left]
-            with open(os.path.join(folder, RESULTS_FILE)) as fp:
-                made = common.made_by(json.load(fp).get("provenance"))
+            made = common.run_made_by(folder)
             key = os.path.relpath(target, to)
             plan["runs"][key] = made | {"from": os.path.abspath(folder)}
             if variant in TABLE1_VARIANTS:

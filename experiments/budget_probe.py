@@ -57,10 +57,6 @@ def budget_name(budget: tuple[int, int]) -> str:
     return f"{budget[0]}x{budget[1]}"
 
 
-def solved_string(success) -> str:
-    return "".join("1" if s else "0" for s in success)
-
-
 def play(run, task, lengths, game_keys, proposals: int, steps: int) -> dict:
     """The run's agent and the random agent on `task` at one budget, each game with its key
     in the evaluation stage's batch (`game_keys`)."""
@@ -68,6 +64,7 @@ def play(run, task, lengths, game_keys, proposals: int, steps: int) -> dict:
 
     from scope_jax.evaluation.baselines import random_agent_success
     from scope_jax.evaluation.games import evaluate_games, game_rows
+    from scope_jax.evaluation.hierarchical import solved_string
     from scope_jax.evaluation.reports import budget_use, success_by_plan_length
     from scope_jax.pipeline.budget import acting
     from scope_jax.pipeline.setup import rollout_models, rollout_width
@@ -166,6 +163,7 @@ def main(argv=None) -> int:
     import numpy as np
 
     from scope_jax import keys
+    from scope_jax.evaluation.hierarchical import solved_string
     from scope_jax.evaluation.reports import plan_lengths
     from scope_jax.pipeline.evaluation import NAME, test_games
     from scope_jax.pipeline.trained import load_run

@@ -313,14 +313,12 @@ def main(argv=None) -> int:
     path5, data5 = fig5(args.root, args.preset, fig5_seeds, args.variants, plt, args.results)
     written += [path5, fig6(args.preset, plt, args.results)]
     if data5:  # the points, the code that drew them and the commit of each run they came from
-        from scope_jax.pipeline.run import RESULTS_FILE
-
         made = {}
         for key in data5:
             variant, seed = key.rsplit("-seed", 1)
-            with open(os.path.join(common.run_folder(args.root, args.preset, int(seed), variant),
-                                   RESULTS_FILE)) as fp:  # fmt: skip
-                made[key] = common.made_by(json.load(fp).get("provenance"))
+            made[key] = common.run_made_by(
+                common.run_folder(args.root, args.preset, int(seed), variant)
+            )
         record = {**common.CODE_AT_START, "runs_made_by": made, "points": data5}
         with open(os.path.join(args.results, f"fig5_points_{args.preset}.json"), "w") as fp:
             json.dump(record, fp, indent=2)

@@ -73,9 +73,8 @@ def success_by_plan_length(success, plan_length, buckets=PLAN_BUCKETS) -> dict:
         return {"games": int(mask.sum()), "success": _rate(success[mask].sum(), mask.sum())}
 
     planned = length > 0
-    for low, high in buckets:
-        upper = np.inf if high is None else high
-        out[bucket_name(low, high)] = row(planned & (length >= low) & (length <= upper))
+    for name, mask in _bucket_masks(length, buckets).items():
+        out[name] = row(planned & mask)
     out["shorter"] = row(planned & (length < buckets[0][0]))
     out["no_plan"] = row(~planned)
     return out
