@@ -6,6 +6,11 @@ Forms, each `jit(lax.scan(vmap(...)))` over T steps of a batch of B envs:
 * `core`: `core.step` on structured actions (the discrete stream decoded beforehand, as
   benchmarks/env_throughput.py's "structured" form: no decoding in the timed loop);
 * `decode_core`: the wrapper's own work per step: `TextCraft.decode` + `core.step`;
+* `core_obs`: `core.step` on the structured actions plus what a policy reads after every
+  step, the observation vector and the action mask of the new state, with no decoding
+  and no auto-reset: the floor any interface that hands out this observation pays. The
+  ratio gymnax / core_obs is the interface's own cost (decoding, auto-reset, `info`)
+  over the observation it hands out;
 * `gymnax`: the whole `TextCraft.step`: decode, `core.step`, reward and done, the
   auto-reset (cleared in place where done), the observation vector and
   `info["action_mask"]`. The scan carries the observation and the mask, as a training
@@ -94,6 +99,18 @@ def forms(env: TextCraft, params):
         final, _ = jax.lax.scan(lambda s, a: (step_core(s, a), None), state.core, actions)
         return final.counts.sum()
 
+    def run_core_obs(state, obs, mask, actions):  # actions: structured, [T, B]
+        def one(s, a):
+            s = s.replace(core=core.step(world, s.core, a)[0])
+            return s, env.get_obs(s), env.action_mask(s)
+
+        def body(carry, a):
+            s, _, _ = carry
+            return jax.vmap(one)(s, a), None
+
+        (final, o, m), _ = jax.lax.scan(body, (state, obs, mask), actions)
+        return final.core.counts.sum() + o.sum() + m.sum()
+
     def run_decode_core(state, actions):  # [T, B] ints
         def body(s, a):
             return jax.vmap(
@@ -142,6 +159,7 @@ def forms(env: TextCraft, params):
     return {
         "core": run_core,
         "decode_core": run_decode_core,
+        "core_obs": run_core_obs,
         "gymnax": run_gymnax,
         "gymnax_no_mask": run_gymnax_no_mask,
         "gymnax_base": run_gymnax_base,
@@ -183,6 +201,7 @@ def main(argv=None) -> dict:
         inputs = {
             "core": (state, structured),
             "decode_core": (state, actions),
+            "core_obs": (state, obs, mask, structured),
         }
         row = {}
         for name, fn in runs.items():
@@ -192,6 +211,9 @@ def main(argv=None) -> dict:
         for name in runs:
             if name != "core":
                 row[f"ratio_{name}_to_core"] = row[name]["steps_per_s"] / row["core"]["steps_per_s"]
+        row["ratio_gymnax_to_core_obs"] = (
+            row["gymnax"]["steps_per_s"] / row["core_obs"]["steps_per_s"]
+        )
         print(
             f"B={batch:6d}  core {row['core']['steps_per_s']:12,.0f}  "
             + "  ".join(
@@ -199,7 +221,8 @@ def main(argv=None) -> dict:
                 for name in runs
                 if name != "core"
             )
-            + " steps/s (ratio to core)"
+            + " steps/s (ratio to core); gymnax / core_obs "
+            + f"{row['ratio_gymnax_to_core_obs']:.3f}"
         )
         rows[str(batch)] = row
     result["forms"] = rows
@@ -210,6 +233,11 @@ def main(argv=None) -> dict:
         "met": bool(big) and min(r["ratio_gymnax_to_core"] for r in big) >= 0.9,
         "met_without_mask": bool(big)
         and min(r["ratio_gymnax_no_mask_to_core"] for r in big) >= 0.9,
+        # The same bound measured over the observation floor (`core_obs`), not a target
+        # the issue sets: whether the interface itself, beyond computing what it hands
+        # out, costs <= 10%.
+        "interface_over_observation_at_most_10pct": bool(big)
+        and min(r["ratio_gymnax_to_core_obs"] for r in big) >= 0.9,
     }
     return finish(result, began, args.output)
 

@@ -285,12 +285,15 @@ def test_throughput_benchmark_runs_and_reports_the_ratio(tmp_path, capsys):
     gymnax_throughput.main(["--batch-sizes", "4", "--steps", "3", "--repeats", "1",
                             "--min-time", "0", "--tasks", "16", "--output", str(out)])  # fmt: skip
     row = json.loads(out.read_text())["forms"]["4"]
-    for form in ("core", "decode_core", "gymnax", "gymnax_no_mask", "gymnax_base"):
+    for form in ("core", "decode_core", "core_obs", "gymnax", "gymnax_no_mask", "gymnax_base"):
         assert row[form]["steps_per_s"] == pytest.approx(3 * 4 / row[form]["best_s"])
-    for form in ("gymnax", "gymnax_no_mask", "gymnax_base"):
+    for form in ("core_obs", "gymnax", "gymnax_no_mask", "gymnax_base"):
         assert row[f"ratio_{form}_to_core"] == pytest.approx(
             row[form]["steps_per_s"] / row["core"]["steps_per_s"]
         )
+    assert row["ratio_gymnax_to_core_obs"] == pytest.approx(
+        row["gymnax"]["steps_per_s"] / row["core_obs"]["steps_per_s"]
+    )
 
 
 def test_make_gives_a_steppable_env_on_the_reference_tasks():
