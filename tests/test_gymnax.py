@@ -12,7 +12,7 @@ from scope_jax.env import core
 from scope_jax.env.types import ActionKind, Outcome
 from scope_jax.gymnax import TextCraft, make, make_params, reference_tasks
 from scope_jax.planning.planner import action_to_text, plan_action, prepare_plan
-from scope_jax.world.compiled import default_book
+from scope_jax.world.compiled import SLOT_TAG, default_book
 
 STEPS = 32  # the planner solves every goal in at most 27 steps
 
@@ -123,6 +123,41 @@ def test_random_streams_equal_core_step_and_mask_says_success(env_all):
     assert mask_ok.all()
     assert done.any()  # time limits at least: resets were exercised
     assert (outcome == Outcome.CRAFTED).any() and (outcome == Outcome.MISSING_ITEMS).any()
+
+
+def test_one_tag_decode_equals_the_general_decode(env_all):
+    """`decode` resolves a recipe's one tag input alone (every recipe of the data has at
+    most one): along random streams it gives exactly the action the general path (every
+    input's tag members read) gives, and the streams hold crafts whose tag input is
+    resolved to a held member, so the pick itself is compared."""
+    import copy
+
+    env, params = env_all
+    assert env.one_tag_input
+    general = copy.copy(env)
+    general.one_tag_input = False
+    world = env.world
+
+    def body(state, key):
+        k_act, k_step = jax.random.split(key)
+        action = jax.random.randint(k_act, (), 0, env.num_actions)
+        fast, slow = env.decode(state, action), general.decode(state, action)
+        command = state.core.task.commands[jnp.clip(action, 0, env.n_slots - 1)]
+        kind = world.recipe_input_kind[world.command_recipe[jnp.maximum(command, 0)]]
+        held = state.core.present[jnp.maximum(fast.inputs, 0)] & (fast.inputs >= 0)
+        resolved = (fast.kind == ActionKind.CRAFT) & jnp.any((kind == SLOT_TAG) & held)
+        new = env.step(k_step, state, action, params)[1]
+        return new, (_same(fast, slow), resolved)
+
+    def run(key):
+        k0, k1 = jax.random.split(key)
+        _, state = env.reset(k0, params)
+        return jax.lax.scan(body, state, jax.random.split(k1, 120))[1]
+
+    same, resolved = (np.asarray(x) for x in jax.jit(jax.vmap(run))(
+        jax.random.split(jax.random.key(2), 64)))  # fmt: skip
+    assert same.all()
+    assert resolved.sum() > 10
 
 
 def test_step_equals_gymnax_base_step_bit_for_bit(env_all):

@@ -135,6 +135,10 @@ class TextCraft(environment.Environment):
         self.n_get = get_slot_bound(self.world) if n_get is None else int(n_get)
         self.mask_in_obs = bool(mask_in_obs)
         self.members = jnp.asarray(_tag_members(self.world))
+        # Every recipe of the TextCraft data has at most one tag input; `decode` then
+        # resolves that one alone (the general path stays for other recipe books).
+        tags_per_recipe = (np.asarray(self.world.recipe_input_kind) == SLOT_TAG).sum(axis=1)
+        self.one_tag_input = bool(tags_per_recipe.max(initial=0) <= 1)
         self.layout = ObsLayout(self.world.n_items, self.n_slots, self.n_get, self.num_actions,
                                 self.mask_in_obs)  # fmt: skip
 
@@ -259,15 +263,19 @@ class TextCraft(environment.Environment):
         kind = world.recipe_input_kind[recipe]
         index = world.recipe_input_index[recipe]
         count = world.recipe_input_count[recipe]
-        members = self.members[jnp.where(kind == SLOT_TAG, index, 0)]  # [K, P]
-        held = self._held(state.core, members)
-        enough = held >= count[:, None]
-        pick = jnp.where(
-            jnp.any(enough, axis=1),
-            jnp.argmax(jnp.where(enough, held, -1), axis=1),
-            jnp.argmax(held, axis=1),
-        )
-        member = jnp.take_along_axis(members, pick[:, None], axis=1)[:, 0]
+        if self.one_tag_input:
+            # Resolve the recipe's one tag input alone: reading the held counts of one
+            # tag's members instead of every input's doubles decode + core.step's rate
+            # (benchmarks/gymnax_throughput.py), the same member picked.
+            is_tag = kind == SLOT_TAG
+            at = jnp.argmax(is_tag)
+            members = self.members[jnp.where(is_tag[at], index[at], 0)]  # [P]
+            member = members[jnp.argmax(self._held(state.core, members))]
+            member = jnp.where(is_tag, member, -1)
+        else:
+            members = self.members[jnp.where(kind == SLOT_TAG, index, 0)]  # [K, P]
+            pick = jnp.argmax(self._held(state.core, members), axis=1)
+            member = jnp.take_along_axis(members, pick[:, None], axis=1)[:, 0]
         inputs = jnp.select([kind == SLOT_ITEM, kind == SLOT_TAG], [index, member], -1)
         n_inputs = jnp.sum(kind != SLOT_EMPTY).astype(jnp.int32)
 
