@@ -203,6 +203,59 @@ def test_manager_iteration_in_the_mwm_runs_and_is_deterministic(setup):
     assert all(len(solved) == task_starts.goal.shape[0] for _, solved in figures)
 
 
+def test_selecting_the_successes_is_what_lifts_an_employee_that_never_reaches(setup):
+    """The CEM's mechanism on a one-task case: an untrained employee whose greedy episodes
+    never reach the subgoal {x: 1} (x, a gettable item the task's commands name) in the
+    true env, and explored rollouts (half the actions random) that reach it about one time
+    in twenty. Imitating the successes (the paper's CEM, no failure kept) makes the greedy
+    employee, and the EMA a stage hands on, reach it from every start; the same iterations
+    imitating every trajectory at one weight (no selection) teach it nothing."""
+    from scope_jax.env.types import Task
+    from scope_jax.gymnax.env import get_table
+
+    models, agent, starts, _, tables, world = setup
+    one = jax.tree.map(lambda x: x[0], starts)
+    task = Task(goal=one.goal, commands=one.commands,
+                n_commands=jnp.sum(one.commands >= 0).astype(jnp.int32))  # fmt: skip
+    item = int(get_table(world, task, 16)[0][0])
+    n = 4
+    empty = jnp.zeros((n, world.n_items), jnp.int32)
+    subgoal = empty.at[:, item].set(1)
+    task_starts = cem.Starts(prev_counts=empty, counts=empty, seen=subgoal, true=subgoal,
+                             goal=jnp.repeat(one.goal[None], n),
+                             commands=jnp.repeat(one.commands[None], n, axis=0))  # fmt: skip
+
+    def greedy_success(params):
+        figures = starts_lib.employee_subgoal_success(
+            models, agent.replace(employee=params), tables, world, task_starts,
+            jax.random.key(5), 8)  # fmt: skip
+        return float(figures["subgoal_success"])
+
+    def train(keep_failed):
+        config = cem.CEMConfig(n_rollouts=64, max_steps=8, updates_per_rollout=4,
+                               batch_size=32, buffer_size=256, replay_after=10**6,
+                               exploration=0.5, learning_rate=1e-2, retry=False,
+                               world_model="true_env", keep_failed=keep_failed,
+                               learn_invalid_steps=False)  # fmt: skip
+        init, iteration = cem.make_iteration(models, world, tables, config, "employee")
+        run, state = jax.jit(iteration), init(agent.employee)
+        explored = []
+        for i in range(50):
+            state, metrics = run(state, agent, jax.random.fold_in(jax.random.key(9), i),
+                                 task_starts)  # fmt: skip
+            explored.append(float(metrics["success"]))
+        return state, explored
+
+    assert greedy_success(agent.employee) == 0.0
+    selected, explored = train(keep_failed=0.0)
+    assert 0.0 < np.mean(explored) < 0.2  # successes to learn from, rare
+    assert greedy_success(selected.params) == 1.0
+    assert greedy_success(selected.ema) == 1.0
+    everything, _ = train(keep_failed=1.0)
+    assert greedy_success(everything.params) == 0.0
+    assert greedy_success(everything.ema) == 0.0
+
+
 def test_bad_config_names_the_field():
     with pytest.raises(ValueError, match="ema_tau"):
         cem.CEMConfig(ema_tau=0.0)
