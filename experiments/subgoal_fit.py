@@ -40,6 +40,9 @@ import common  # noqa: E402
 DECOMPOSITIONS = ("llm", "hand", "flat")
 FIT_FIGURES = ("subgoals", "over_budget", "too_long", "longest")
 USE_FIGURES = ("success", "budget_spent", "reached")
+# (agent, the agent it loses to): the paper's two orderings that fail at the cpu preset.
+HEAD_TO_HEAD = (("llm", "flat"), ("hand", "llm"))
+LOST_FIGURES = ("all_proposals", "stalled")
 
 
 def decomposition_fit(dataset, names, rollout_steps: int, subgoal_budget: int,
@@ -83,10 +86,11 @@ def test_plan_lengths(dataset, preset: str, seed: int):
 
 def agents_use(outcomes: str, preset: str, seed: int, variants, lengths, goals,
                subgoal_budget: int) -> tuple[dict, dict, list[str]]:  # fmt: skip
-    """({variant: reports.budget_use}, {folder: made_by}, variants without outcomes)."""
-    from scope_jax.evaluation.reports import budget_use
+    """({variant: reports.budget_use}, {folder: made_by}, variants without outcomes,
+    {"a<b": reports.lost_to} for the `HEAD_TO_HEAD` pairs both of whose outcomes exist)."""
+    from scope_jax.evaluation.reports import budget_use, lost_to
 
-    use, made, missing = {}, {}, []
+    use, made, missing, read = {}, {}, [], {}
     for variant in variants:
         folder = common.run_folder(outcomes, preset, seed, variant)
         games = common.read_games(folder, "test")
@@ -100,7 +104,11 @@ def agents_use(outcomes: str, preset: str, seed: int, variants, lengths, goals,
         use[variant] = budget_use(games.success, games.subgoals, games.reached, lengths,
                                   subgoal_budget)  # fmt: skip
         made[folder] = common.run_made_by(folder)
-    return use, made, missing
+        read[variant] = games
+    losses = {f"{a}<{b}": lost_to(read[a].success, read[b].success, read[a].subgoals,
+                                  read[a].reached, lengths, subgoal_budget)
+              for a, b in HEAD_TO_HEAD if a in read and b in read}  # fmt: skip
+    return use, made, missing, losses
 
 
 def mean_over_seeds(per_seed: list[dict], figures) -> dict:
@@ -112,6 +120,27 @@ def mean_over_seeds(per_seed: list[dict], figures) -> dict:
         for figure in figures:
             values = [s[bucket][figure] for s in per_seed if s[bucket][figure] is not None]
             out[bucket][figure] = common.spread(values) if values else None
+    return out
+
+
+def pool_losses(per_seed: list[dict]) -> dict:
+    """{"a<b": {bucket: {games, lost, won, all_proposals, stalled}}} summed over the seeds
+    that have the pair (the shares pooled over the lost games), with the seeds' count."""
+    out = {}
+    for pair in {p for s in per_seed for p in s["lost_to"]}:
+        rows = [s["lost_to"][pair] for s in per_seed if pair in s["lost_to"]]
+        pooled = {}
+        for bucket in rows[0]:
+            cells = [r[bucket] for r in rows]
+            lost = sum(c["lost"] for c in cells)
+            pooled[bucket] = {
+                "games": sum(c["games"] for c in cells),
+                "lost": lost,
+                "won": sum(c["won"] for c in cells),
+                **{f: (sum((c[f] or 0.0) * c["lost"] for c in cells) / lost if lost else None)
+                   for f in LOST_FIGURES},
+            }  # fmt: skip
+        out[pair] = {"seeds": len(rows), "buckets": pooled}
     return out
 
 
@@ -179,6 +208,22 @@ def table(data: dict) -> str:
         counts = {v: sum(v in s["use"] for s in data["per_seed"]) for v in use}
         lines += ["", "Seeds per agent: " + ", ".join(f"{v} {n}" for v, n in counts.items())
                   + "."]  # fmt: skip
+    losses = data.get("lost_to_pooled") or {}
+    for pair, entry in sorted(losses.items()):
+        a, b = pair.split("<")
+        lines += [
+            "",
+            f"**Games {b} solves and {a} loses** (test split, summed over {entry['seeds']} "
+            f"seeds; *lost*: {b} solves, {a} fails; *won*: the reverse; of the lost games, "
+            f"*all proposals*: the share where {a}'s manager made all {b['subgoal_budget']} "
+            f"proposals; *stalled*: where {a} reached at most 2 of them).",
+            "",
+            "| plan length | games | lost | won | all proposals | stalled |",
+            "|---|---|---|---|---|---|",
+        ]
+        for bucket, c in entry["buckets"].items():
+            shares = " | ".join("-" if c[f] is None else f"{c[f]:.3f}" for f in LOST_FIGURES)
+            lines.append(f"| {bucket} | {c['games']} | {c['lost']} | {c['won']} | {shares} |")
     missing = {s["seed"]: s["missing"] for s in data["per_seed"] if s["missing"]}
     if missing:
         lines += ["", "No per-game outcomes (left out): " + "; ".join(
@@ -226,11 +271,12 @@ def main(argv=None) -> int:
         fit = decomposition_fit(dataset, args.variants, budget.rollout_steps,
                                 budget.subgoal_budget)  # fmt: skip
         lengths, goals = test_plan_lengths(dataset, args.preset, seed)
-        use, seed_made, missing = agents_use(outcomes, args.preset, seed, args.variants,
-                                             lengths, goals, budget.subgoal_budget)  # fmt: skip
+        use, seed_made, missing, losses = agents_use(outcomes, args.preset, seed,
+                                                     args.variants, lengths, goals,
+                                                     budget.subgoal_budget)  # fmt: skip
         made.update(seed_made)
         per_seed.append({"seed": seed, "dataset": os.path.join(folder, "data"), "fit": fit,
-                         "use": use, "missing": missing})  # fmt: skip
+                         "use": use, "missing": missing, "lost_to": losses})  # fmt: skip
         if not args.quiet:
             print(f"seed {seed}: measured ({', '.join(use) or 'no agents'})", flush=True)
     try:
@@ -249,6 +295,7 @@ def main(argv=None) -> int:
                      for d in args.variants},
         "use_mean": {v: mean_over_seeds([s["use"][v] for s in per_seed if v in s["use"]],
                                         USE_FIGURES) for v in used},
+        "lost_to_pooled": pool_losses(per_seed),
         "commits": commits,
         **common.provenance(argv, started, began, args.preset),
     }  # fmt: skip

@@ -1449,6 +1449,21 @@ def test_budget_probe_reads_budgets_as_proposals_by_steps_and_names_a_bad_one():
         budget_probe.parse_budget("0x8")
 
 
+def test_subgoal_fit_pools_the_lost_games_over_the_seeds_that_have_the_pair():
+    import subgoal_fit
+
+    def cell(lost, share):
+        return {"games": 10, "lost": lost, "won": 1, "all_proposals": share, "stalled": share}
+
+    per_seed = [{"lost_to": {"llm<flat": {"3-4": cell(1, 1.0)}}},
+                {"lost_to": {"llm<flat": {"3-4": cell(3, 0.0)}}},
+                {"lost_to": {}}]  # fmt: skip
+    out = subgoal_fit.pool_losses(per_seed)["llm<flat"]
+    assert out["seeds"] == 2
+    assert out["buckets"]["3-4"] == {"games": 20, "lost": 4, "won": 2, "all_proposals": 0.25,
+                                     "stalled": 0.25}  # fmt: skip
+
+
 def test_subgoal_fit_averages_seeds_and_leaves_out_empty_buckets():
     import subgoal_fit
 

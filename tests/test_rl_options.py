@@ -772,6 +772,27 @@ def test_subgoal_fit_and_budget_use_by_plan_length():
     assert use["17+"]["budget_spent"] == 0.0 and use["17+"]["reached"] == 4.0
 
 
+def test_lost_to_counts_the_games_only_the_other_agent_solves_by_plan_length():
+    """Five games, plan lengths 3, 4, 9, 9, 20: the other agent solves games 0, 2, 3, 4 and
+    this one games 1, 2; so it loses 0 (3-4 steps), 3 and 4 (9-16, 17+) and wins 1. Of its
+    lost games, 0 and 3 used all 10 proposals and 3, 4 reached at most 2 of them."""
+    from scope_jax.evaluation.reports import lost_to
+
+    out = lost_to(success=[0, 1, 1, 0, 0], other_success=[1, 0, 1, 1, 1],
+                  subgoals=[10, 3, 2, 10, 7], reached=[4, 3, 2, 1, 2],
+                  plan_length=[3, 4, 9, 9, 20], subgoal_budget=10)  # fmt: skip
+    assert out["3-4"] == {"games": 2, "lost": 1, "won": 1, "all_proposals": 1.0,
+                          "stalled": 0.0}  # fmt: skip
+    assert out["9-16"] == {"games": 2, "lost": 1, "won": 0, "all_proposals": 1.0,
+                           "stalled": 1.0}  # fmt: skip
+    assert out["17+"] == {"games": 1, "lost": 1, "won": 0, "all_proposals": 0.0,
+                          "stalled": 1.0}  # fmt: skip
+    assert out["5-8"] == {"games": 0, "lost": 0, "won": 0, "all_proposals": None,
+                          "stalled": None}  # fmt: skip
+    with pytest.raises(ValueError, match="5 games against 4"):
+        lost_to([0] * 5, [0] * 4, [0] * 5, [0] * 5, [3] * 5, 10)
+
+
 def test_goal_coverage_splits_by_goal_seen_in_train_and_counts_distinct_instances():
     """Games of a goal the train goals lack are "unseen"; an instance is the goal with its
     set of commands (slot order and padding ignored), and the instance-weighted success

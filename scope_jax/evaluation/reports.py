@@ -197,6 +197,33 @@ def budget_use(success, subgoals, reached, plan_length, subgoal_budget: int,
     return out
 
 
+def lost_to(success, other_success, subgoals, reached, plan_length, subgoal_budget: int,
+            stalled_at: int = 2, buckets=PLAN_BUCKETS) -> dict:  # fmt: skip
+    """{bucket: figures} of the games another agent solves and this one loses, on the same
+    games in the same order, per bucket of the planner's plan length: "games", "lost" (the
+    count of such games), "won" (the reverse: this one solves, the other loses), and of
+    the lost games the share where this agent made every proposal the budget allows
+    ("all_proposals") and the share where it reached at most `stalled_at` of them
+    ("stalled")."""
+    success = np.asarray(success).astype(bool).reshape(-1)
+    other = np.asarray(other_success).astype(bool).reshape(-1)
+    if other.shape != success.shape:
+        raise ValueError(f"lost_to: {success.shape[0]} games against {other.shape[0]}")
+    subgoals, reached = np.asarray(subgoals).reshape(-1), np.asarray(reached).reshape(-1)
+    lost, won = other & ~success, success & ~other
+    out = {}
+    for name, mask in _bucket_masks(plan_length, buckets).items():
+        here = mask & lost
+        out[name] = {
+            "games": int(mask.sum()),
+            "lost": int(here.sum()),
+            "won": int((mask & won).sum()),
+            "all_proposals": _rate((subgoals[here] >= subgoal_budget).sum(), here.sum()),
+            "stalled": _rate((reached[here] <= stalled_at).sum(), here.sum()),
+        }
+    return out
+
+
 def set_report(trace, plan_length=None) -> dict:
     """The three reports of one evaluated set (the plan-length one when lengths are given)."""
     out = {"invalid": invalid_rates(trace), "proposals": proposal_report(trace)}
