@@ -210,13 +210,14 @@ def table(data: dict) -> str:
                   + "."]  # fmt: skip
     losses = data.get("lost_to_pooled") or {}
     for pair, entry in sorted(losses.items()):
-        a, b = pair.split("<")
+        loser, winner = pair.split("<")
         lines += [
             "",
-            f"**Games {b} solves and {a} loses** (test split, summed over {entry['seeds']} "
-            f"seeds; *lost*: {b} solves, {a} fails; *won*: the reverse; of the lost games, "
-            f"*all proposals*: the share where {a}'s manager made all {b['subgoal_budget']} "
-            f"proposals; *stalled*: where {a} reached at most 2 of them).",
+            f"**Games {winner} solves and {loser} loses** (test split, summed over "
+            f"{entry['seeds']} seeds; *lost*: {winner} solves, {loser} fails; *won*: the "
+            f"reverse; of the lost games, *all proposals*: the share where {loser}'s manager "
+            f"made all {b['subgoal_budget']} proposals; *stalled*: where {loser} reached at "
+            "most 2 of them).",
             "",
             "| plan length | games | lost | won | all proposals | stalled |",
             "|---|---|---|---|---|---|",
