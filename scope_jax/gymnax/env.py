@@ -31,8 +31,9 @@ Cost (benchmarks/gymnax_throughput.py, CPU): a step with its observation and mas
 an order of magnitude more than a `core.step` on a structured action. `core.step`
 touches only the few inventory entries an action names; the observation writes all
 2I + 2M + 2G floats of every env every step, and the mask reads every command slot's
-inputs. A loop that never reads `info["action_mask"]` does not pay
-for it (XLA drops the unused computation).
+inputs; decoding, the auto-reset and `info` add little beyond computing that observation
+and mask (the benchmark's `core_obs` form). A loop that never reads `info["action_mask"]`
+does not pay for it (XLA drops the unused computation).
 """
 
 from __future__ import annotations
