@@ -265,9 +265,9 @@ class TextCraft(environment.Environment):
         index = world.recipe_input_index[recipe]
         count = world.recipe_input_count[recipe]
         if self.one_tag_input:
-            # Resolve the recipe's one tag input alone: reading the held counts of one
-            # tag's members instead of every input's doubles decode + core.step's rate
-            # (benchmarks/gymnax_throughput.py), the same member picked.
+            # Resolve the recipe's one tag input alone: the held counts of one tag's
+            # members read instead of every input's (decode + core.step 0.41 -> 0.79x
+            # core.step's rate at batch 1024, benchmarks/README.md), the same member.
             is_tag = kind == SLOT_TAG
             at = jnp.argmax(is_tag)
             members = self.members[jnp.where(is_tag[at], index[at], 0)]  # [P]
