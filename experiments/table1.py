@@ -10,8 +10,8 @@ Rows, each on the generated test split and on ADaPT's 200 games:
   * SCOPE without manager RL: the hand run's employee (after its CEM), guided by the
     hand-engineered subgoal sequence of a validation trajectory with the game's goal;
   * the planner (the ceiling) and a random agent (the floor), same games and budgets;
-  * flat PPO with and without the action mask, read from experiments/ppo_flat.py's
-    result file when it is there (`ppo_flat_<preset>.json`).
+  * flat PPO with and without the action mask, greedy (as every row here decodes), read
+    from experiments/ppo_flat.py's result file when it is there (`ppo_flat_<preset>.json`).
 Mean +- sample std over the seeds that finished (n is given per row; no std with one
 seed); beside it, each row's success by the planner's plan length with the random agent's.
 Each pairwise claim of the paper's ordering is judged by a paired bootstrap over games
@@ -40,8 +40,8 @@ ROWS = (  # (key, label, paper success)
     ("flat", "non-hierarchical", 0.28),
     ("oracle", "oracle: the planner (ceiling)", None),
     ("random", "random agent (floor)", None),
-    ("ppo", "flat PPO (rejax), no action mask", None),
-    ("ppo-masked", "flat PPO (rejax), with the action mask", None),
+    ("ppo", "flat PPO (rejax), no action mask, greedy", None),
+    ("ppo-masked", "flat PPO (rejax), with the action mask, greedy", None),
 )
 PPO_VARIANTS = {"ppo": "plain", "ppo-masked": "masked"}  # row -> experiments/ppo_flat.py's
 TRAINED = ("llm", "hand", "flat")

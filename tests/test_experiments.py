@@ -546,15 +546,16 @@ def test_table1_reads_the_ppo_rows_of_ppo_flat_and_checks_their_commit(tmp_path,
     ppo.write_text(json.dumps({"variants": variants, "code": CLEAN, "test_source": {"0": own}}))
     assert table1.main(_argv(root, results, 0)) == 0
     table = (results / "table1_smoke.md").read_text()
-    assert "| flat PPO (rejax), no action mask | 0.010 (n=1) | 0.020 (n=1) | - |" in table
-    assert "| flat PPO (rejax), with the action mask | 0.110 (n=1) | 0.120 (n=1) | - |" in table
+    assert "| flat PPO (rejax), no action mask, greedy | 0.010 (n=1) | 0.020 (n=1) | - |" in table
+    masked = "| flat PPO (rejax), with the action mask, greedy | 0.110 (n=1) | 0.120 (n=1) | - |"
+    assert masked in table
     # Scored on another seed's split, or another root's: the test cell is not comparable.
     for other in ({**own, "seed": 1}, {**own, "data": str(tmp_path / "elsewhere")}):
         ppo.write_text(json.dumps({"variants": variants, "code": CLEAN,
                                    "test_source": {"0": other}}))  # fmt: skip
         assert table1.main(_argv(root, results, 0)) == 0
         table = (results / "table1_smoke.md").read_text()
-        assert "| flat PPO (rejax), no action mask | - | 0.020 (n=1) | - |" in table
+        assert "| flat PPO (rejax), no action mask, greedy | - | 0.020 (n=1) | - |" in table
         assert "did not score seed 0 on this table's test split" in capsys.readouterr().err
     # A file from before `code` was recorded: its `git` record, here another commit.
     ppo.write_text(json.dumps({"variants": variants, "git": {"commit": "beef", "dirty": False}}))
