@@ -271,8 +271,7 @@ class TextCraft(environment.Environment):
             is_tag = kind == SLOT_TAG
             at = jnp.argmax(is_tag)
             members = self.members[jnp.where(is_tag[at], index[at], 0)]  # [P]
-            member = members[jnp.argmax(self._held(state.core, members))]
-            member = jnp.where(is_tag, member, -1)
+            member = members[jnp.argmax(self._held(state.core, members))]  # [] broadcast
         else:
             members = self.members[jnp.where(kind == SLOT_TAG, index, 0)]  # [K, P]
             pick = jnp.argmax(self._held(state.core, members), axis=1)
