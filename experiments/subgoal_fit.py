@@ -85,7 +85,7 @@ def test_plan_lengths(dataset, preset: str, seed: int):
 
 
 def agents_use(outcomes: str, preset: str, seed: int, variants, lengths, goals,
-               subgoal_budget: int) -> tuple[dict, dict, list[str]]:  # fmt: skip
+               subgoal_budget: int) -> tuple[dict, dict, list[str], dict]:  # fmt: skip
     """({variant: reports.budget_use}, {folder: made_by}, variants without outcomes,
     {"a<b": reports.lost_to} for the `HEAD_TO_HEAD` pairs both of whose outcomes exist)."""
     from scope_jax.evaluation.reports import budget_use, lost_to
