@@ -1528,3 +1528,28 @@ def test_table1_with_partial_seeds_gives_each_row_its_own_seeds(tmp_path, capsys
     flat0 = SEEDS[0]["flat"][0]
     assert claims[("llm", "flat")]["difference"] == pytest.approx(SEEDS[0]["llm"][0] - flat0)
     assert "(+0.040, seed 0)" in (results / "table1_smoke.md").read_text()
+
+
+def test_stall_trace_takes_the_inventory_after_each_episode_and_tabulates_the_groups():
+    """Game 0 made two proposals of three slots: after the first comes the second's view,
+    after the second the final inventory; game 1 made one. The table has a column per
+    group and a row per kind, with each group's first misses."""
+    import stall_trace
+
+    from scope_jax.evaluation.reports import PROPOSAL_KINDS
+
+    before = np.array([[[0, 0], [1, 0], [9, 9]], [[0, 0], [7, 7], [7, 7]]])
+    after = stall_trace.counts_after(before, final=[[2, 1], [0, 3]], active=[[1, 1, 0], [1, 0, 0]])
+    assert after[0, :2].tolist() == [[1, 0], [2, 1]] and after[1, 0].tolist() == [0, 3]
+    group = {"games": 2, "proposals": 5, "first_miss": {k: 1 for k in PROPOSAL_KINDS} | {"none": 0}}
+    for kind in stall_trace.KIND_LABELS:
+        group |= {kind: 1, f"{kind}_share": 0.2}
+    data = {"run": "r", "seed": 0, "decomposition": "llm", "plans": [3, 8], "games": 4,
+            "subgoal_budget": 10, "employee_steps": 8, "distance_steps": 64,
+            "groups": {"lost": group, "won": group},
+            "examples": [{"game": 5, "plan_length": 4, "trace": "Final goal: x"}],
+            "command": "c", "machine": "m", "wall_s": 60.0}  # fmt: skip
+    text = stall_trace.table(data)
+    assert "| lost (2 games) | won (2 games) |" in text
+    assert "| missed, the planner holds it within one episode | 0.200 (1) | 0.200 (1) |" in text
+    assert "| none: every proposal reached | 0 | 0 |" in text and "Final goal: x" in text

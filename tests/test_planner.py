@@ -18,6 +18,8 @@ from scope_jax.planning.planner import (
     prepare_plan,
     rollout_plan,
     slice_plan,
+    steps_to_hold,
+    steps_to_subgoal,
 )
 from scope_jax.reference import reference_env, start_episode
 from scope_jax.world.recipes import display_name
@@ -235,3 +237,76 @@ def test_action_to_text_forms(book):
         action_to_text(book, tag_craft)
     command = book.command_index["craft 1 crafting table using 4 planks"]
     assert action_to_text(book, tag_craft, command) == book.commands[command]
+
+
+def test_steps_to_subgoal_measures_a_subgoal_along_the_plan(book, world):
+    """From the empty inventory of the crafting-table task (get logs, craft planks, craft
+    the table): each item of the plan lies as many steps away as the plan takes to first
+    hold it; more planks than the plan makes, or an item off its way, never; a held subgoal
+    is 0 away; a step limit that ends on the step that reaches it still counts it."""
+    commands = ["craft 4 oak planks using 1 oak logs", "craft 1 crafting table using 4 planks"]
+    task = make_task(book, world, "crafting table", commands)
+    index = lambda name: book.items.index(f"minecraft:{name}")  # noqa: E731
+
+    def subgoal(**counts):
+        out = np.zeros(len(book.items), np.int32)
+        for name, n in counts.items():
+            out[index(name)] = n
+        return jnp.asarray(out)
+
+    cases = [
+        (subgoal(oak_logs=1), 1),
+        (subgoal(oak_planks=4), 2),
+        (subgoal(oak_planks=2), 2),
+        (subgoal(crafting_table=1), 3),
+        (subgoal(oak_planks=8), -1),
+        (subgoal(stick=1), -1),
+        (subgoal(oak_logs=1, crafting_table=1), -1),  # the logs are used up by then
+    ]
+    state = reset(world, task)
+    measure = jax.jit(jax.vmap(lambda g: steps_to_subgoal(world, state, g, 8)))
+    got = np.asarray(measure(jnp.stack([g for g, _ in cases])))
+    assert got.tolist() == [d for _, d in cases]
+    held, _ = step(world, state, _get(book, "get 1 oak logs"))
+    assert int(steps_to_subgoal(world, held, subgoal(oak_logs=1), 8)) == 0
+    assert int(steps_to_subgoal(world, held, subgoal(crafting_table=1), 8)) == 2
+    assert int(steps_to_subgoal(world, state, subgoal(oak_planks=4), 2)) == 2
+    assert int(steps_to_subgoal(world, state, subgoal(crafting_table=1), 2)) == -1
+
+
+def test_steps_to_hold_plans_for_the_subgoal_itself(book, world):
+    """The crafting-table task also has a stick command: sticks are off the table's way
+    (never on it) but 3 steps away for the planner aiming at them (logs, planks,
+    sticks); 8 planks take two crafts after one get of 2 logs; a base item in any count
+    is one get, named by the commands or not; planks with sticks re-make the planks the
+    sticks used (5 steps where 4 would do: an upper bound); an item the commands cannot
+    make, or a subgoal of more items than the width, is -1."""
+    commands = [
+        "craft 4 oak planks using 1 oak logs",
+        "craft 1 crafting table using 4 planks",
+        "craft 4 stick using 2 planks",
+    ]
+    task = make_task(book, world, "crafting table", commands)
+    index = lambda name: book.items.index(f"minecraft:{name}")  # noqa: E731
+
+    def subgoal(**counts):
+        out = np.zeros(len(book.items), np.int32)
+        for name, n in counts.items():
+            out[index(name)] = n
+        return jnp.asarray(out)
+
+    state = reset(world, task)
+    cases = [
+        (subgoal(stick=4), 3),
+        (subgoal(oak_planks=8), 3),  # get 2 logs, craft, craft
+        (subgoal(oak_logs=5), 1),
+        (subgoal(oak_planks=4, stick=4), 5),  # logs, planks, sticks, then logs, planks
+        (subgoal(crafting_table=1), 3),
+        (subgoal(diamond=3), 1),
+        (subgoal(chest=1), -1),
+    ]
+    hold = jax.jit(jax.vmap(lambda g: steps_to_hold(world, state, g, 10)))
+    got = np.asarray(hold(jnp.stack([g for g, _ in cases]))).tolist()
+    assert got == [d for _, d in cases]
+    assert int(steps_to_subgoal(world, state, subgoal(stick=4), 10)) == -1
+    assert int(steps_to_hold(world, state, subgoal(oak_planks=4, stick=4), 10, width=1)) == -1

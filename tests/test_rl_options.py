@@ -793,6 +793,55 @@ def test_lost_to_counts_the_games_only_the_other_agent_solves_by_plan_length():
         lost_to([0] * 5, [0] * 4, [0] * 5, [0] * 5, [3] * 5, 10)
 
 
+def test_proposal_kinds_sort_each_proposal_by_what_became_of_it():
+    """Two games, three proposal slots, employee episodes of 8 steps. Game 0: proposal A
+    missed though the planner holds it 3 steps away (the employee's miss), changing
+    nothing; A again (a repeat of a miss), missed with the inventory changed; then B,
+    reached. Game 1: an unparseable proposal; C held already; D missed, 12 planner steps
+    away (beyond one episode) and not on the planner's way to the goal; and so the first
+    miss of game 0 is within reach, of game 1 unparseable. Only game 0 selected: 3
+    proposals, 2 missed within reach."""
+    from scope_jax.evaluation.reports import PROPOSAL_KINDS, kind_shares, proposal_kinds
+
+    a, b, c, d = [1, 2], [3, 4], [5, 6], [7, 8]
+    tokens = np.array([[a, a, b], [[0, 0], c, d]])
+    before = np.array([[[0, 0], [0, 0], [1, 0]], [[0, 0], [0, 0], [0, 0]]])
+    after = np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [0, 0], [0, 1]]])
+    kinds = proposal_kinds(
+        active=[[1, 1, 1], [1, 1, 1]], ok=[[1, 1, 1], [0, 1, 1]],
+        reached=[[0, 0, 1], [0, 1, 0]], already_held=[[0, 0, 0], [0, 1, 0]],
+        distance=[[3, 3, 1], [-1, 0, 12]], employee_steps=8, tokens=tokens,
+        counts_before=before, counts_after=after, way=[[2, 2, 1], [-1, 0, -1]],
+    )  # fmt: skip
+    as_lists = {k: v.astype(int).tolist() for k, v in kinds.items()}
+    assert as_lists == {
+        "unparseable": [[0, 0, 0], [1, 0, 0]],
+        "already_held": [[0, 0, 0], [0, 1, 0]],
+        "reached": [[0, 0, 1], [0, 0, 0]],
+        "missed_within_reach": [[1, 1, 0], [0, 0, 0]],
+        "missed_beyond_reach": [[0, 0, 0], [0, 0, 1]],
+        "missed_unmakeable": [[0, 0, 0], [0, 0, 0]],
+        "repeats_a_miss": [[0, 1, 0], [0, 0, 0]],
+        "changed_nothing": [[1, 0, 0], [0, 1, 0]],
+        "off_the_way": [[0, 0, 0], [0, 0, 1]],
+    }
+    made = sum(kinds[k] for k in PROPOSAL_KINDS)
+    assert made.max() == 1 and made.sum() == 6  # one kind each
+    both = kind_shares(kinds, [1, 1])
+    assert both["first_miss"] == {
+        "unparseable": 1,
+        "already_held": 0,
+        "missed_within_reach": 1,
+        "missed_beyond_reach": 0,
+        "missed_unmakeable": 0,
+        "none": 0,
+    }
+    one = kind_shares(kinds, [1, 0])
+    assert one["games"] == 1 and one["proposals"] == 3
+    assert one["missed_within_reach"] == 2 and one["missed_within_reach_share"] == 2 / 3
+    assert one["first_miss"]["missed_within_reach"] == 1 and one["repeats_a_miss"] == 1
+
+
 def test_goal_coverage_splits_by_goal_seen_in_train_and_counts_distinct_instances():
     """Games of a goal the train goals lack are "unseen"; an instance is the goal with its
     set of commands (slot order and padding ignored), and the instance-weighted success

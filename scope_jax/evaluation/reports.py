@@ -17,7 +17,11 @@ agent's evaluation (SCOPE, its ablations, the random agent) and to hand-made tra
 * `planner_steps_per_subgoal` / `subgoal_fit`: whether a decomposition's true subgoals fit
   the agent's budget (a subgoal within one employee episode's steps, a game within the
   manager's proposals), per plan-length bucket of the demonstrations;
-* `budget_use`: how the agent's failed games spent the manager's proposals.
+* `budget_use`: how the agent's failed games spent the manager's proposals;
+* `proposal_kinds` / `kind_shares`: each proposal of a game by what became of it, an
+  unreached one by how many steps the planner takes to hold it from there
+  (`planner.steps_to_hold`): within one employee episode (the employee's miss), beyond
+  one, or never; and whether the planner's way to the goal needs it at all.
 """
 
 from __future__ import annotations
@@ -221,6 +225,75 @@ def lost_to(success, other_success, subgoals, reached, plan_length, subgoal_budg
             "all_proposals": _rate((subgoals[here] >= subgoal_budget).sum(), here.sum()),
             "stalled": _rate((reached[here] <= stalled_at).sum(), here.sum()),
         }
+    return out
+
+
+PROPOSAL_KINDS = ("unparseable", "already_held", "reached", "missed_within_reach",
+                  "missed_beyond_reach", "missed_unmakeable")  # fmt: skip
+
+
+def proposal_kinds(active, ok, reached, already_held, distance, employee_steps: int, tokens,
+                   counts_before, counts_after, way=None) -> dict[str, np.ndarray]:  # fmt: skip
+    """[B, S] masks of the proposals made, one `PROPOSAL_KINDS` kind each, and flags.
+
+    Kinds: unparseable; already held when made (parsed); reached; and a parsed proposal
+    not reached, by `distance` ([B, S] planner steps from the proposal's start until its
+    subgoal is held, -1 never; `planner.steps_to_hold`): *within reach*
+    (1..employee_steps: the planner would hold it within one episode, so the employee
+    missed it), *beyond reach* (more steps than an episode has: the proposal is too big),
+    *unmakeable* (not within the distance's step limit, or not from the task's commands).
+    Flags over the same proposals: "repeats_a_miss" (the same text as the previous
+    proposal, which parsed and was not reached), "changed_nothing" (the inventory after
+    its episode, `counts_after` [B, S, I], is the one before, `counts_before`), and with
+    `way` ([B, S] planner steps along the way to the goal, -1 never;
+    `planner.steps_to_subgoal`) "off_the_way" (parsed, and the planner's way to the goal
+    never holds it: not needed for the goal by that route)."""
+    active = np.asarray(active).astype(bool)
+    ok = np.asarray(ok).astype(bool) & active
+    reached = np.asarray(reached).astype(bool) & ok
+    held = np.asarray(already_held).astype(bool) & ok
+    distance = np.asarray(distance)
+    missed = ok & ~reached & ~held
+    kinds = {
+        "unparseable": active & ~ok,
+        "already_held": held,
+        "reached": reached & ~held,
+        "missed_within_reach": missed & (distance >= 0) & (distance <= employee_steps),
+        "missed_beyond_reach": missed & (distance > employee_steps),
+        "missed_unmakeable": missed & (distance < 0),
+    }
+    tokens = np.asarray(tokens)
+    same_as_previous = np.zeros_like(active)
+    same_as_previous[:, 1:] = np.all(tokens[:, 1:] == tokens[:, :-1], axis=-1)
+    previous_missed = np.zeros_like(active)
+    previous_missed[:, 1:] = (ok & ~reached)[:, :-1]
+    unchanged = np.all(np.asarray(counts_before) == np.asarray(counts_after), axis=-1)
+    flags = {
+        "repeats_a_miss": ok & same_as_previous & previous_missed,
+        "changed_nothing": ok & unchanged,
+    }
+    if way is not None:
+        flags["off_the_way"] = ok & (np.asarray(way) < 0)
+    return kinds | flags
+
+
+def kind_shares(kinds: dict[str, np.ndarray], games) -> dict:
+    """Over the proposals of the selected `games` ([B] mask): the count and share of each
+    kind and flag of `proposal_kinds`, and the kind of each game's first proposal that was
+    not reached ("first_miss": counts over the games; "none" when every one was)."""
+    games = np.asarray(games).astype(bool)
+    made = sum(kinds[k] for k in PROPOSAL_KINDS).astype(bool)[games]
+    out = {"games": int(games.sum()), "proposals": int(made.sum())}
+    for name, mask in kinds.items():
+        out[name] = int(mask[games].sum())
+        out[f"{name}_share"] = _rate(mask[games].sum(), made.sum())
+    not_reached = [k for k in PROPOSAL_KINDS if k != "reached"]
+    first = {k: 0 for k in not_reached} | {"none": 0}
+    missed = np.stack([kinds[k] for k in not_reached])  # [K, B, S]
+    for g in np.flatnonzero(games):
+        at = np.flatnonzero(missed[:, g].any(axis=0))
+        first[not_reached[int(np.argmax(missed[:, g, at[0]]))] if at.size else "none"] += 1
+    out["first_miss"] = first
     return out
 
 

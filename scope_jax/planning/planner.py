@@ -234,8 +234,13 @@ class Expansion:
     choice: jnp.ndarray  # chosen member node of each tag node (-1 otherwise)
 
 
-def expand(plan: TaskPlan, state: EnvState) -> Expansion:
+def expand(plan: TaskPlan, state: EnvState, root_need=None) -> Expansion:
     """Requirements from {goal: 1} minus what `state` holds, through the chosen recipes.
+
+    The goal is required once more whether held or not (the task ends only when it is
+    crafted). `root_need` (optional, an int) requires that many of the plan's root item
+    instead, counted against what is held like any other item: for plans whose root is
+    an item the agent wants to hold, not the task's goal (`steps_to_hold`).
 
     One pass over the local nodes in their order: every parent precedes its children
     (a child's longest distance from the goal exceeds its parent's), so when node j is
@@ -254,9 +259,10 @@ def expand(plan: TaskPlan, state: EnvState) -> Expansion:
         pushed, need, deficit, crafts, choice = carry
         kind = plan.kind[j]
         is_tag, is_craft = kind == NODE_TAG, kind == NODE_CRAFT
-        need_j = jnp.where(j == 0, 1, pushed[j])
+        need_j = jnp.where(j == 0, 1 if root_need is None else root_need, pushed[j])
         deficit_j = jnp.where(is_tag, need_j, jnp.maximum(need_j - held[j], 0))
-        deficit_j = jnp.where(j == 0, 1, deficit_j)  # the goal must be crafted, held or not
+        if root_need is None:  # the goal must be crafted, held or not
+            deficit_j = jnp.where(j == 0, 1, deficit_j)
         out = plan.out_count[j]
         crafts_j = jnp.where(is_craft, (deficit_j + out - 1) // out, 0)
         # A tag: held in full, then most held, then the static preference.
@@ -292,10 +298,12 @@ def expand(plan: TaskPlan, state: EnvState) -> Expansion:
     )
 
 
-def plan_action(world: World, plan: TaskPlan, state: EnvState, width: int = MAX_INPUTS) -> Action:
-    """The planner's next action from `state`, given the task's prepared plan."""
+def plan_action(world: World, plan: TaskPlan, state: EnvState, width: int = MAX_INPUTS,
+                root_need=None) -> Action:  # fmt: skip
+    """The planner's next action from `state`, given the task's prepared plan (`root_need`:
+    as in `expand`)."""
     n = plan.node.shape[0]
-    ex = expand(plan, state)
+    ex = expand(plan, state, root_need)
     local = jnp.arange(n)
     # A tag node "holds" what its chosen member holds; slots resolve through it.
     resolved = jnp.where(ex.choice >= 0, ex.choice, local)  # [N] node that fills a slot
@@ -431,3 +439,71 @@ def slice_plan(plan: TaskPlan, capacity: int) -> TaskPlan:
         preference=plan.preference[one],
         overflow=plan.closure_size > capacity,
     )
+
+
+def steps_to_subgoal(world: World, state: EnvState, subgoal: jnp.ndarray, max_steps: int,
+                     plan: TaskPlan | None = None) -> jnp.ndarray:  # fmt: skip
+    """How far a subgoal lies along the planner's way to the goal: the number of planner
+    steps from `state` (re-planned each step, the true env's rules) after which the
+    inventory first holds `subgoal` ([I] counts, the count rule of `data.subgoals.f_sg`):
+    0 when it already does, -1 when it does not within `max_steps` steps or before the
+    goal is crafted (a subgoal off the planner's way, or asking for more than the plan
+    makes). A measure of a proposal's size for one employee episode: at most
+    `employee_steps` means the planner would reach it within one. Jittable, vmappable."""
+    plan = prepare_plan(world, state.task) if plan is None else plan
+
+    def holds(s):
+        return jnp.all((subgoal <= 0) | (s.counts >= subgoal))
+
+    def body(carry, t):
+        s, found = carry
+        found = jnp.where((found < 0) & holds(s), t, found)
+        new, _ = step(world, s, plan_action(world, plan, s))
+        s = jax.tree.map(lambda a, b: jnp.where(s.done, b, a), new, s)
+        return (s, found), None
+
+    (last, found), _ = jax.lax.scan(
+        body, (state, jnp.int32(-1)), jnp.arange(max_steps, dtype=jnp.int32)
+    )
+    return jnp.where((found < 0) & holds(last), max_steps, found).astype(jnp.int32)
+
+
+SUBGOAL_ITEMS = 8  # the most items of one subgoal `steps_to_hold` works through
+
+
+def steps_to_hold(world: World, state: EnvState, subgoal: jnp.ndarray, max_steps: int,
+                  width: int = SUBGOAL_ITEMS) -> jnp.ndarray:  # fmt: skip
+    """How many planner steps from `state` until the inventory holds `subgoal` ([I] counts,
+    the count rule of `data.subgoals.f_sg`) when the planner aims at the subgoal itself,
+    whatever the goal: each step works on the first of the subgoal's items (in item
+    order) not yet held in full, with that item's own plan from the task's commands (the
+    item as root, its whole count as the need, `root_need`), so an item a later one used
+    up is made again. 0 when it already holds; -1 when not within `max_steps`, when an
+    item cannot be made from the task's commands, or when the subgoal names more than
+    `width` items. An upper bound on the fewest steps (the items are not planned
+    together), and the measure of a proposal's size for one employee episode that does
+    not depend on the route the goal's plan takes. Jittable, vmappable."""
+    wanted = subgoal > 0
+    items = jnp.argsort(~wanted, stable=True)[:width].astype(jnp.int32)  # wanted ones first
+    needs = jnp.where(wanted[items], subgoal[items], 0)
+    used = needs > 0
+    plans = jax.vmap(lambda item: prepare_plan(world, state.task.replace(goal=item)))(items)
+    makeable = jnp.all(~used | plans.solvable)
+
+    def short(s):
+        return used & (s.counts[items] < needs)
+
+    def body(carry, t):
+        s, found = carry
+        found = jnp.where((found < 0) & ~jnp.any(short(s)), t, found)
+        k = jnp.argmax(short(s))
+        plan = jax.tree.map(lambda x: x[k], plans)
+        new, _ = step(world, s, plan_action(world, plan, s, root_need=needs[k]))
+        s = jax.tree.map(lambda a, b: jnp.where(found >= 0, b, a), new, s)
+        return (s, found), None
+
+    (last, found), _ = jax.lax.scan(
+        body, (state, jnp.int32(-1)), jnp.arange(max_steps, dtype=jnp.int32)
+    )
+    found = jnp.where((found < 0) & ~jnp.any(short(last)), max_steps, found)
+    return jnp.where(makeable & (wanted.sum() <= width), found, -1).astype(jnp.int32)
