@@ -254,9 +254,14 @@ def fig6(preset: str, plt, results: str = common.RESULTS) -> str | None:
         table = json.load(fp)["table"]
     fig, (a, b) = plt.subplots(1, 2, figsize=(9.6, 4.0))
     names = [v for v in ("llm", "noqty") if v in table]
+
+    def spread(v, figure):  # the sample std over seeds; none with one seed
+        return table[v][figure].get("std") or 0.0
+
     for k, figure in enumerate(("subgoal_success", "success")):
         a.bar([i + 0.38 * k for i in range(len(names))],
               [table[v][figure]["mean"] for v in names], width=0.38,
+              yerr=[spread(v, figure) for v in names], capsize=3,
               label=figure.replace("_", " "))  # fmt: skip
     a.set_xticks([i + 0.19 for i in range(len(names))], names)
     a.set_ylim(0, 1)
@@ -265,8 +270,9 @@ def fig6(preset: str, plt, results: str = common.RESULTS) -> str | None:
     remaps = sorted((0.0 if v == "llm" else float(v.split("-")[1]), v) for v in table
                     if v == "llm" or v.startswith("remap-"))  # fmt: skip
     for figure, marker in (("subgoal_success", "o-"), ("success", "s-")):
-        b.plot([p for p, _ in remaps], [table[v][figure]["mean"] for _, v in remaps], marker,
-               label=f"ours: {figure.replace('_', ' ')}")  # fmt: skip
+        b.errorbar([p for p, _ in remaps], [table[v][figure]["mean"] for _, v in remaps],
+                   yerr=[spread(v, figure) for _, v in remaps], fmt=marker, capsize=3,
+                   label=f"ours: {figure.replace('_', ' ')} (± sample std over seeds)")  # fmt: skip
     for k, figure in enumerate(("subgoal success", "success")):
         b.plot(list(PAPER_REMAP), [v[k] for v in PAPER_REMAP.values()], "x", ms=9,
                label=f"paper: {figure}")  # fmt: skip
