@@ -149,6 +149,23 @@ def table(data: dict) -> str:
         label = KIND_LABELS.get(kind, "none: every proposal reached")
         cells = [str(groups[n]["first_miss"][kind]) for n in names]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    if all("within_reach_distance" in groups[n] for n in names):
+        lines += [
+            "",
+            "The misses within reach: how many planner steps away, and how many of their "
+            "episodes took no valid action at all:",
+            "",
+            "| misses within reach | " + " | ".join(names) + " |",
+            "|---|" + "---|" * len(names),
+        ]
+        steps = sorted({int(d) for n in names for d in groups[n]["within_reach_distance"]})
+        for d in steps:
+            cells = [str(groups[n]["within_reach_distance"].get(str(d),
+                         groups[n]["within_reach_distance"].get(d, 0))) for n in names]  # fmt: skip
+            lines.append(f"| {d} planner step{'s' if d != 1 else ''} away | " + " | ".join(cells)
+                         + " |")  # fmt: skip
+        cells = [str(groups[n]["within_reach_no_valid_action"]) for n in names]
+        lines.append("| episode with no valid action | " + " | ".join(cells) + " |")
     if data.get("examples"):
         lines += ["", "## Lost games, as traces", ""]
         for example in data["examples"]:
@@ -225,10 +242,15 @@ def main(argv=None) -> int:
                            b.rollout_steps, trace.tokens, np.asarray(trace.view.counts),
                            after, way)  # fmt: skip
     success = np.asarray(trace.success).astype(bool)
-    groups = {"lost": kind_shares(kinds, ~success)}
+    valid_steps = (np.asarray(trace.employee_valid) & np.asarray(trace.employee_active)).sum(-1)
+
+    def shares(games):
+        return kind_shares(kinds, games, distance, valid_steps)
+
+    groups = {"lost": shares(~success)}
     if other is not None:
-        groups["lost, the other run wins"] = kind_shares(kinds, ~success & other.success[keep])
-    groups["won"] = kind_shares(kinds, success)
+        groups["lost, the other run wins"] = shares(~success & other.success[keep])
+    groups["won"] = shares(success)
     tokenizer = default_tokenizer()
     examples = [
         {"game": int(keep[g]), "plan_length": int(lengths[keep[g]]),

@@ -1544,6 +1544,7 @@ def test_stall_trace_takes_the_inventory_after_each_episode_and_tabulates_the_gr
     group = {"games": 2, "proposals": 5, "first_miss": {k: 1 for k in PROPOSAL_KINDS} | {"none": 0}}
     for kind in stall_trace.KIND_LABELS:
         group |= {kind: 1, f"{kind}_share": 0.2}
+    group |= {"within_reach_distance": {1: 2, 3: 1}, "within_reach_no_valid_action": 2}
     data = {"run": "r", "seed": 0, "decomposition": "llm", "plans": [3, 8], "games": 4,
             "subgoal_budget": 10, "employee_steps": 8, "distance_steps": 64,
             "groups": {"lost": group, "won": group},
@@ -1553,3 +1554,5 @@ def test_stall_trace_takes_the_inventory_after_each_episode_and_tabulates_the_gr
     assert "| lost (2 games) | won (2 games) |" in text
     assert "| missed, the planner holds it within one episode | 0.200 (1) | 0.200 (1) |" in text
     assert "| none: every proposal reached | 0 | 0 |" in text and "Final goal: x" in text
+    assert "| 1 planner step away | 2 | 2 |" in text and "| 3 planner steps away | 1 | 1 |" in text
+    assert "| episode with no valid action | 2 | 2 |" in text

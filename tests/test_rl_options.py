@@ -836,7 +836,9 @@ def test_proposal_kinds_sort_each_proposal_by_what_became_of_it():
         "missed_unmakeable": 0,
         "none": 0,
     }
-    one = kind_shares(kinds, [1, 0])
+    one = kind_shares(kinds, [1, 0], distance=[[3, 3, 1], [-1, 0, 12]],
+                      valid_steps=[[0, 2, 1], [0, 0, 0]])  # fmt: skip
+    assert one["within_reach_distance"] == {3: 2} and one["within_reach_no_valid_action"] == 1
     assert one["games"] == 1 and one["proposals"] == 3
     assert one["missed_within_reach"] == 2 and one["missed_within_reach_share"] == 2 / 3
     assert one["first_miss"]["missed_within_reach"] == 1 and one["repeats_a_miss"] == 1

@@ -277,10 +277,14 @@ def proposal_kinds(active, ok, reached, already_held, distance, employee_steps: 
     return kinds | flags
 
 
-def kind_shares(kinds: dict[str, np.ndarray], games) -> dict:
+def kind_shares(kinds: dict[str, np.ndarray], games, distance=None, valid_steps=None) -> dict:
     """Over the proposals of the selected `games` ([B] mask): the count and share of each
     kind and flag of `proposal_kinds`, and the kind of each game's first proposal that was
-    not reached ("first_miss": counts over the games; "none" when every one was)."""
+    not reached ("first_miss": counts over the games; "none" when every one was). With
+    `distance` ([B, S], as given to `proposal_kinds`) and `valid_steps` ([B, S] valid
+    actions in each proposal's episode), of the misses within reach: how many planner
+    steps away they were ("within_reach_distance": {steps: count}) and how many episodes
+    took no valid action at all ("within_reach_no_valid_action")."""
     games = np.asarray(games).astype(bool)
     made = sum(kinds[k] for k in PROPOSAL_KINDS).astype(bool)[games]
     out = {"games": int(games.sum()), "proposals": int(made.sum())}
@@ -294,6 +298,12 @@ def kind_shares(kinds: dict[str, np.ndarray], games) -> dict:
         at = np.flatnonzero(missed[:, g].any(axis=0))
         first[not_reached[int(np.argmax(missed[:, g, at[0]]))] if at.size else "none"] += 1
     out["first_miss"] = first
+    within = kinds["missed_within_reach"] & games[:, None]
+    if distance is not None:
+        steps, counts = np.unique(np.asarray(distance)[within], return_counts=True)
+        out["within_reach_distance"] = {int(a): int(n) for a, n in zip(steps, counts, strict=True)}
+    if valid_steps is not None:
+        out["within_reach_no_valid_action"] = int((within & (np.asarray(valid_steps) == 0)).sum())
     return out
 
 
