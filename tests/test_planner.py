@@ -1,6 +1,8 @@
 """The expert planner: solves every task from its own commands, in the JAX env and in the
 reference env, and writes crafts the way the env matches them."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -239,6 +241,14 @@ def test_action_to_text_forms(book):
     assert action_to_text(book, tag_craft, command) == book.commands[command]
 
 
+def _counts(book, **counts):
+    """A count vector over the book's items, from item names with _ for spaces."""
+    out = np.zeros(len(book.items), np.int32)
+    for name, n in counts.items():
+        out[book.items.index(f"minecraft:{name}")] = n
+    return jnp.asarray(out)
+
+
 def test_steps_to_subgoal_measures_a_subgoal_along_the_plan(book, world):
     """From the empty inventory of the crafting-table task (get logs, craft planks, craft
     the table): each item of the plan lies as many steps away as the plan takes to first
@@ -246,13 +256,7 @@ def test_steps_to_subgoal_measures_a_subgoal_along_the_plan(book, world):
     is 0 away; a step limit that ends on the step that reaches it still counts it."""
     commands = ["craft 4 oak planks using 1 oak logs", "craft 1 crafting table using 4 planks"]
     task = make_task(book, world, "crafting table", commands)
-    index = lambda name: book.items.index(f"minecraft:{name}")  # noqa: E731
-
-    def subgoal(**counts):
-        out = np.zeros(len(book.items), np.int32)
-        for name, n in counts.items():
-            out[index(name)] = n
-        return jnp.asarray(out)
+    subgoal = functools.partial(_counts, book)
 
     cases = [
         (subgoal(oak_logs=1), 1),
@@ -287,13 +291,7 @@ def test_steps_to_hold_plans_for_the_subgoal_itself(book, world):
         "craft 4 stick using 2 planks",
     ]
     task = make_task(book, world, "crafting table", commands)
-    index = lambda name: book.items.index(f"minecraft:{name}")  # noqa: E731
-
-    def subgoal(**counts):
-        out = np.zeros(len(book.items), np.int32)
-        for name, n in counts.items():
-            out[index(name)] = n
-        return jnp.asarray(out)
+    subgoal = functools.partial(_counts, book)
 
     state = reset(world, task)
     cases = [
