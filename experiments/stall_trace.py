@@ -6,14 +6,17 @@ The run's agent replays its evaluation's test games whose planner plan has `--pl
 steps (each game with its key in the evaluation stage's batch, so every outcome must
 repeat the evaluation's, or the script stops). Every proposal its manager made is sorted
 by what became of it (`evaluation.reports.proposal_kinds`): unparseable, already held,
-reached, or missed, and a missed one by how far the planner's way to the goal puts it
-from the inventory it was proposed at (`planning.planner.steps_to_subgoal`): within one
-employee episode's steps (the planner would reach it there: the employee missed it),
-beyond them (the proposal is bigger than an episode), or off the planner's way. Two flags
-say whether it repeats the previous, missed proposal and whether its episode changed the
-inventory at all. The figures are given for the lost games, for the lost games that
-`--versus` (another run on the same test games, e.g. the non-hierarchical agent) solves,
-and for the won games beside them; with each game's first proposal that was not reached.
+reached, or missed, and a missed one by how many steps the planner, aiming at the
+proposal's items, takes from the inventory it was proposed at until it holds them
+(`planning.planner.steps_to_hold`): within one employee episode's steps (the employee
+missed it), beyond them (the proposal is bigger than an episode), or never (the task's
+commands cannot make it). Flags say whether it repeats the previous, missed proposal,
+whether its episode changed the inventory at all, and whether the planner's way to the
+goal ever holds it (`planning.planner.steps_to_subgoal`). The figures are given for the
+lost games, for the lost games that `--versus` (another run on the same test games, e.g.
+the non-hierarchical agent) solves, and for the won games beside them; with each game's
+first proposal that was not reached and, of the misses within reach, how many steps away
+they were and how many episodes took no valid action.
 `--examples K` prints K lost games as the paper's Appendix C prints a trace.
 
 Writes `experiments/results/stall_trace_<preset>_seed<k>[_<tag>].{json,md}`.
@@ -158,10 +161,9 @@ def table(data: dict) -> str:
             "| misses within reach | " + " | ".join(names) + " |",
             "|---|" + "---|" * len(names),
         ]
-        steps = sorted({int(d) for n in names for d in groups[n]["within_reach_distance"]})
+        steps = sorted({d for n in names for d in groups[n]["within_reach_distance"]})
         for d in steps:
-            cells = [str(groups[n]["within_reach_distance"].get(str(d),
-                         groups[n]["within_reach_distance"].get(d, 0))) for n in names]  # fmt: skip
+            cells = [str(groups[n]["within_reach_distance"].get(d, 0)) for n in names]
             lines.append(f"| {d} planner step{'s' if d != 1 else ''} away | " + " | ".join(cells)
                          + " |")  # fmt: skip
         cells = [str(groups[n]["within_reach_no_valid_action"]) for n in names]
