@@ -30,6 +30,9 @@ import shlex
 import sys
 import time
 
+import jax
+import numpy as np
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 LINKED = ("data", "autoencoder", "latents", "ewm", "employee")
 
@@ -58,13 +61,25 @@ VARIANTS = {
               "harm?)", {"demonstration_share": 1.0}),
     "demos-half": ("half of every batch from the imitation rows, half from the rollouts "
                    "(a regulariser towards imitation)", {"demonstration_share": 0.5}),
+    # The stall trace (stall_trace.py) found the agent's short-plan losses to be the
+    # employee missing subgoals a few planner steps away from states off its
+    # demonstrations; Φ0 holds none of those states.
+    "recovery-0.25": ("a quarter of the starts where the imitation employee misses a "
+                      "subgoal on train games (the demonstration-subgoal oracle guiding it "
+                      "in the EWM), the rest Φ0", {}, {"recovery_share": 0.25}),
+    "recovery-0.5": ("half of the starts where the imitation employee misses a subgoal on "
+                     "train games, half Φ0", {}, {"recovery_share": 0.5}),
 }  # fmt: skip
 
 
 def variant_budget(budget, variant: str):
+    """`budget` with the variant's changes: to the employee's CEMConfig, and (a third
+    entry) to the `employee_cem` part's own fields."""
     part = budget.employee_cem
-    cem = dataclasses.replace(part.cem, **VARIANTS[variant][1])
-    return dataclasses.replace(budget, employee_cem=dataclasses.replace(part, cem=cem))
+    _, cem_changes, *part_changes = VARIANTS[variant]
+    cem = dataclasses.replace(part.cem, **cem_changes)
+    part = dataclasses.replace(part, cem=cem, **(part_changes[0] if part_changes else {}))
+    return dataclasses.replace(budget, employee_cem=part)
 
 
 def variant_folder(run: str, variant: str) -> str:
@@ -87,43 +102,139 @@ def stage_figures(metrics: dict) -> dict:
         "ewm_first": first,
         "ewm_last": last,
         "iterations": metrics["iterations"],
+        "train_starts": metrics.get("train_starts"),
+        "recovery": metrics.get("recovery"),
     }
 
 
-def table(rows: dict, run: str) -> str:
+def play_sets(run, employees: dict, test_games: int) -> dict:
+    """Each employee ({name: params}) under `run`'s manager, as the evaluation stage plays
+    it (its key and acting options), on ADaPT's 200 games and, with `test_games` > 0, on
+    the first `test_games` of the run's test games: {set: {name: figures}}, each with its
+    success by planner-plan length."""
+    from scope_jax import keys
+    from scope_jax.evaluation.games import adapt_path, evaluate_games, load_games
+    from scope_jax.evaluation.hierarchical import solved_string
+    from scope_jax.evaluation.reports import plan_lengths, success_by_plan_length
+    from scope_jax.pipeline.budget import acting
+    from scope_jax.pipeline.evaluation import test_games as run_test_games
+    from scope_jax.pipeline.setup import rollout_models, rollout_width
+    from scope_jax.text.tokenizer import default_tokenizer
+    from scope_jax.world.compiled import default_book, default_world
+
+    budget = run.budget
+    tokenizer, world, book = default_tokenizer(), default_world(), default_book()
+    sets = {}
+    path = adapt_path("default")
+    if path is not None:
+        sets["adapt"] = load_games(path, book, world)[0]
+    if test_games > 0:
+        sets["test"] = run_test_games(run.dataset, world, run.identity["seed"],
+                                      budget.evaluation.test_games)  # fmt: skip
+        sets["test"] = jax.tree.map(lambda x: x[:test_games], sets["test"])
+    models = rollout_models(
+        run.config, rollout_width(run.config, *(t.commands for t in sets.values()))
+    )
+    key = keys.key_for(run.identity["seed"], "evaluation", keys.MEASURE)
+    out = {}
+    for set_name, task in sets.items():
+        lengths = plan_lengths(world, task)
+        out[set_name] = {}
+        for name, params in employees.items():
+            summary, trace = evaluate_games(
+                models, run.agent.replace(employee=params), world, tokenizer.tables, task,
+                key, budget.subgoal_budget, budget.rollout_steps, single_games=0,
+                decomposition=budget.decomposition, **acting(budget),
+            )  # fmt: skip
+            success = np.asarray(trace.success)
+            out[set_name][name] = {
+                "games": int(success.size),
+                "success": summary["success"],
+                "subgoal_success": summary["subgoal_success"],
+                "invalid_action_rate": summary["invalid_action_rate"],
+                "solved": solved_string(success),
+                "success_by_plan_length": success_by_plan_length(success, lengths),
+            }
+    return out
+
+
+BUCKETS = ("3-4", "5-8", "9-16", "17+")
+
+
+def table(rows: dict, run: str, sets: list[str]) -> str:
     from manager_rl import sign_test_cell
 
     def f(x):
         return "-" if x is None else f"{x:.3f}"
 
+    def split(by):
+        cells = {b: by.get(b) for b in BUCKETS}  # `reports.bucket_name`s
+        return ", ".join(f"{b}: {f(c['success']) if c else '-'}" for b, c in cells.items())
+
+    header = ("| variant | what | held-out Φ0 subgoal success, before -> after | held-out "
+              "invalid rate, before -> after | success in the rollouts' world, first -> last "
+              "iteration |")  # fmt: skip
+    rule = "|---|---|---|---|---|"
+    for name in sets:
+        header += (
+            f" {SET_NAMES[name]}: success (by plan length) | sign test vs "
+            "imitation: won / lost, p |"
+        )
+        rule += "---|---|"
     lines = [
         f"Employee RL variants on `{run}` (only `employee_cem` redone), each employee under "
         "the run's manager after CEM",
         "",
-        "| variant | what | held-out Φ0 subgoal success, before -> after | held-out "
-        "invalid rate, before -> after | success in the rollouts' world, first -> last "
-        "iteration | ADaPT 200, whole agent | sign test vs the imitation employee: won / "
-        "lost, p | wall |",
-        "|---|---|---|---|---|---|---|---|",
+        header + " wall |",
+        rule + "---|",
     ]
     for name, r in rows.items():
-        test = sign_test_cell(r.get("sign_test"))
         wall = r.get("wall_s")
-        lines.append(
-            f"| {name} | {r['about']} | {f(r.get('heldout_before'))} -> "
-            f"{f(r.get('heldout_after'))} | {f(r.get('heldout_invalid_before'))} -> "
-            f"{f(r.get('heldout_invalid_after'))} | {f(r.get('ewm_first'))} -> "
-            f"{f(r.get('ewm_last'))} | {f(r['success'])} | {test} "
-            f"| {'-' if wall is None else f'{wall / 60:.1f} min'} |"
-        )
+        line = (f"| {name} | {r['about']} | {f(r.get('heldout_before'))} -> "
+                f"{f(r.get('heldout_after'))} | {f(r.get('heldout_invalid_before'))} -> "
+                f"{f(r.get('heldout_invalid_after'))} | {f(r.get('ewm_first'))} -> "
+                f"{f(r.get('ewm_last'))} |")  # fmt: skip
+        for set_name in sets:
+            played = r["sets"][set_name]
+            line += (f" {f(played['success'])} ({split(played['success_by_plan_length'])}) | "
+                     f"{sign_test_cell(played.get('sign_test'))} |")  # fmt: skip
+        lines.append(line + f" {'-' if wall is None else f'{wall / 60:.1f} min'} |")
+    for name, r in rows.items():
+        found = r.get("recovery")
+        if found:
+            lines += ["", f"`{name}`'s recovery starts: on {found['games']} train games the "
+                      "oracle-guided imitation employee in the EWM won "
+                      f"{found['oracle_success']:.3f} and missed {found['missed']} of its "
+                      f"{found['proposals']} proposals; "
+                      f"{r['train_starts']} starts in all."]  # fmt: skip
     lines += [
         "",
         "Held-out: greedy employee, true env, the stage's held-out Φ0 starts. The world of "
-        "the rollouts is the EWM except in `true-env`. ADaPT: greedy manager and employee, "
-        "the same evaluation key for every row; the sign test is exact over the games whose "
-        "outcome differs.",
+        "the rollouts is the EWM except in `true-env`. Games: greedy manager and employee "
+        "with the preset's acting options, the evaluation stage's key for every row (the "
+        "run's own employee repeats the evaluation game for game where marked below); the "
+        "sign test is exact and two-sided over the games whose outcome differs.",
     ]
+    for set_name, same in CHECKS.items():
+        if same is not None:
+            lines.append(f"- {SET_NAMES[set_name]}: the `run` row repeats the evaluation "
+                         f"stage's games: {'yes' if same else 'NO'}.")  # fmt: skip
     return "\n".join(lines)
+
+
+SET_NAMES = {"adapt": "ADaPT 200", "test": "test games"}
+CHECKS: dict = {}  # set -> whether the `run` row repeated the evaluation's outcomes
+
+
+def repeats_evaluation(run_folder: str, set_name: str, solved: str) -> bool | None:
+    """Whether per-game outcomes `solved` are the evaluation stage's first games of the set
+    (None where the stage wrote no game rows)."""
+    path = os.path.join(run_folder, "evaluation", f"{set_name}_games.jsonl")
+    if not os.path.exists(path):
+        return None
+    with open(path) as fp:
+        outcomes = "".join("1" if json.loads(line)["success"] else "0" for line in fp)
+    return outcomes[: len(solved)] == solved
 
 
 def main(argv=None) -> int:
@@ -131,8 +242,12 @@ def main(argv=None) -> int:
     from common import add_variant_arguments
 
     add_variant_arguments(parser, VARIANTS, "a finished run whose agent loads")
+    parser.add_argument("--test-games", type=int, default=0,
+                        help="also play the first N of the run's test games (0: ADaPT's 200 "
+                        "only)")  # fmt: skip
     args = parser.parse_args(argv)
-    from employee_budget import play_adapt
+    if args.test_games < 0:
+        parser.error(f"--test-games must be >= 0, got {args.test_games}")
     from manager_rl import sign_test
 
     from scope_jax.pipeline.stages import run_stages
@@ -146,38 +261,37 @@ def main(argv=None) -> int:
     budget, seed = run.budget, run.identity["seed"]
     stage = run_stages(run.config, run.dataset, run.folder, seed, budget, ("employee_cem",),
                        progress=False)["employee_cem"]  # fmt: skip
-    employees = {
-        "imitation (the run's)": (None, stage_outputs(run, "employee"), None),
-        "run": (None, run.agent.employee, None),
-    }
+    employees = {"imitation (the run's)": stage_outputs(run, "employee"),
+                 "run": run.agent.employee}  # fmt: skip
     about = {"imitation (the run's)": "no employee CEM", "run": "the run's own employee CEM"}
     figures = {"run": {**stage_figures(stage.metrics), "wall_s": stage.wall_s}}
     for variant in args.variants:
         folder = variant_folder(args.run, variant)
         done = run_stages(run.config, run.dataset, folder, seed, variant_budget(budget, variant),
                           ("employee_cem",), progress=not args.quiet)["employee_cem"]  # fmt: skip
-        employees[variant] = (None, done.outputs, None)
+        employees[variant] = done.outputs
         about[variant] = VARIANTS[variant][0]
         figures[variant] = {**stage_figures(done.metrics), "wall_s": done.wall_s}
         print(f"{variant}: held-out {figures[variant]['heldout_before']:.3f} -> "
               f"{figures[variant]['heldout_after']:.3f}", flush=True)  # fmt: skip
-    played = play_adapt(run, employees)
-    if played is None:
+    played = play_sets(run, employees, args.test_games)
+    if "adapt" not in played:
         parser.error("ADaPT's task file is not where the evaluation stage looks for it")
-    rows = {}
-    base = played["imitation (the run's)"]["solved"]
-    for name, r in played.items():
-        row = {"about": about[name], **figures.get(name, {}), "success": r["success"],
-               "subgoal_success": r["subgoal_success"],
-               "invalid_action_rate": r["invalid_action_rate"], "solved": r["solved"]}  # fmt: skip
-        if name != "imitation (the run's)":
-            row["sign_test"] = sign_test(base, r["solved"])
-        rows[name] = row
+    rows = {name: {"about": about[name], **figures.get(name, {}), "sets": {}}
+            for name in employees}  # fmt: skip
+    for set_name, by_name in played.items():
+        base = by_name["imitation (the run's)"]["solved"]
+        CHECKS[set_name] = repeats_evaluation(args.run, set_name, by_name["run"]["solved"])
+        for name, r in by_name.items():
+            if name != "imitation (the run's)":
+                r["sign_test"] = sign_test(base, r["solved"])
+            rows[name]["sets"][set_name] = r
     command = "python experiments/employee_rl.py " + " ".join(
         map(shlex.quote, argv if argv is not None else sys.argv[1:])
     )
     data = {"command": command, "started": started, "run": run.identity, "rows": rows,
-            "provenance": made_by, "wall_s": time.perf_counter() - began}  # fmt: skip
+            "repeats_evaluation": dict(CHECKS), "provenance": made_by,
+            "wall_s": time.perf_counter() - began}  # fmt: skip
     os.makedirs(args.results, exist_ok=True)
     stem = os.path.join(
         args.results, f"employee_rl_{run.identity['preset']}_seed{run.identity['seed']}"
@@ -186,7 +300,7 @@ def main(argv=None) -> int:
     with open(stem + ".json", "w") as fp:
         json.dump(data, fp, indent=2, sort_keys=True)
         fp.write("\n")
-    text = table(rows, args.run)
+    text = table(rows, args.run, list(played))
     with open(stem + ".md", "w") as fp:
         fp.write(
             f"Command: `{command}` (started {started}; commit {made_by.get('commit')}, dirty "

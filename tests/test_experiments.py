@@ -1016,13 +1016,21 @@ def test_employee_rl_variants_change_only_the_employee_cem_and_link_its_inputs(t
     out = employee_rl.variant_folder(str(run), "valid-steps")
     assert out == str(run) + "-erl-valid-steps"
     assert sorted(os.listdir(out)) == sorted([*employee_rl.LINKED, "run.json"])
+    recovery = employee_rl.variant_budget(budget, "recovery-0.5").employee_cem
+    assert recovery.recovery_share == 0.5 and recovery.cem == budget.employee_cem.cem
+    assert budget.employee_cem.recovery_share == 0.0  # the presets: Φ0 starts only
+    by_length = {"3-4": {"games": 4, "success": 0.75}, "5-8": {"games": 0, "success": None}}
+    played = {"success": 0.5, "success_by_plan_length": by_length,
+              "sign_test": {"wins": 1, "losses": 3, "p_two_sided": 0.625}}  # fmt: skip
     row = {"about": "x", "heldout_before": 0.852, "heldout_after": 0.8, "heldout_invalid_before":
            0.3, "heldout_invalid_after": 0.4, "ewm_first": 0.81, "ewm_last": None,
-           "success": 0.5, "sign_test": {"wins": 1, "losses": 3, "p_two_sided": 0.625},
-           "wall_s": 120.0}  # fmt: skip
-    text = employee_rl.table({"valid-steps": row}, "run")
+           "sets": {"adapt": played}, "wall_s": 120.0,
+           "recovery": {"games": 8, "oracle_success": 0.25, "missed": 5, "proposals": 20},
+           "train_starts": 12}  # fmt: skip
+    text = employee_rl.table({"valid-steps": row}, "run", ["adapt"])
     assert "| valid-steps | x | 0.852 -> 0.800 | 0.300 -> 0.400 | 0.810 -> - | 0.500 " in text
-    assert "| 1 / 3, 0.62 | 2.0 min |" in text
+    assert "(3-4: 0.750, 5-8: -, 9-16: -, 17+: -) | 1 / 3, 0.62 | 2.0 min |" in text
+    assert "won 0.250 and missed 5 of its 20 proposals; 12 starts in all" in text
 
 
 def test_cem_data_probe_arms_and_table():

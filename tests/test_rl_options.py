@@ -6,6 +6,7 @@ acceptance threshold / applied validity / class weight / calibration, the rollou
 explicit contracts."""
 
 import dataclasses
+import types
 
 import jax
 import jax.numpy as jnp
@@ -604,6 +605,76 @@ def test_imitation_tuples_are_the_imitation_rows():
     np.testing.assert_array_equal(inputs.commands[:, :3], data["commands"][np.arange(2)])
 
 
+# -- Recovery starts for the employee's CEM (an option, off in the presets) -------------
+
+
+def _counts(world, held=None):
+    """A count vector: {item index: count}."""
+    out = jnp.zeros(world.n_items, jnp.int32)
+    for index, n in (held or {}).items():
+        out = out.at[index].set(n)
+    return out
+
+
+def test_the_demonstration_oracle_names_the_row_after_the_last_satisfied_one(world, tokenizer,
+                                                                             stick):  # fmt: skip
+    """Logs, then planks, then the goal: an employee that only gets logs reaches the first,
+    then misses the planks from one log and again from four (the oracle re-names them: the
+    log row stays satisfied); those two misses, and only they, are the recovery starts."""
+    from scope_jax.pipeline.starts import missed_proposals
+
+    task, ids, get_log, _ = stick
+    log, planks = ids["oak_logs"], ids["oak_planks"]
+    true = jnp.stack([_counts(world, {log: 1}), _counts(world, {planks: 4})])
+    seen = true.at[1].set(_counts(world, {ids["stick"]: 4}))  # a remapped name
+    models = types.SimpleNamespace(length=30)  # all the oracle reads of the models
+    manager = policies.demonstration_manager(models, tokenizer.tables, seen, true, 2, task.goal)
+    trace = jax.jit(lambda k: rollout.manager_rollout(
+        k, manager, _scripted(tokenizer.tables, get_log), rollout.env_transition(world),
+        core.reset(world, task), budget=3, employee_steps=3))(jax.random.key(0))  # fmt: skip
+    assert np.asarray(trace.reached).tolist() == [True, False, False]
+    assert (np.asarray(trace.true) == np.asarray(true)[[0, 1, 1]]).all()
+    assert (np.asarray(trace.seen) == np.asarray(seen)[[0, 1, 1]]).all()
+    starts = missed_proposals(jax.tree.map(lambda x: x[None], trace))
+    assert np.asarray(starts.counts)[:, ids["oak_logs"]].tolist() == [1, 4]
+    assert (np.asarray(starts.true) == np.asarray(true)[1]).all()
+    assert (np.asarray(starts.seen) == np.asarray(seen)[1]).all()
+    assert (np.asarray(starts.goal) == int(task.goal)).all()
+    # After the last row the oracle names the goal itself.
+    one_row = policies.demonstration_manager(models, tokenizer.tables, seen[:1], true[:1], 1,
+                                             task.goal)  # fmt: skip
+    view = rollout.AgentView(counts=_counts(world, {log: 1}), prev_counts=_counts(world),
+                             target=_counts(world), goal=task.goal,
+                             commands=task.commands)  # fmt: skip
+    _, shown, checked, ok = one_row(jax.random.key(0), view)
+    goal_row = np.asarray(_counts(world, {int(task.goal): 1}))
+    assert bool(ok) and (np.asarray(shown) == goal_row).all()
+    assert (np.asarray(checked) == goal_row).all()
+
+
+def test_recovery_rows_make_up_the_share_of_the_start_table(world):
+    from scope_jax.pipeline.starts import with_recovery
+
+    def table(n, first):
+        rows = jnp.arange(first, first + n, dtype=jnp.int32)
+        wide = jnp.repeat(rows[:, None], world.n_items, 1)
+        return cem.Starts(prev_counts=wide, counts=wide, seen=wide, true=wide, goal=rows,
+                          commands=jnp.repeat(rows[:, None], 4, 1))  # fmt: skip
+
+    phi0, recovery = table(6, 0), table(2, 100)
+    assert with_recovery(phi0, recovery, 0.0, 0) is phi0
+    assert with_recovery(phi0, table(0, 100), 0.5, 0) is phi0
+    quarter = with_recovery(phi0, recovery, 0.25, 0)  # 6 : 2
+    assert np.asarray(quarter.goal)[:6].tolist() == list(range(6))
+    assert sorted(np.asarray(quarter.goal)[6:].tolist()) == [100, 101]
+    half = np.asarray(with_recovery(phi0, recovery, 0.5, 0).goal)  # 6 : 6, each row 3 times
+    assert sorted(half[6:].tolist()) == [100] * 3 + [101] * 3
+    rows = np.asarray(with_recovery(phi0, recovery, 0.5, 0).counts)
+    assert (rows[:, 0] == np.concatenate([np.arange(6), half[6:]])).all()  # rows stay whole
+    with pytest.raises(ValueError, match="recovery share"):
+        with_recovery(phi0, recovery, 1.0, 0)
+
+
 # -- 6. The EWM's acceptance -----------------------------------------------------------
 
 
@@ -696,7 +767,6 @@ def test_the_rollouts_contracts_are_explicit(small):
 
 def _trace(**fields):
     """A hand-made batched ManagerTrace stand-in: only the fields the reports read."""
-    import types
 
     return types.SimpleNamespace(**{k: np.asarray(v) for k, v in fields.items()})
 

@@ -257,3 +257,44 @@ def test_command_width_buckets_and_rejects_too_many_commands():
     assert batches.command_width(20, 20, widths) == 20
     with pytest.raises(ValueError, match="max_commands"):
         batches.command_width(81, 80, widths)
+
+
+def test_recovery_starts_are_the_employees_own_misses_on_train_games(smoke_run):
+    """`starts.recovery_starts` on the smoke run's imitation employee: every start is a
+    proposal the oracle made on one of the chosen train games (a row of its demonstration
+    or the goal) from an inventory that does not hold it, and as many as it reports."""
+    from scope_jax.agents.rollout import f_sg
+    from scope_jax.pipeline import employee_cem
+    from scope_jax.pipeline import starts as St
+    from scope_jax.pipeline.setup import agent_params, rollout_models, rollout_width
+    from scope_jax.pipeline.trained import stage_inputs
+    from scope_jax.text.tokenizer import default_tokenizer
+    from scope_jax.world.compiled import default_world
+
+    run, ctx, inputs = stage_inputs(smoke_run, employee_cem)
+    world, tables = default_world(), default_tokenizer().tables
+    index, games = St.recovery_games(run.dataset, world, 8, 0)
+    models = rollout_models(run.config, rollout_width(run.config, games.commands))
+    agent = agent_params(inputs["autoencoder"], inputs["ewm"]["params"], inputs["latents"],
+                         employee=inputs["employee"])  # fmt: skip
+    config = employee_cem.cem_config(run.budget, inputs)
+    found, figures = St.recovery_starts(run.dataset, models, agent, world, tables, config,
+                                        run.budget, 8, 0, jax.random.key(0))  # fmt: skip
+    assert figures["games"] == 8 and figures["missed"] == int(found.goal.shape[0])
+    assert 0 < figures["missed"] <= figures["proposals"]
+    assert not np.asarray(jax.vmap(f_sg)(found.counts, found.true)).any()
+    true, _, n = St.demonstration_sequences(run.dataset["train"], index, world.n_items)
+    goals = np.asarray(games.goal)
+    for goal, commands, subgoal in zip(np.asarray(found.goal), np.asarray(found.commands),
+                                       np.asarray(found.true), strict=True):  # fmt: skip
+        game = [g for g in range(8) if goals[g] == goal
+                and (np.asarray(games.commands[g]) == commands).all()]  # fmt: skip
+        assert game, "a start of no chosen game"
+        rows = [true[g, : n[g]] for g in game]
+        goal_row = np.zeros(world.n_items, np.int64)
+        goal_row[goal] = 1
+        assert any((subgoal == r).all(-1).any() for r in rows) or (subgoal == goal_row).all()
+    # Shared into CEM's start table at the share asked for.
+    phi0 = St.heldout_employee_starts(run.dataset, world, run.identity["seed"], run.budget)
+    table = St.with_recovery(phi0, found, 0.5, 0)
+    assert int(table.goal.shape[0]) == 2 * int(phi0.goal.shape[0])

@@ -201,6 +201,38 @@ def fixed_sequence_manager(models: Models, tables: Tables):
     return Manager(propose, deterministic=True)
 
 
+def next_demonstration_row(counts, sequence, n, goal):
+    """The row of `sequence` ([S, I] true subgoal counts, the first `n` real) after the
+    last one `counts` [I] satisfies (f_sg: every named item held in at least its count):
+    0 when none is, `n` (meaning {goal: 1}) after the last. Not "the first unsatisfied
+    row": the llm subgoals are totals, and a later craft consumes what an earlier subgoal
+    got (the planks use up the logs), so an earlier row is unsatisfied again once the plan
+    moved past it, as in the demonstration itself."""
+    named = sequence > 0
+    rows = jnp.arange(sequence.shape[0])
+    satisfied = jnp.all(~named | (counts[None, :] >= sequence), axis=1) & (rows < n)
+    return jnp.max(jnp.where(satisfied, rows, -1)) + 1
+
+
+def demonstration_manager(models: Models, tables: Tables, seen, true, n, goal) -> Manager:
+    """The demonstration-subgoal oracle of one game: at every proposal it names the game's
+    own demonstration subgoal after the last one the inventory satisfies
+    (`next_demonstration_row`), {goal: 1} after the last. `seen` / `true` ([S, I]): the
+    rows as the employee sees them and as completion checks them (the same but under a
+    remapping). What the imitation manager is trained to say, made perfect."""
+    goal_row = jnp.zeros(true.shape[-1], true.dtype).at[goal].set(1)
+
+    def propose(key, view: AgentView):
+        del key
+        row = next_demonstration_row(view.counts, true, n, goal)
+        last = jnp.clip(row, 0, true.shape[0] - 1)
+        shown = jnp.where(row < n, seen[last], goal_row)
+        checked = jnp.where(row < n, true[last], goal_row)
+        return render_counts(tables, shown, models.length), shown, checked, jnp.bool_(True)
+
+    return Manager(propose, deterministic=True)
+
+
 def ewm_transition(
     models: Models,
     params: AgentParams,

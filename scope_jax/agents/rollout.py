@@ -334,6 +334,8 @@ ManagerFn = Callable[
 class ManagerTrace:
     view: AgentView  # [S, ...] what the manager saw before each proposal
     tokens: jnp.ndarray  # [S, L] proposed subgoal tokens
+    seen: jnp.ndarray  # [S, I] the (final) proposal as the employee saw it
+    true: jnp.ndarray  # [S, I] the subgoal its completion was checked on
     ok: jnp.ndarray  # [S] the proposal parsed to a subgoal
     reached: jnp.ndarray  # [S] the employee reached it
     active: jnp.ndarray  # [S] the proposal was made (goal not yet held)
@@ -436,7 +438,7 @@ def manager_rollout(
                 k_employee, employee, transition, current, prev, seen, true,
                 employee_steps, retry, skip_done, sampled_retry=sampled_retry,
             )  # fmt: skip
-            return tokens, ok, ok & f_sg(held(current), true), bad, true, trace
+            return tokens, ok, ok & f_sg(held(current), true), bad, seen, true, trace
 
         def idle(view, current, prev):
             # The goal is held: no proposal, no employee episode (skipped for one game).
@@ -444,10 +446,10 @@ def manager_rollout(
             return jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
 
         if skip_done:
-            tokens, ok, already, bad, true, trace = jax.lax.cond(done, idle, live, view, current,
-                                                                 prev)  # fmt: skip
+            tokens, ok, already, bad, seen, true, trace = jax.lax.cond(
+                done, idle, live, view, current, prev)  # fmt: skip
         else:
-            tokens, ok, already, bad, true, trace = live(view, current, prev)
+            tokens, ok, already, bad, seen, true, trace = live(view, current, prev)
         active = ~done
         ok = ok & active
         tokens = jnp.where(active, tokens, 0)
@@ -471,7 +473,9 @@ def manager_rollout(
         )
         steps_taken = trace.active & executed
         episode = (trace.tokens, trace.valid, trace.retried & steps_taken, steps_taken)
-        return carry, (view, tokens, ok, reached, active, episode, already & active, bad & active)
+        shown = jnp.where(active, seen, 0), jnp.where(active, true, 0)
+        return carry, (view, tokens, shown, ok, reached, active, episode, already & active,
+                       bad & active)  # fmt: skip
 
     start_done = held(state)[goal] > 0
     never = jnp.full(state.counts.shape, -1, jnp.int32)  # no stalled subgoal yet
@@ -480,10 +484,12 @@ def manager_rollout(
     (_, final, done, steps, invalid, _), outputs = jax.lax.scan(
         body, init, (jax.random.split(key, budget), proposals[:budget])
     )
-    views, tokens, ok, reached, active, episode, already, resampled = outputs
+    views, tokens, (seen, true), ok, reached, active, episode, already, resampled = outputs
     return ManagerTrace(
         view=views,
         tokens=tokens,
+        seen=seen,
+        true=true,
         ok=ok,
         reached=reached,
         active=active,

@@ -69,6 +69,13 @@ class EmployeeCEMBudget:
     cem: cem.CEMConfig = cem.employee_cem()
     iterations: int = 100
     starts: int = 8192  # train Φ0 starts the rollouts sample from
+    # Not the paper's (it draws every start from Φ0), an option to measure: the share of
+    # the rollouts' starts drawn from the imitation employee's own missed subgoals on
+    # `recovery_games` train games, the demonstration-subgoal oracle guiding it in the EWM
+    # (`pipeline.starts.recovery_starts`): the off-demonstration states where the agent
+    # stalls. 0: Φ0 only.
+    recovery_share: float = dataclasses.field(default=0.0, metadata={"added_later": True})
+    recovery_games: int = dataclasses.field(default=1024, metadata={"added_later": True})
 
 
 @dataclasses.dataclass(frozen=True)

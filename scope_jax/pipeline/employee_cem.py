@@ -1,6 +1,10 @@
 """Stage `employee_cem`: CEM in the EWM from train Φ0 starts (`agents.cem`), starting from
 the imitation employee.
 
+With `EmployeeCEMBudget.recovery_share` > 0 (an option, not the paper's), that share of the
+starts is where the imitation employee itself gets stuck on train games
+(`starts.recovery_starts`), found in the EWM before the first iteration.
+
 Before / after: greedy subgoal success from held-out Φ0 starts in the true env (starts that
 already hold their subgoal are left out).  Outputs: the employee's parameters after CEM
 (the EMA the rollouts ran).
@@ -25,11 +29,15 @@ from scope_jax.pipeline.starts import (
     employee_subgoal_success,
     heldout_employee_starts,
     phi0_starts,
+    recovery_games,
+    recovery_starts,
+    with_recovery,
 )
 from scope_jax.text.tokenizer import default_tokenizer
 from scope_jax.world.compiled import default_world
 
 NAME = "employee_cem"
+RECOVERY = "recovery"  # the key purpose of the recovery starts' games (an option)
 
 
 def cem_config(budget, inputs) -> cem.CEMConfig:
@@ -58,6 +66,10 @@ def _setup(ctx, inputs, budget):
             ctx.config, inputs["latents"], budget, ctx.seed_for(IMITATION_STAGE)
         )
     more = () if demo_rows is None else (demo_rows["commands"].ids,)
+    part = budget.employee_cem
+    if part.recovery_share > 0:  # the recovery games' commands reach the policy too
+        more += (recovery_games(ctx.dataset, world, part.recovery_games,
+                                ctx.seed_for(NAME, RECOVERY))[1].commands,)  # fmt: skip
     width = rollout_width(ctx.config, train_starts.commands, held_starts.commands, *more)
     models = rollout_models(ctx.config, width)
     demos = None if demo_rows is None else imitation_tuples(demo_rows, models.max_commands)
@@ -95,12 +107,23 @@ def run(ctx, inputs, budget) -> StageOutput:
             budget.sampled_retry,
         )
 
-    loop = CEMRun.for_stage(ctx, NAME, "employee", budget.employee_cem.iterations,
+    part = budget.employee_cem
+    recovery = None
+    if part.recovery_share > 0:
+        found, recovery = recovery_starts(
+            ctx.dataset, models, agent, world, tables, cem_config(budget, inputs), budget,
+            part.recovery_games, ctx.seed_for(NAME, RECOVERY), ctx.key_for(NAME, RECOVERY),
+        )  # fmt: skip
+        train_starts = with_recovery(train_starts, found, part.recovery_share,
+                                     ctx.seed_for(NAME, RECOVERY))  # fmt: skip
+    loop = CEMRun.for_stage(ctx, NAME, "employee", part.iterations,
                             ctx.config.employee, cem_config(budget, inputs), budget)  # fmt: skip
     state, metrics = loop.train(
         iteration, start_state, agent, train_starts, measure, "subgoal_success", "ewm", demos
     )
     metrics["train_starts"] = int(train_starts.goal.shape[0])
+    if recovery is not None:
+        metrics["recovery"] = recovery
     return StageOutput(state.ema, metrics)
 
 

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from scope_jax import keys
-from scope_jax.agents import cem
+from scope_jax.agents import cem, policies, rollout
 from scope_jax.agents.rollout import held
 from scope_jax.data import corpus
 from scope_jax.data.subgoals import dense_subgoals
@@ -207,3 +207,108 @@ def hierarchical_success(models, agent, world, tables, tasks: cem.TaskStarts, ke
     )
     trace = evaluate(agent, key, as_task(tasks))
     return summarize(trace) | {"solved": solved_string(trace.success)}
+
+
+def demonstration_sequences(split, index, n_items: int, decomposition: str = DECOMPOSITION):
+    """The subgoal sequences of the demonstrations `index` of `split` (a `data.types.
+    Split`): ([G, S, I] true rows, [G, S, I] the rows as the agents see them, [G] how many
+    are real), S the longest, zero padded."""
+    subgoals = split.subgoals[decomposition]
+    rows_of = [subgoals.rows(int(s)) for s in np.asarray(index)]
+    n = np.array([subgoals.items[r].shape[0] for r in rows_of], np.int32)
+    true = np.zeros((len(rows_of), max(1, int(n.max(initial=0))), n_items), np.int32)
+    seen = np.zeros_like(true)
+    for g, rows in enumerate(rows_of):
+        items, counts = subgoals.items[rows], subgoals.counts[rows]
+        true[g, : n[g]] = np.asarray(dense_subgoals(items, counts, n_items))
+        shown = shown_items(decomposition, np.asarray(items), n_items)
+        seen[g, : n[g]] = np.asarray(dense_subgoals(shown, counts, n_items))
+    return true, seen, n
+
+
+def oracle_episodes(models, agent, world, tables, transition, budget: Budget, key, tasks,
+                    sequences):  # fmt: skip
+    """[G] games of the greedy employee guided by the demonstration-subgoal oracle
+    (`policies.demonstration_manager`) from the empty inventory, stepping `transition`,
+    with the budget's subgoals, steps and acting options; an episode keeps the state it
+    reached, as the world does. `sequences`: `demonstration_sequences`' output."""
+    true, seen, n = (jnp.asarray(x) for x in sequences)
+    employee = policies.employee_fn(models, agent, tables, greedy=True)
+    options = acting(budget)
+
+    def one(key, task, seen, true, n):
+        manager = policies.demonstration_manager(models, tables, seen, true, n, task.goal)
+        return rollout.manager_rollout(
+            key, manager, employee, transition, core.reset(world, task), budget.subgoal_budget,
+            budget.rollout_steps, True, sampled_retry=options["sampled_retry"],
+        )  # fmt: skip
+
+    keys_ = jax.random.split(key, tasks.goal.shape[0])
+    return jax.jit(jax.vmap(one))(keys_, tasks, seen, true, n)
+
+
+def missed_proposals(trace) -> cem.Starts:
+    """The proposals of a batch of games ([G, S] `ManagerTrace`) that were made, parsed,
+    not held when made and not reached, as employee starts: the inventory each was made
+    from (and the one before), the subgoal, the task."""
+    missed = np.asarray(trace.active & trace.ok & ~trace.reached & ~trace.already_held)
+    game, slot = np.nonzero(missed)
+    view = trace.view
+    return cem.Starts(
+        prev_counts=jnp.asarray(np.asarray(view.prev_counts)[game, slot]),
+        counts=jnp.asarray(np.asarray(view.counts)[game, slot]),
+        seen=jnp.asarray(np.asarray(trace.seen)[game, slot]),
+        true=jnp.asarray(np.asarray(trace.true)[game, slot]),
+        goal=jnp.asarray(np.asarray(view.goal)[game, slot]),
+        commands=jnp.asarray(np.asarray(view.commands)[game, slot]),
+    )
+
+
+def recovery_games(dataset, world, n_games: int, seed: int):
+    """(positions, `Task` batch) of the seeded `n_games` train demonstrations whose games
+    `recovery_starts` plays."""
+    tasks = dataset["train"].demos.tasks(world)
+    index = split_index(int(tasks.goal.shape[0]), n_games, seed)
+    return index, Task(goal=tasks.goal[index], commands=tasks.commands[index],
+                       n_commands=tasks.n_commands[index])  # fmt: skip
+
+
+def recovery_starts(dataset, models, agent, world, tables, config: cem.CEMConfig,
+                    budget: Budget, n_games: int, seed: int, key):  # fmt: skip
+    """Employee starts where the employee itself gets stuck: on `n_games` train
+    demonstrations' tasks, the greedy employee guided by the demonstration-subgoal oracle
+    in the CEM's own world (the EWM, `cem.world_transition`), and every subgoal it missed,
+    from the inventory it was proposed at (`missed_proposals`). These are the states off
+    the demonstrations that Φ0 does not hold: a subgoal after an earlier one was reached by
+    another way, or the same subgoal again after a miss. Returns (starts, figures)."""
+    index, games = recovery_games(dataset, world, n_games, seed)
+    sequences = demonstration_sequences(dataset["train"], index, world.n_items,
+                                        budget.decomposition)  # fmt: skip
+    transition = cem.world_transition(models, agent, world, tables, config)
+    trace = oracle_episodes(models, agent, world, tables, transition, budget, key, games,
+                            sequences)  # fmt: skip
+    starts = missed_proposals(trace)
+    made = int(np.asarray(trace.active & trace.ok).sum())
+    figures = {
+        "games": int(index.size),
+        "oracle_success": float(np.asarray(trace.success).mean()),
+        "proposals": made,
+        "missed": int(starts.goal.shape[0]),
+    }
+    return starts, figures
+
+
+def with_recovery(phi0: cem.Starts, recovery: cem.Starts, share: float, seed: int):
+    """One start table in which `recovery` rows make up `share` of the rows (repeated or
+    subsampled, seeded) and `phi0` the rest, so that CEM's uniform draw takes a recovery
+    start with probability `share`. No recovery rows: `phi0` as it is."""
+    n_recovery = int(recovery.goal.shape[0])
+    if share <= 0 or n_recovery == 0:
+        return phi0
+    if not 0 < share < 1:
+        raise ValueError(f"recovery share {share}: must lie in [0, 1)")
+    n_phi0 = int(phi0.goal.shape[0])
+    wanted = max(1, round(n_phi0 * share / (1 - share)))
+    order = np.asarray(jax.random.permutation(jax.random.key(seed), n_recovery))
+    pick = jnp.asarray(np.resize(order, wanted))
+    return jax.tree.map(lambda a, b: jnp.concatenate([a, b[pick]]), phi0, recovery)
