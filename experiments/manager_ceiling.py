@@ -52,42 +52,6 @@ def losses(greedy, oracle) -> dict:
     }
 
 
-def next_subgoal(counts, sequence, n, goal):
-    """The subgoal after the last of the `n` rows of `sequence` ([S, I] counts) that
-    `counts` [I] satisfies (f_sg: every named item held in at least its count), the first
-    row when none is, {goal: 1} after the last row. Not "the first unsatisfied row": the
-    llm subgoals are totals, and a later craft consumes what an earlier subgoal got (the
-    planks use up the logs), so an earlier row is unsatisfied again once the plan moved
-    past it, as in the demonstration itself."""
-    import jax.numpy as jnp
-
-    named = sequence > 0
-    rows = jnp.arange(sequence.shape[0])
-    satisfied = jnp.all(~named | (counts[None, :] >= sequence), axis=1) & (rows < n)
-    last = jnp.max(jnp.where(satisfied, rows, -1))
-    goal_row = jnp.zeros_like(counts).at[goal].set(1)
-    following = sequence[jnp.clip(last + 1, 0, sequence.shape[0] - 1)]
-    return jnp.where(last + 1 < n, following, goal_row)
-
-
-def demonstration_subgoals(split, index, n_items: int, decomposition: str = "llm"):
-    """([G, S, I] dense subgoal rows, [G] their numbers) of the demonstrations `index` of
-    `split` (a `data.types.Split`), S the longest, zero padded."""
-    from scope_jax.data.subgoals import dense_subgoals
-
-    subgoals = split.subgoals[decomposition]
-    sequences = []
-    for s in np.asarray(index):
-        rows = subgoals.rows(int(s))
-        sequences.append(np.asarray(dense_subgoals(subgoals.items[rows], subgoals.counts[rows],
-                                                   n_items)))  # fmt: skip
-    width = max(1, max(len(q) for q in sequences))
-    out = np.zeros((len(sequences), width, n_items), np.int32)
-    for g, q in enumerate(sequences):
-        out[g, : len(q)] = q
-    return out, np.array([len(q) for q in sequences], np.int32)
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--run", required=True, help="a finished `scope-jax run` folder")
@@ -101,8 +65,7 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
 
     from scope_jax import keys
-    from scope_jax.agents import policies, rollout
-    from scope_jax.env import core
+    from scope_jax.agents.rollout import env_transition
     from scope_jax.evaluation import baselines
     from scope_jax.evaluation.games import as_task
     from scope_jax.evaluation.hierarchical import solved_string, summarize
@@ -110,9 +73,14 @@ def main(argv=None) -> int:
     from scope_jax.pipeline import manager_cem as stage
     from scope_jax.pipeline.budget import HELDOUT, acting
     from scope_jax.pipeline.setup import rollout_models, rollout_width
-    from scope_jax.pipeline.starts import heldout_seed, hierarchical_success, split_index
+    from scope_jax.pipeline.starts import (
+        demonstration_sequences,
+        heldout_seed,
+        hierarchical_success,
+        oracle_episodes,
+        split_index,
+    )
     from scope_jax.pipeline.trained import stage_outputs
-    from scope_jax.text.render import render_counts
 
     started, began = common.now(), time.perf_counter()
     after = common.load_agent(args.run, args.games, "manager_cem")
@@ -142,29 +110,13 @@ def main(argv=None) -> int:
     models = rollout_models(run.config, width)
     key = ctx.key_for(stage.NAME, keys.MEASURE)  # the stage's own held-out key
     options = acting(budget)
-    employee = policies.employee_fn(models, after.agent, tables, greedy=True)
-
-    @jax.jit
-    def oracle_episodes(key, tasks, sequences, n):
-        def one(key, task, sequence, n_rows):
-            def propose(key, view):
-                del key
-                row = next_subgoal(view.counts, sequence, n_rows, task.goal)
-                return render_counts(tables, row, models.length), row, row, jnp.bool_(True)
-
-            return rollout.manager_rollout(
-                key, rollout.Manager(propose, deterministic=True), employee,
-                rollout.env_transition(world), core.reset(world, task), budget.subgoal_budget,
-                budget.rollout_steps, True, sampled_retry=options["sampled_retry"],
-            )  # fmt: skip
-
-        return jax.vmap(one)(jax.random.split(key, tasks.goal.shape[0]), tasks, sequences, n)
 
     rows = {}
     for set_name, (split, index, tasks) in sets.items():
         task = as_task(tasks)
         lengths = plan_lengths(world, task)
-        sequences, n = demonstration_subgoals(run.dataset[split], index, world.n_items)
+        sequences = demonstration_sequences(run.dataset[split], index, world.n_items)
+        n = sequences[2]
         measured = {
             "greedy_after_cem": hierarchical_success(
                 models, after.agent, world, tables, tasks, key, budget
@@ -173,11 +125,12 @@ def main(argv=None) -> int:
                 models, imitation_agent, world, tables, tasks, key, budget
             ),  # fmt: skip
         }
-        trace = oracle_episodes(key, task, jnp.asarray(sequences), jnp.asarray(n))
+        trace = oracle_episodes(models, after.agent, world, tables, env_transition(world),
+                                budget, key, task, sequences)  # fmt: skip
         measured["oracle"] = summarize(trace) | {"solved": solved_string(trace.success)}
         fixed = np.zeros((len(n), budget.subgoal_budget, world.n_items), np.int32)
-        take = min(budget.subgoal_budget, sequences.shape[1])
-        fixed[:, :take] = sequences[:, :take]
+        take = min(budget.subgoal_budget, sequences[0].shape[1])
+        fixed[:, :take] = sequences[0][:, :take]
         measured["fixed_sequence"] = baselines.fixed_sequence_success(
             models, after.agent, world, tables, task, jnp.asarray(fixed), key,
             budget.subgoal_budget, budget.rollout_steps, sampled_retry=options["sampled_retry"],

@@ -1355,15 +1355,28 @@ def test_manager_ceiling_oracle_names_the_subgoal_after_the_last_satisfied_one()
     none is, the goal after the last; an earlier row consumed by a later craft does not
     send it back. A game is the manager's loss when the oracle solves it and the greedy
     manager does not, the employee's when the oracle fails."""
+    import types
+
+    import jax
     import jax.numpy as jnp
     import manager_ceiling
 
-    # logs: 2, then planks: 4 (consuming the logs), then unused padding.
+    from scope_jax.agents import policies
+    from scope_jax.agents.rollout import AgentView
+    from scope_jax.text.tokenizer import default_tokenizer
+
+    # logs: 2, then planks: 4 (consuming the logs), then unused padding; item 3 the goal.
     sequence = jnp.array([[2, 0, 0, 0], [0, 4, 0, 0], [0, 0, 0, 0]], jnp.int32)
+    models, tables = types.SimpleNamespace(length=30), default_tokenizer().tables
 
     def pick(counts, n=2):
-        return np.asarray(manager_ceiling.next_subgoal(jnp.array(counts, jnp.int32),
-                                                       sequence, n, 3)).tolist()  # fmt: skip
+        counts = jnp.array(counts, jnp.int32)
+        oracle = policies.demonstration_manager(models, tables, sequence, sequence, n, 3)
+        view = AgentView(counts=counts, prev_counts=counts, target=counts, goal=jnp.int32(3),
+                         commands=jnp.full((4,), -1, jnp.int32))  # fmt: skip
+        _, seen, true, ok = oracle(jax.random.key(0), view)
+        assert bool(ok) and (np.asarray(seen) == np.asarray(true)).all()
+        return np.asarray(true).tolist()
 
     assert pick([0, 0, 0, 0]) == [2, 0, 0, 0]
     assert pick([1, 0, 5, 0]) == [2, 0, 0, 0]  # one log of two: not satisfied
