@@ -16,6 +16,14 @@ iteration, and the whole agent (the run's manager after CEM, greedy, the preset'
 options) on ADaPT's 200 games with the same key, each row paired with the imitation
 employee by an exact two-sided sign test.
 
+The `recovery-*` variants test the stall trace's diagnosis (`stall_trace.py`: the agent's
+short-plan losses are the employee missing subgoals a few planner steps away, from states
+off its demonstrations): a share of the CEM's starts is where the imitation employee misses
+on train games (`starts.recovery_starts`). Their own measure is the extra column: each
+employee's greedy subgoal success in the true env from where the imitation employee gets
+stuck on held-out games (`--recovery-games`). `--test-games N` plays the run's test games
+too, each set split by planner-plan length.
+
 Writes `experiments/results/employee_rl_<preset>_seed<k>[_<tag>].{json,md}`.
 """
 
@@ -161,7 +169,7 @@ def play_sets(run, employees: dict, test_games: int) -> dict:
 BUCKETS = ("3-4", "5-8", "9-16", "17+")
 
 
-def table(rows: dict, run: str, sets: list[str]) -> str:
+def table(rows: dict, run: str, sets: list[str], found_heldout: dict | None = None) -> str:
     from manager_rl import sign_test_cell
 
     def f(x):
@@ -173,8 +181,8 @@ def table(rows: dict, run: str, sets: list[str]) -> str:
 
     header = ("| variant | what | held-out Φ0 subgoal success, before -> after | held-out "
               "invalid rate, before -> after | success in the rollouts' world, first -> last "
-              "iteration |")  # fmt: skip
-    rule = "|---|---|---|---|---|"
+              "iteration | held-out recovery starts: subgoal success |")  # fmt: skip
+    rule = "|---|---|---|---|---|---|"
     for name in sets:
         header += (
             f" {SET_NAMES[name]}: success (by plan length) | sign test vs "
@@ -193,7 +201,7 @@ def table(rows: dict, run: str, sets: list[str]) -> str:
         line = (f"| {name} | {r['about']} | {f(r.get('heldout_before'))} -> "
                 f"{f(r.get('heldout_after'))} | {f(r.get('heldout_invalid_before'))} -> "
                 f"{f(r.get('heldout_invalid_after'))} | {f(r.get('ewm_first'))} -> "
-                f"{f(r.get('ewm_last'))} |")  # fmt: skip
+                f"{f(r.get('ewm_last'))} | {f(r.get('recovery_success'))} |")  # fmt: skip
         for set_name in sets:
             played = r["sets"][set_name]
             line += (f" {f(played['success'])} ({split(played['success_by_plan_length'])}) | "
@@ -215,11 +223,59 @@ def table(rows: dict, run: str, sets: list[str]) -> str:
         "run's own employee repeats the evaluation game for game where marked below); the "
         "sign test is exact and two-sided over the games whose outcome differs.",
     ]
+    if found_heldout:
+        lines.append(
+            f"- Held-out recovery starts: on {found_heldout['games']} held-out games the "
+            "oracle-guided imitation employee in the EWM won "
+            f"{found_heldout['oracle_success']:.3f} and missed {found_heldout['missed']} of "
+            f"its {found_heldout['proposals']} proposals; each employee is measured greedy "
+            "from those misses in the true env (the imitation employee's figure is not 0: "
+            "the EWM is not the world, and the retry samples)."
+        )
     for set_name, same in CHECKS.items():
         if same is not None:
             lines.append(f"- {SET_NAMES[set_name]}: the `run` row repeats the evaluation "
                          f"stage's games: {'yes' if same else 'NO'}.")  # fmt: skip
     return "\n".join(lines)
+
+
+def recovery_figures(run, employees: dict, n_games: int) -> dict:
+    """Where the imitation employee gets stuck on held-out games: `starts.recovery_starts`
+    on `n_games` held-out demonstrations (the oracle guiding the imitation employee in the
+    EWM, as the option finds its train starts), and each employee's greedy subgoal success
+    from those starts in the true env ({"found": figures, name: figures}). The mechanism's
+    own measure: does an employee learn to get out of such states?"""
+    from scope_jax import keys
+    from scope_jax.pipeline import employee_cem
+    from scope_jax.pipeline.budget import HELDOUT
+    from scope_jax.pipeline.setup import agent_params, rollout_models, rollout_width
+    from scope_jax.pipeline.starts import (
+        employee_subgoal_success,
+        recovery_games,
+        recovery_starts,
+    )
+    from scope_jax.pipeline.trained import stage_inputs
+    from scope_jax.text.tokenizer import default_tokenizer
+    from scope_jax.world.compiled import default_world
+
+    _, ctx, inputs = stage_inputs(run.folder, employee_cem)
+    world, tables, budget = default_world(), default_tokenizer().tables, run.budget
+    seed = ctx.seed_for("employee_rl", keys.HELDOUT)
+    games = recovery_games(run.dataset, world, n_games, seed, HELDOUT)[1]
+    models = rollout_models(run.config, rollout_width(run.config, games.commands))
+    agent = agent_params(inputs["autoencoder"], inputs["ewm"]["params"], inputs["latents"],
+                         employee=inputs["employee"])  # fmt: skip
+    found, figures = recovery_starts(
+        run.dataset, models, agent, world, tables, employee_cem.cem_config(budget, inputs),
+        budget, n_games, seed, ctx.key_for("employee_rl", keys.HELDOUT), HELDOUT,
+    )  # fmt: skip
+    out = {"found": figures}
+    key = ctx.key_for("employee_rl", keys.MEASURE)
+    for name, params in employees.items():
+        out[name] = employee_subgoal_success(models, agent.replace(employee=params), tables,
+                                             world, found, key, budget.rollout_steps,
+                                             budget.sampled_retry)  # fmt: skip
+    return out
 
 
 SET_NAMES = {"adapt": "ADaPT 200", "test": "test games"}
@@ -242,6 +298,9 @@ def main(argv=None) -> int:
     from common import add_variant_arguments
 
     add_variant_arguments(parser, VARIANTS, "a finished run whose agent loads")
+    parser.add_argument("--recovery-games", type=int, default=512,
+                        help="held-out games to find the imitation employee's misses on, "
+                        "each employee measured from them (0: not measured)")  # fmt: skip
     parser.add_argument("--test-games", type=int, default=0,
                         help="also play the first N of the run's test games (0: ADaPT's 200 "
                         "only)")  # fmt: skip
@@ -274,6 +333,11 @@ def main(argv=None) -> int:
         figures[variant] = {**stage_figures(done.metrics), "wall_s": done.wall_s}
         print(f"{variant}: held-out {figures[variant]['heldout_before']:.3f} -> "
               f"{figures[variant]['heldout_after']:.3f}", flush=True)  # fmt: skip
+    recovery = None
+    if args.recovery_games > 0:
+        recovery = recovery_figures(run, employees, args.recovery_games)
+        for name in employees:
+            figures.setdefault(name, {})["recovery_success"] = recovery[name]["subgoal_success"]
     played = play_sets(run, employees, args.test_games)
     if "adapt" not in played:
         parser.error("ADaPT's task file is not where the evaluation stage looks for it")
@@ -291,6 +355,7 @@ def main(argv=None) -> int:
     )
     data = {"command": command, "started": started, "run": run.identity, "rows": rows,
             "repeats_evaluation": dict(CHECKS), "provenance": made_by,
+            "heldout_recovery_starts": None if recovery is None else recovery["found"],
             "wall_s": time.perf_counter() - began}  # fmt: skip
     os.makedirs(args.results, exist_ok=True)
     stem = os.path.join(
@@ -300,7 +365,7 @@ def main(argv=None) -> int:
     with open(stem + ".json", "w") as fp:
         json.dump(data, fp, indent=2, sort_keys=True)
         fp.write("\n")
-    text = table(rows, args.run, list(played))
+    text = table(rows, args.run, list(played), None if recovery is None else recovery["found"])
     with open(stem + ".md", "w") as fp:
         fp.write(
             f"Command: `{command}` (started {started}; commit {made_by.get('commit')}, dirty "

@@ -1028,7 +1028,7 @@ def test_employee_rl_variants_change_only_the_employee_cem_and_link_its_inputs(t
            "recovery": {"games": 8, "oracle_success": 0.25, "missed": 5, "proposals": 20},
            "train_starts": 12}  # fmt: skip
     text = employee_rl.table({"valid-steps": row}, "run", ["adapt"])
-    assert "| valid-steps | x | 0.852 -> 0.800 | 0.300 -> 0.400 | 0.810 -> - | 0.500 " in text
+    assert "| valid-steps | x | 0.852 -> 0.800 | 0.300 -> 0.400 | 0.810 -> - | - | 0.500 " in text
     assert "(3-4: 0.750, 5-8: -, 9-16: -, 17+: -) | 1 / 3, 0.62 | 2.0 min |" in text
     assert "won 0.250 and missed 5 of its 20 proposals; 12 starts in all" in text
 

@@ -264,25 +264,27 @@ def missed_proposals(trace) -> cem.Starts:
     )
 
 
-def recovery_games(dataset, world, n_games: int, seed: int):
-    """(positions, `Task` batch) of the seeded `n_games` train demonstrations whose games
-    `recovery_starts` plays."""
-    tasks = dataset["train"].demos.tasks(world)
+def recovery_games(dataset, world, n_games: int, seed: int, split: str = "train"):
+    """(positions, `Task` batch) of the seeded `n_games` demonstrations of `split` whose
+    games `recovery_starts` plays."""
+    tasks = dataset[split].demos.tasks(world)
     index = split_index(int(tasks.goal.shape[0]), n_games, seed)
     return index, Task(goal=tasks.goal[index], commands=tasks.commands[index],
                        n_commands=tasks.n_commands[index])  # fmt: skip
 
 
 def recovery_starts(dataset, models, agent, world, tables, config: cem.CEMConfig,
-                    budget: Budget, n_games: int, seed: int, key):  # fmt: skip
+                    budget: Budget, n_games: int, seed: int, key,
+                    split: str = "train"):  # fmt: skip
     """Employee starts where the employee itself gets stuck: on `n_games` train
     demonstrations' tasks, the greedy employee guided by the demonstration-subgoal oracle
     in the CEM's own world (the EWM, `cem.world_transition`), and every subgoal it missed,
     from the inventory it was proposed at (`missed_proposals`). These are the states off
     the demonstrations that Φ0 does not hold: a subgoal after an earlier one was reached by
-    another way, or the same subgoal again after a miss. Returns (starts, figures)."""
-    index, games = recovery_games(dataset, world, n_games, seed)
-    sequences = demonstration_sequences(dataset["train"], index, world.n_items,
+    another way, or the same subgoal again after a miss. Returns (starts, figures).
+    `split`: another split's games (the held-out ones, to measure an employee there)."""
+    index, games = recovery_games(dataset, world, n_games, seed, split)
+    sequences = demonstration_sequences(dataset[split], index, world.n_items,
                                         budget.decomposition)  # fmt: skip
     transition = cem.world_transition(models, agent, world, tables, config)
     trace = oracle_episodes(models, agent, world, tables, transition, budget, key, games,
