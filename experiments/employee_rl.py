@@ -298,7 +298,7 @@ def main(argv=None) -> int:
     from common import add_variant_arguments
 
     add_variant_arguments(parser, VARIANTS, "a finished run whose agent loads")
-    parser.add_argument("--recovery-games", type=int, default=512,
+    parser.add_argument("--recovery-games", type=int, default=256,
                         help="held-out games to find the imitation employee's misses on, "
                         "each employee measured from them (0: not measured)")  # fmt: skip
     parser.add_argument("--test-games", type=int, default=0,

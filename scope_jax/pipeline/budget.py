@@ -73,9 +73,10 @@ class EmployeeCEMBudget:
     # the rollouts' starts drawn from the imitation employee's own missed subgoals on
     # `recovery_games` train games, the demonstration-subgoal oracle guiding it in the EWM
     # (`pipeline.starts.recovery_starts`): the off-demonstration states where the agent
-    # stalls. 0: Φ0 only.
+    # stalls. 0: Φ0 only. 1,024 quick-preset train games gave 4,909 misses of 6,822
+    # proposals in 14 min of one core; 256 give about a quarter of that in a quarter.
     recovery_share: float = dataclasses.field(default=0.0, metadata={"added_later": True})
-    recovery_games: int = dataclasses.field(default=1024, metadata={"added_later": True})
+    recovery_games: int = dataclasses.field(default=256, metadata={"added_later": True})
 
 
 @dataclasses.dataclass(frozen=True)
