@@ -230,7 +230,10 @@ def table(rows: dict, run: str, sets: list[str], found_heldout: dict | None = No
             f"{found_heldout['oracle_success']:.3f} and missed {found_heldout['missed']} of "
             f"its {found_heldout['proposals']} proposals; each employee is measured greedy "
             "from those misses in the true env (the imitation employee's figure is not 0: "
-            "the EWM is not the world, and the retry samples)."
+            "the EWM is not the world, and the retry samples). The CEM's own rollouts (the "
+            "imitation employee sampling and exploring in the EWM) reach "
+            f"{found_heldout.get('cem_rollout_success', float('nan')):.3f} of them: what "
+            "the CEM has to learn from there."
         )
     for set_name, same in CHECKS.items():
         if same is not None:
@@ -246,6 +249,7 @@ def recovery_figures(run, employees: dict, n_games: int) -> dict:
     from those starts in the true env ({"found": figures, name: figures}). The mechanism's
     own measure: does an employee learn to get out of such states?"""
     from scope_jax import keys
+    from scope_jax.agents import cem
     from scope_jax.pipeline import employee_cem
     from scope_jax.pipeline.budget import HELDOUT
     from scope_jax.pipeline.setup import agent_params, rollout_models, rollout_width
@@ -269,6 +273,14 @@ def recovery_figures(run, employees: dict, n_games: int) -> dict:
         run.dataset, models, agent, world, tables, employee_cem.cem_config(budget, inputs),
         budget, n_games, seed, ctx.key_for("employee_rl", keys.HELDOUT), HELDOUT,
     )  # fmt: skip
+    # What the CEM has to learn from there: its own rollouts' success from those starts
+    # (the imitation employee sampling, exploring, in the EWM), one episode a start.
+    config = employee_cem.cem_config(budget, inputs)
+    rollout_keys = jax.random.split(ctx.key_for("employee_rl", "cem_rollouts"),
+                                    int(found.goal.shape[0]))  # fmt: skip
+    episodes = jax.jit(jax.vmap(lambda k, b: cem.employee_episode(
+        models, world, tables, config, agent, k, b)))(rollout_keys, found)  # fmt: skip
+    figures["cem_rollout_success"] = float(np.asarray(episodes.reached).mean())
     out = {"found": figures}
     key = ctx.key_for("employee_rl", keys.MEASURE)
     for name, params in employees.items():
