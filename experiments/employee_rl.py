@@ -169,7 +169,10 @@ def play_sets(run, employees: dict, test_games: int) -> dict:
 BUCKETS = ("3-4", "5-8", "9-16", "17+")
 
 
-def table(rows: dict, run: str, sets: list[str], found_heldout: dict | None = None) -> str:
+def table(rows: dict, run: str, sets: list[str], found_heldout: dict | None = None,
+          checks: dict | None = None) -> str:  # fmt: skip
+    """The result file's text; `checks`: {set: whether the `run` row repeated the
+    evaluation stage's outcomes (None: not checked)}."""
     from manager_rl import sign_test_cell
 
     def f(x):
@@ -235,7 +238,7 @@ def table(rows: dict, run: str, sets: list[str], found_heldout: dict | None = No
             f"{found_heldout.get('cem_rollout_success', float('nan')):.3f} of them: what "
             "the CEM has to learn from there."
         )
-    for set_name, same in CHECKS.items():
+    for set_name, same in (checks or {}).items():
         if same is not None:
             lines.append(f"- {SET_NAMES[set_name]}: the `run` row repeats the evaluation "
                          f"stage's games: {'yes' if same else 'NO'}.")  # fmt: skip
@@ -269,13 +272,13 @@ def recovery_figures(run, employees: dict, n_games: int) -> dict:
     models = rollout_models(run.config, rollout_width(run.config, games.commands))
     agent = agent_params(inputs["autoencoder"], inputs["ewm"]["params"], inputs["latents"],
                          employee=inputs["employee"])  # fmt: skip
+    config = employee_cem.cem_config(budget, inputs)
     found, figures = recovery_starts(
-        run.dataset, models, agent, world, tables, employee_cem.cem_config(budget, inputs),
-        budget, n_games, seed, ctx.key_for("employee_rl", keys.HELDOUT), HELDOUT,
+        run.dataset, models, agent, world, tables, config, budget, n_games, seed,
+        ctx.key_for("employee_rl", keys.HELDOUT), HELDOUT,
     )  # fmt: skip
     # What the CEM has to learn from there: its own rollouts' success from those starts
     # (the imitation employee sampling, exploring, in the EWM), one episode a start.
-    config = employee_cem.cem_config(budget, inputs)
     rollout_keys = jax.random.split(ctx.key_for("employee_rl", "cem_rollouts"),
                                     int(found.goal.shape[0]))  # fmt: skip
     episodes = jax.jit(jax.vmap(lambda k, b: cem.employee_episode(
@@ -291,7 +294,6 @@ def recovery_figures(run, employees: dict, n_games: int) -> dict:
 
 
 SET_NAMES = {"adapt": "ADaPT 200", "test": "test games"}
-CHECKS: dict = {}  # set -> whether the `run` row repeated the evaluation's outcomes
 
 
 def repeats_evaluation(run_folder: str, set_name: str, solved: str) -> bool | None:
@@ -355,9 +357,10 @@ def main(argv=None) -> int:
         parser.error("ADaPT's task file is not where the evaluation stage looks for it")
     rows = {name: {"about": about[name], **figures.get(name, {}), "sets": {}}
             for name in employees}  # fmt: skip
+    checks = {}
     for set_name, by_name in played.items():
         base = by_name["imitation (the run's)"]["solved"]
-        CHECKS[set_name] = repeats_evaluation(args.run, set_name, by_name["run"]["solved"])
+        checks[set_name] = repeats_evaluation(args.run, set_name, by_name["run"]["solved"])
         for name, r in by_name.items():
             if name != "imitation (the run's)":
                 r["sign_test"] = sign_test(base, r["solved"])
@@ -366,7 +369,7 @@ def main(argv=None) -> int:
         map(shlex.quote, argv if argv is not None else sys.argv[1:])
     )
     data = {"command": command, "started": started, "run": run.identity, "rows": rows,
-            "repeats_evaluation": dict(CHECKS), "provenance": made_by,
+            "repeats_evaluation": checks, "provenance": made_by,
             "heldout_recovery_starts": None if recovery is None else recovery["found"],
             "wall_s": time.perf_counter() - began}  # fmt: skip
     os.makedirs(args.results, exist_ok=True)
@@ -377,7 +380,8 @@ def main(argv=None) -> int:
     with open(stem + ".json", "w") as fp:
         json.dump(data, fp, indent=2, sort_keys=True)
         fp.write("\n")
-    text = table(rows, args.run, list(played), None if recovery is None else recovery["found"])
+    text = table(rows, args.run, list(played), None if recovery is None else recovery["found"],
+                 checks)  # fmt: skip
     with open(stem + ".md", "w") as fp:
         fp.write(
             f"Command: `{command}` (started {started}; commit {made_by.get('commit')}, dirty "

@@ -473,8 +473,8 @@ def manager_rollout(
         )
         steps_taken = trace.active & executed
         episode = (trace.tokens, trace.valid, trace.retried & steps_taken, steps_taken)
-        shown = jnp.where(active, seen, 0), jnp.where(active, true, 0)
-        return carry, (view, tokens, shown, ok, reached, active, episode, already & active,
+        subgoals = jnp.where(active, seen, 0), jnp.where(active, true, 0)
+        return carry, (view, tokens, subgoals, ok, reached, active, episode, already & active,
                        bad & active)  # fmt: skip
 
     start_done = held(state)[goal] > 0

@@ -254,14 +254,9 @@ def missed_proposals(trace) -> cem.Starts:
     missed = np.asarray(trace.active & trace.ok & ~trace.reached & ~trace.already_held)
     game, slot = np.nonzero(missed)
     view = trace.view
-    return cem.Starts(
-        prev_counts=jnp.asarray(np.asarray(view.prev_counts)[game, slot]),
-        counts=jnp.asarray(np.asarray(view.counts)[game, slot]),
-        seen=jnp.asarray(np.asarray(trace.seen)[game, slot]),
-        true=jnp.asarray(np.asarray(trace.true)[game, slot]),
-        goal=jnp.asarray(np.asarray(view.goal)[game, slot]),
-        commands=jnp.asarray(np.asarray(view.commands)[game, slot]),
-    )
+    every = cem.Starts(prev_counts=view.prev_counts, counts=view.counts, seen=trace.seen,
+                       true=trace.true, goal=view.goal, commands=view.commands)  # fmt: skip
+    return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)[game, slot]), every)
 
 
 def recovery_games(dataset, world, n_games: int, seed: int, split: str = "train"):
@@ -269,8 +264,7 @@ def recovery_games(dataset, world, n_games: int, seed: int, split: str = "train"
     games `recovery_starts` plays."""
     tasks = dataset[split].demos.tasks(world)
     index = split_index(int(tasks.goal.shape[0]), n_games, seed)
-    return index, Task(goal=tasks.goal[index], commands=tasks.commands[index],
-                       n_commands=tasks.n_commands[index])  # fmt: skip
+    return index, jax.tree.map(lambda x: x[index], tasks)
 
 
 def recovery_starts(dataset, models, agent, world, tables, config: cem.CEMConfig,
