@@ -457,3 +457,56 @@ def claim_text(result: dict | None, missing: str = "no per-game outcomes: not te
     p = f"p < {1 / result['resamples']:g}" if p == 0 else f"p = {p:.4f}"
     return (f"{result['difference']:+.3f}, 95% interval [{low:+.3f}, {high:+.3f}], {p}: "
             f"{result['verdict']}")  # fmt: skip
+
+
+def play_sets(run, employees: dict, test_games: int) -> dict:
+    """Each employee ({name: params}) under `run`'s manager, as the evaluation stage plays
+    it (its key and acting options), on ADaPT's 200 games and, with `test_games` > 0, on
+    the first `test_games` of the run's test games: {set: {name: figures}}, each with its
+    success by planner-plan length."""
+    import jax
+
+    from scope_jax import keys
+    from scope_jax.evaluation.games import adapt_path, evaluate_games, load_games
+    from scope_jax.evaluation.hierarchical import solved_string
+    from scope_jax.evaluation.reports import plan_lengths, success_by_plan_length
+    from scope_jax.pipeline.budget import acting
+    from scope_jax.pipeline.evaluation import test_games as run_test_games
+    from scope_jax.pipeline.setup import rollout_models, rollout_width
+    from scope_jax.text.tokenizer import default_tokenizer
+    from scope_jax.world.compiled import default_book, default_world
+
+    budget = run.budget
+    tokenizer, world, book = default_tokenizer(), default_world(), default_book()
+    sets = {}
+    path = adapt_path("default")
+    if path is not None:
+        sets["adapt"] = load_games(path, book, world)[0]
+    if test_games > 0:
+        sets["test"] = run_test_games(run.dataset, world, run.identity["seed"],
+                                      budget.evaluation.test_games)  # fmt: skip
+        sets["test"] = jax.tree.map(lambda x: x[:test_games], sets["test"])
+    models = rollout_models(
+        run.config, rollout_width(run.config, *(t.commands for t in sets.values()))
+    )
+    key = keys.key_for(run.identity["seed"], "evaluation", keys.MEASURE)
+    out = {}
+    for set_name, task in sets.items():
+        lengths = plan_lengths(world, task)
+        out[set_name] = {}
+        for name, params in employees.items():
+            summary, trace = evaluate_games(
+                models, run.agent.replace(employee=params), world, tokenizer.tables, task,
+                key, budget.subgoal_budget, budget.rollout_steps, single_games=0,
+                decomposition=budget.decomposition, **acting(budget),
+            )  # fmt: skip
+            success = np.asarray(trace.success)
+            out[set_name][name] = {
+                "games": int(success.size),
+                "success": summary["success"],
+                "subgoal_success": summary["subgoal_success"],
+                "invalid_action_rate": summary["invalid_action_rate"],
+                "solved": solved_string(success),
+                "success_by_plan_length": success_by_plan_length(success, lengths),
+            }
+    return out

@@ -70,38 +70,19 @@ def table(rows: dict, run: str) -> str:
 def play_adapt(run, employees: dict) -> dict | None:
     """Each employee of `employees` ({name: (examples, params, stage metrics or None)})
     under `run`'s manager on ADaPT's 200 games, as the evaluation stage plays them, with
-    the same evaluation key: {name: row}. None when ADaPT's file is not found."""
-    import numpy as np
+    its evaluation key (`common.play_sets`): {name: row}. None when ADaPT's file is not
+    found."""
+    from common import play_sets
 
-    from scope_jax import keys
-    from scope_jax.evaluation.games import adapt_path, evaluate_games, load_games
-    from scope_jax.evaluation.hierarchical import solved_string
-    from scope_jax.pipeline.budget import acting
-    from scope_jax.pipeline.setup import rollout_models, rollout_width
-    from scope_jax.text.tokenizer import default_tokenizer
-    from scope_jax.world.compiled import default_book, default_world
-
-    budget = run.budget
-    tokenizer, world, book = default_tokenizer(), default_world(), default_book()
-    path = adapt_path("default")
-    if path is None:
+    played = play_sets(run, {name: params for name, (_, params, _) in employees.items()}, 0)
+    if "adapt" not in played:
         return None
-    task, _, _ = load_games(path, book, world)
-    models = rollout_models(run.config, rollout_width(run.config, task.commands))
-    key = keys.key_for(0, "evaluation", keys.MEASURE)
     rows = {}
-    for name, (examples, params, metrics) in employees.items():
-        summary, trace = evaluate_games(
-            models, run.agent.replace(employee=params), world, tokenizer.tables, task, key,
-            budget.subgoal_budget, budget.rollout_steps, single_games=0,
-            decomposition=budget.decomposition, **acting(budget),
-        )  # fmt: skip
+    for name, (examples, _, metrics) in employees.items():
+        r = played["adapt"][name]
         rows[name] = {
             "examples": examples,
-            "success": summary["success"],
-            "subgoal_success": summary["subgoal_success"],
-            "invalid_action_rate": summary["invalid_action_rate"],
-            "solved": solved_string(np.asarray(trace.success)),
+            **{k: r[k] for k in ("success", "subgoal_success", "invalid_action_rate", "solved")},
             "heldout_exact_match": (metrics or {}).get("heldout_phi", {}).get("exact_match"),
             "phi0_subgoal_success_greedy": (metrics or {})
             .get("employee_greedy", {})

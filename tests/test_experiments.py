@@ -1577,3 +1577,48 @@ def test_stall_trace_takes_the_inventory_after_each_episode_and_tabulates_the_gr
     assert "| none: every proposal reached | 0 | 0 |" in text and "Final goal: x" in text
     assert "| 1 planner step away | 2 | 2 |" in text and "| 3 planner steps away | 1 | 1 |" in text
     assert "| episode with no valid action | 2 | 2 |" in text
+
+
+def test_employee_replays_take_the_runs_own_evaluation_key(monkeypatch, adapt_path):
+    # employee_rl / employee_budget / cem_data_probe replay the evaluation stage's games
+    # with other employees; their rows compare with the stage only on its own key, the
+    # run's seed's (employee_budget once always took seed 0's).
+    import types
+
+    import employee_budget
+    import jax
+    import jax.numpy as jnp
+
+    import scope_jax.evaluation.games as games
+    import scope_jax.pipeline.setup as setup
+    from scope_jax import keys
+    from scope_jax.presets import get_preset
+
+    seen = []
+
+    def fake_evaluate(models, agent, world, tables, task, key, *args, **kwargs):
+        seen.append((agent.employee, np.asarray(jax.random.key_data(key))))
+        n = task.goal.shape[0]
+        summary = {"success": 0.0, "subgoal_success": 0.0, "invalid_action_rate": 0.0}
+        return summary, types.SimpleNamespace(success=jnp.zeros(n, bool))
+
+    monkeypatch.setattr(games, "evaluate_games", fake_evaluate)
+    monkeypatch.setattr(setup, "rollout_models", lambda config, width: None)
+    monkeypatch.setattr(setup, "rollout_width", lambda config, *commands: 0)
+
+    class Agent(types.SimpleNamespace):
+        def replace(self, **changes):
+            return Agent(**{**vars(self), **changes})
+
+    run = types.SimpleNamespace(budget=get_preset("smoke").budget, config=None, dataset=None,
+                                agent=Agent(employee="own"), identity={"seed": 3})  # fmt: skip
+    played = common.play_sets(run, {"a": "A", "b": "B"}, 0)
+    assert set(played) == {"adapt"} and set(played["adapt"]) == {"a", "b"}
+    assert played["adapt"]["a"]["games"] == 200
+    rows = employee_budget.play_adapt(run, {"c": (10, "C", None)})
+    assert rows["c"]["examples"] == 10 and rows["c"]["solved"] == "0" * 200
+    expected = np.asarray(jax.random.key_data(keys.key_for(3, "evaluation", keys.MEASURE)))
+    seed0 = np.asarray(jax.random.key_data(keys.key_for(0, "evaluation", keys.MEASURE)))
+    assert [employee for employee, _ in seen] == ["A", "B", "C"]
+    assert all((key == expected).all() for _, key in seen)
+    assert not (expected == seed0).all()
