@@ -234,11 +234,19 @@ class RefusedError(Exception):
     """A tabulation refused: the runs or rows it would combine do not belong together."""
 
 
-def add_variant_arguments(parser, variants, run_help: str) -> None:
+def add_variant_arguments(parser, variants, run_help: str, base_rows_alone: bool = False) -> None:
     """The arguments every "one stage redone on a finished run" script takes: the run, the
-    variants (of `variants`), a tag for the result files, where they go, quiet."""
+    variants (of `variants`), a tag for the result files, where they go, quiet.
+
+    `base_rows_alone`: the script's rows of the run itself are a result without any
+    variant, so `--variants` may be left out (none redone)."""
     parser.add_argument("--run", required=True, help=run_help)
-    parser.add_argument("--variants", nargs="+", required=True, choices=sorted(variants))
+    if base_rows_alone:
+        parser.add_argument("--variants", nargs="*", default=[], choices=sorted(variants),
+                            help="the stage redone these ways beside the run's own rows "
+                            "(default: none)")  # fmt: skip
+    else:
+        parser.add_argument("--variants", nargs="+", required=True, choices=sorted(variants))
     parser.add_argument("--tag", default="", help="appended to the result files' name")
     parser.add_argument("--results", default=RESULTS)
     parser.add_argument("--quiet", action="store_true")

@@ -22,7 +22,9 @@ off its demonstrations): a share of the CEM's starts is where the imitation empl
 on train games (`starts.recovery_starts`). Their own measure is the extra column: each
 employee's greedy subgoal success in the true env from where the imitation employee gets
 stuck on held-out games (`--recovery-games`). `--test-games N` plays the run's test games
-too, each set split by planner-plan length.
+too, each set split by planner-plan length. With no `--variants` the rows are the run's
+two employees alone: whether its own employee CEM lifts the agent over its imitation
+employee.
 
 Writes `experiments/results/employee_rl_<preset>_seed<k>[_<tag>].{json,md}`.
 """
@@ -141,9 +143,13 @@ def table(rows: dict, run: str, sets: list[str], found_heldout: dict | None = No
             "imitation: won / lost, p |"
         )
         rule += "---|---|"
+    redone = set(rows) - {"imitation (the run's)", "run"}
     lines = [
         f"Employee RL variants on `{run}` (only `employee_cem` redone), each employee under "
-        "the run's manager after CEM",
+        "the run's manager after CEM"
+        if redone
+        else f"The employees of `{run}` (nothing redone): its imitation employee and its "
+        "own CEM employee, each under the run's manager after CEM",
         "",
         header + " wall |",
         rule + "---|",
@@ -260,7 +266,9 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     from common import add_variant_arguments, play_sets
 
-    add_variant_arguments(parser, VARIANTS, "a finished run whose agent loads")
+    add_variant_arguments(
+        parser, VARIANTS, "a finished run whose agent loads", base_rows_alone=True
+    )  # the imitation and run rows are a result
     parser.add_argument("--recovery-games", type=int, default=256,
                         help="held-out games to find the imitation employee's misses on, "
                         "each employee measured from them (0: not measured)")  # fmt: skip

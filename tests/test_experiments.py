@@ -997,6 +997,7 @@ def test_employee_budget_folder_links_only_what_the_employee_needs(tmp_path):
 
 
 def test_employee_rl_variants_change_only_the_employee_cem_and_link_its_inputs(tmp_path):
+    import argparse
     import dataclasses
 
     import employee_rl
@@ -1031,6 +1032,18 @@ def test_employee_rl_variants_change_only_the_employee_cem_and_link_its_inputs(t
     assert "| valid-steps | x | 0.852 -> 0.800 | 0.300 -> 0.400 | 0.810 -> - | - | 0.500 " in text
     assert "(3-4: 0.750, 5-8: -, 9-16: -, 17+: -) | 1 / 3, 0.62 | 2.0 min |" in text
     assert "won 0.250 and missed 5 of its 20 proposals; 12 starts in all" in text
+    assert text.startswith("Employee RL variants on `run` (only `employee_cem` redone)")
+    # Without variants the rows are the run's two employees, and the table says so.
+    base = {name: {**row, "about": name} for name in ("imitation (the run's)", "run")}
+    text = employee_rl.table(base, "run", ["adapt"])
+    assert text.startswith("The employees of `run` (nothing redone)")
+    parser = argparse.ArgumentParser()
+    common.add_variant_arguments(parser, employee_rl.VARIANTS, "run", base_rows_alone=True)
+    assert parser.parse_args(["--run", "r"]).variants == []
+    strict = argparse.ArgumentParser()
+    common.add_variant_arguments(strict, employee_rl.VARIANTS, "run")
+    with pytest.raises(SystemExit):
+        strict.parse_args(["--run", "r"])
 
 
 def test_cem_data_probe_arms_and_table():
