@@ -264,7 +264,7 @@ def repeats_evaluation(run_folder: str, set_name: str, solved: str) -> bool | No
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    from common import add_variant_arguments, play_sets
+    from common import add_variant_arguments, play_sets, run_made_by
 
     add_variant_arguments(
         parser, VARIANTS, "a finished run whose agent loads", base_rows_alone=True
@@ -327,6 +327,7 @@ def main(argv=None) -> int:
     )
     data = {"command": command, "started": started, "run": run.identity, "rows": rows,
             "repeats_evaluation": checks, "provenance": made_by,
+            "run_made_by": run_made_by(args.run),
             "heldout_recovery_starts": None if recovery is None else recovery["found"],
             "wall_s": time.perf_counter() - began}  # fmt: skip
     os.makedirs(args.results, exist_ok=True)

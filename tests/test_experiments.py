@@ -1635,3 +1635,54 @@ def test_employee_replays_take_the_runs_own_evaluation_key(monkeypatch, adapt_pa
     assert [employee for employee, _ in seen] == ["A", "B", "C"]
     assert all((key == expected).all() for _, key in seen)
     assert not (expected == seed0).all()
+
+
+def _employee_rl_file(path, seed, imitation, cem, repeats=True, commit="a" * 40):
+    """A hand-made `employee_rl.py` result file: its two base rows on the test games."""
+    import manager_rl
+
+    def played(solved):
+        return {"games": len(solved), "success": solved.count("1") / len(solved),
+                "solved": solved}  # fmt: skip
+
+    rows = {"imitation (the run's)": {"sets": {"test": played(imitation)}},
+            "run": {"sets": {"test": {**played(cem), "sign_test": manager_rl.sign_test(
+                imitation, cem)}}, "heldout_before": 0.9, "heldout_after": 0.8}}  # fmt: skip
+    data = {"run": {"preset": "cpu", "seed": seed}, "rows": rows,
+            "repeats_evaluation": {"test": repeats}, "provenance": CLEAN,
+            "run_made_by": {"commit": commit, "dirty": False}}  # fmt: skip
+    path.write_text(json.dumps(data))
+    return str(path)
+
+
+def test_employee_cem_seeds_pools_the_sign_test_and_refuses_untrusted_rows(tmp_path, capsys):
+    import employee_cem_seeds
+
+    a = _employee_rl_file(tmp_path / "s0.json", 0, "1100", "1001")  # won 1, lost 1
+    b = _employee_rl_file(tmp_path / "s1.json", 1, "111100", "000011")  # won 2, lost 4
+    results = tmp_path / "results"
+    assert employee_cem_seeds.main([a, b, "--results", str(results), "--tag", "t"]) == 0
+    data = json.loads((results / "employee_cem_seeds_cpu_t.json").read_text())
+    pooled = data["pooled"]["test"]
+    assert (pooled["wins"], pooled["losses"], pooled["seeds"]) == (3, 5, 2)
+    assert pooled["p_two_sided"] == pytest.approx(2 * (1 + 8 + 28 + 56) / 256)
+    text = (results / "employee_cem_seeds_cpu_t.md").read_text()
+    assert "| 1 | test games (6) | 0.667 | 0.333 | -0.333 | 2 / 4, 0.69 | - |" in text
+    assert "| pooled (2 seeds) | test games | | | | 3 / 5, 0.73 | |" in text
+    assert employee_cem_seeds.by_length(
+        {"success_by_plan_length": {"3-4": {"games": 4, "success": 0.5}}},
+        {"success_by_plan_length": {"3-4": {"games": 4, "success": 0.75},
+                                    "17+": {"games": 0, "success": None}}},
+    ) == "3-4: +0.250 (4)"  # fmt: skip
+    assert "0.900 -> 0.800" in text and "Runs: all made by commit" in text
+    # A `run` row not checked to repeat the evaluation, or runs of two commits: refused.
+    c = _employee_rl_file(tmp_path / "s2.json", 2, "10", "01", repeats=None)
+    with pytest.raises(SystemExit):
+        employee_cem_seeds.main([a, c, "--results", str(results)])
+    assert "not checked to repeat the evaluation" in capsys.readouterr().err
+    d = _employee_rl_file(tmp_path / "s3.json", 3, "10", "01", commit="b" * 40)
+    with pytest.raises(SystemExit):
+        employee_cem_seeds.main([a, d, "--results", str(results)])
+    assert "refusing to combine runs" in capsys.readouterr().err
+    assert employee_cem_seeds.main([a, d, "--results", str(results),
+                                    "--allow-mixed-commits"]) == 0  # fmt: skip
