@@ -1592,7 +1592,7 @@ def test_stall_trace_takes_the_inventory_after_each_episode_and_tabulates_the_gr
     assert "| episode with no valid action | 2 | 2 |" in text
 
 
-def test_employee_replays_take_the_runs_own_evaluation_key(monkeypatch, adapt_path):
+def test_employee_replays_take_the_runs_own_evaluation_key(monkeypatch):
     # employee_rl / employee_budget / cem_data_probe replay the evaluation stage's games
     # with other employees; their rows compare with the stage only on its own key, the
     # run's seed's (employee_budget once always took seed 0's).
@@ -1616,6 +1616,20 @@ def test_employee_replays_take_the_runs_own_evaluation_key(monkeypatch, adapt_pa
         return summary, types.SimpleNamespace(success=jnp.zeros(n, bool))
 
     monkeypatch.setattr(games, "evaluate_games", fake_evaluate)
+    # ADaPT's 200 games as a stand-in task batch: the test needs no file beside the checkout.
+    monkeypatch.setattr(games, "adapt_path", lambda which: "adapt.jsonl")
+    monkeypatch.setattr(
+        games,
+        "load_games",
+        lambda path, book, world: (
+            types.SimpleNamespace(goal=jnp.zeros(200, jnp.int32), commands=None),
+            None,
+            None,
+        ),
+    )
+    import scope_jax.evaluation.reports as reports
+
+    monkeypatch.setattr(reports, "plan_lengths", lambda world, task: np.full(200, 4))
     monkeypatch.setattr(setup, "rollout_models", lambda config, width: None)
     monkeypatch.setattr(setup, "rollout_width", lambda config, *commands: 0)
 
