@@ -83,16 +83,13 @@ def run_commit(path: str, data: dict) -> dict:
 
 
 def pooled(per_seed: list[dict], set_name: str) -> dict | None:
-    from math import comb
+    from manager_rl import sign_test_of_counts
 
     tests = [s["sets"][set_name][CEM]["sign_test"] for s in per_seed if set_name in s["sets"]]
     if not tests:
         return None
     wins, losses = sum(t["wins"] for t in tests), sum(t["losses"] for t in tests)
-    n = wins + losses
-    tail = sum(comb(n, k) for k in range(min(wins, losses) + 1)) / 2**n if n else 0.5
-    return {"wins": wins, "losses": losses, "p_two_sided": min(1.0, 2 * tail),
-            "seeds": len(tests)}  # fmt: skip
+    return {**sign_test_of_counts(wins, losses), "seeds": len(tests)}
 
 
 def by_length(imitation: dict, cem: dict) -> str:
@@ -100,9 +97,12 @@ def by_length(imitation: dict, cem: dict) -> str:
     a, b = imitation.get("success_by_plan_length"), cem.get("success_by_plan_length")
     if not a or not b:
         return "-"
-    order = ("3-4", "5-8", "9-16", "17+")  # `reports.bucket_name`s, shortest first
+    from scope_jax.evaluation.reports import PLAN_BUCKET_NAMES
+
     cells = []
-    for name, after in sorted(b.items(), key=lambda kv: (order + (kv[0],)).index(kv[0])):
+    for name, after in sorted(
+        b.items(), key=lambda kv: (PLAN_BUCKET_NAMES + (kv[0],)).index(kv[0])
+    ):
         before = a.get(name)
         if after.get("success") is None or not before or before.get("success") is None:
             continue
@@ -141,12 +141,12 @@ def table(per_seed: list[dict], pools: dict, preset: str, commits: dict) -> str:
         "| seed | held-out Φ0, before -> after | held-out stuck states: imitation / after CEM |",
         "|---|---|---|",
     ]
+
+    def f(x):
+        return "-" if x is None else f"{x:.3f}"
+
     for s in per_seed:
         h, r = s["heldout"], s["recovery"]
-
-        def f(x):
-            return "-" if x is None else f"{x:.3f}"
-
         lines.append(f"| {s['seed']} | {f(h['heldout_before'])} -> {f(h['heldout_after'])} | "
                      f"{f(r[IMITATION])} / {f(r[CEM])} |")  # fmt: skip
     lines += [

@@ -43,6 +43,8 @@ import time
 import jax
 import numpy as np
 
+from scope_jax.evaluation.reports import PLAN_BUCKET_NAMES
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 LINKED = ("data", "autoencoder", "latents", "ewm", "employee")
 
@@ -117,9 +119,6 @@ def stage_figures(metrics: dict) -> dict:
     }
 
 
-BUCKETS = ("3-4", "5-8", "9-16", "17+")
-
-
 def table(rows: dict, run: str, sets: list[str], found_heldout: dict | None = None,
           checks: dict | None = None) -> str:  # fmt: skip
     """The result file's text; `checks`: {set: whether the `run` row repeated the
@@ -130,7 +129,7 @@ def table(rows: dict, run: str, sets: list[str], found_heldout: dict | None = No
         return "-" if x is None else f"{x:.3f}"
 
     def split(by):
-        cells = {b: by.get(b) for b in BUCKETS}  # `reports.bucket_name`s
+        cells = {b: by.get(b) for b in PLAN_BUCKET_NAMES}
         return ", ".join(f"{b}: {f(c['success']) if c else '-'}" for b, c in cells.items())
 
     header = ("| variant | what | held-out Φ0 subgoal success, before -> after | held-out "

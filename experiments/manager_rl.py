@@ -270,14 +270,19 @@ def stage_figures(folder: str) -> dict:
 def sign_test(base: str | None, new: str | None) -> dict | None:
     """Exact two-sided sign test (McNemar's exact form) on two '0'/'1' per-game strings of
     the same games: the games `new` solves and `base` does not, and the reverse."""
-    from math import comb
-
     if base is None or new is None:
         return None
     if len(base) != len(new):
         raise ValueError(f"outcome strings of {len(base)} and {len(new)} games")
     wins = sum(1 for a, b in zip(base, new, strict=True) if b == "1" and a == "0")
     losses = sum(1 for a, b in zip(base, new, strict=True) if a == "1" and b == "0")
+    return sign_test_of_counts(wins, losses)
+
+
+def sign_test_of_counts(wins: int, losses: int) -> dict:
+    """The exact two-sided sign test of `wins` against `losses` differing games."""
+    from math import comb
+
     n = wins + losses
     tail = sum(comb(n, k) for k in range(min(wins, losses) + 1)) / 2**n if n else 0.5
     return {"wins": wins, "losses": losses, "p_two_sided": min(1.0, 2 * tail)}

@@ -29,10 +29,11 @@ import time
 import common
 from common import RESULTS, RefusedError, spread
 
+from scope_jax.evaluation.reports import PLAN_BUCKET_NAMES
 from scope_jax.pipeline.run import nested_get as _get
 
 SETS = ("test", "adapt")
-PLAN_LENGTHS = ("3-4", "5-8", "9-16", "17+")
+PLAN_LENGTHS = PLAN_BUCKET_NAMES
 PAPER_SCOPE = 0.56  # the paper's SCOPE (Table 1)
 TARGET_LIFT = 0.05  # manager RL's held-out lift, per seed
 TARGET_MWM_GAP = 0.05  # |MWM - true env| for the imitation manager

@@ -33,6 +33,8 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import common  # noqa: E402
 
+from scope_jax.evaluation.reports import PLAN_BUCKET_NAMES  # noqa: E402
+
 ROWS = (  # (key, label, paper success)
     ("llm", "SCOPE (LLM subgoals)", 0.56),
     ("hand", "SCOPE hand-engineered subgoals", 0.58),
@@ -55,8 +57,8 @@ LABELS = {"llm": "LLM", "hand": "hand", "flat": "non-hierarchical",
           "no-manager-rl": "without manager RL"}  # fmt: skip
 BASELINE_FILE = "baseline_rows.json"
 BASELINE_META = ("seconds", "provenance")  # its keys that are no row
-# The planner-plan-length buckets (`scope_jax.evaluation.reports.PLAN_BUCKETS`' names).
-PLAN_BUCKETS = ("3-4", "5-8", "9-16", "17+")
+# The planner-plan-length buckets' names, shortest plans first.
+PLAN_BUCKETS = PLAN_BUCKET_NAMES
 
 
 def baseline_file(root: str, preset: str, seed: int) -> str:

@@ -62,6 +62,10 @@ def bucket_name(low: int, high: int | None) -> str:
     return f"{low}+" if high is None else f"{low}-{high}"
 
 
+# The buckets' names, shortest plans first: the keys of `success_by_plan_length`.
+PLAN_BUCKET_NAMES: tuple[str, ...] = tuple(bucket_name(*b) for b in PLAN_BUCKETS)
+
+
 def success_by_plan_length(success, plan_length, buckets=PLAN_BUCKETS) -> dict:
     """{bucket: {"games", "success"}} for per-game `success` [B] and the planner's plan
     length [B] (-1 or 0: the planner found no plan, reported as "no_plan"); lengths below
