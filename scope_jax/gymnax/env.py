@@ -305,15 +305,19 @@ class TextCraft(environment.Environment):
         count = world.recipe_input_count[recipe]
         held = jnp.where(s.present, s.counts, -1)
         # A tag slot is satisfiable iff its most held member covers the count.
-        tag_best = jax.ops.segment_max(
-            held, jnp.where(world.item_tag >= 0, world.item_tag, self.members.shape[0]),
-            num_segments=self.members.shape[0] + 1,
-        )  # fmt: skip
-        have = jnp.select(
+        tag_best = jnp.where(self.members >= 0, held[jnp.maximum(self.members, 0)], -1).max(1)
+        # One gather from [held items | best member per tag | an always-covered entry for
+        # empty input slots], rather than a gather from each and a select between them,
+        # nor a `segment_max` for the tags: the mask 4.4x cheaper at batch 1024 on CPU
+        # (the select and the scatter were most of its cost; benchmarks/README.md).
+        n_tags = self.members.shape[0]
+        table = jnp.concatenate([held, tag_best, jnp.array([2**30], held.dtype)])
+        where = jnp.select(
             [kind == SLOT_ITEM, kind == SLOT_TAG],
-            [held[index] >= count, tag_best[jnp.minimum(index, self.members.shape[0])] >= count],
-            True,
+            [index, self.world.n_items + jnp.minimum(index, n_tags - 1)],
+            self.world.n_items + n_tags,
         )
+        have = table[where] >= count
         craft = filled & jnp.all(have, axis=1)
         return jnp.concatenate([craft, state.get_item >= 0])
 
