@@ -8,7 +8,8 @@ Variants (one pipeline run each, sharing the seed's dataset, autoencoder and EWM
 Table 1 runs, `experiments/common.py`): llm (p = 0, with quantities), noqty, remap-0.25,
 remap-0.5, remap-1.0.  Mean +- sample std over the seeds (no std with one seed).  Each
 step of the remap sweep is judged by a paired bootstrap over the test split's games
-(`common.paired_bootstrap`): does the figure fall from one p to the next?  The runs combined
+(`common.paired_bootstrap`): does the figure fall from one p to the next?  So is the
+paper's claim that subgoals without quantities lower it (llm against noqty).  The runs combined
 must be one commit on a clean tree (`--allow-mixed-commits` overrides).  Output:
 experiments/results/subgoal_quality_<preset>.{json,md}.
 """
@@ -78,6 +79,39 @@ def tabulate(found: dict[str, dict[int, dict]]) -> dict:
     return table
 
 
+def paired_step(table: dict, games: dict, a: str, b: str, figure: str):
+    """(b's mean minus a's, the paired bootstrap that a's figure exceeds b's on the seeds
+    both have or None, why it is None or None): one comparison of two variants."""
+    change = table[b][figure]["mean"] - table[a][figure]["mean"]
+    seeds = sorted(set(table[a][figure].get("seeds", ()))
+                   & set(table[b][figure].get("seeds", ())))  # fmt: skip
+    missing = [f"{v} (seed {s})" for s in seeds for v in (a, b)
+               if games.get(v, {}).get(s) is None]  # fmt: skip
+    test = None
+    if seeds and not missing:
+        test = common.paired_bootstrap([(games[a][s], games[b][s]) for s in seeds], figure)
+    untested = None
+    if test is None:
+        why = ", ".join(missing) or "no seed has both runs"
+        untested = f"no per-game outcomes: not tested ({why})"
+    return change, test, untested
+
+
+def no_quantity_claim(table: dict, games: dict | None = None) -> dict | None:
+    """The paper's Fig. 6a claim that subgoals without quantities (less explainable) lower
+    success: {figure: {change (noqty minus llm), lower, test, untested}}, the test the
+    paired bootstrap that the llm row's figure exceeds the noqty row's; None unless both
+    rows were run."""
+    if "llm" not in table or "noqty" not in table:
+        return None
+    out = {}
+    for figure in FIGURES:
+        change, test, untested = paired_step(table, games or {}, "llm", "noqty", figure)
+        out[figure] = {"change": change, "lower": change < 0, "test": test,
+                       "untested": untested}  # fmt: skip
+    return out
+
+
 def monotone(table: dict, games: dict[str, dict[int, object]] | None = None) -> dict:
     """{figure: {points: [[p, mean]], steps: [...], holds, complete}}: whether each figure
     degrades (does not rise) from each remap p to the next, over the measured p.
@@ -94,19 +128,7 @@ def monotone(table: dict, games: dict[str, dict[int, object]] | None = None) -> 
         points = [[p, table[v][figure]["mean"]] for p, v in measured]
         steps = []
         for (p, a), (q, b) in zip(measured, measured[1:], strict=False):
-            change = table[b][figure]["mean"] - table[a][figure]["mean"]
-            seeds = sorted(set(table[a][figure].get("seeds", ()))
-                           & set(table[b][figure].get("seeds", ())))  # fmt: skip
-            missing = [f"{v} (seed {s})" for s in seeds for v in (a, b)
-                       if games.get(v, {}).get(s) is None]  # fmt: skip
-            test = None
-            if seeds and not missing:
-                test = common.paired_bootstrap([(games[a][s], games[b][s]) for s in seeds],
-                                               figure)  # fmt: skip
-            untested = None
-            if test is None:
-                why = ", ".join(missing) or "no seed has both runs"
-                untested = f"no per-game outcomes: not tested ({why})"
+            change, test, untested = paired_step(table, games, a, b, figure)
             steps.append({"from": p, "to": q, "change": change, "degrades": change <= 0,
                           "test": test, "untested": untested})  # fmt: skip
         out[figure] = {"points": points, "steps": steps,
@@ -116,7 +138,7 @@ def monotone(table: dict, games: dict[str, dict[int, object]] | None = None) -> 
 
 
 def markdown(table: dict, preset: str, meta: dict, check: dict | None = None,
-             runs: dict | None = None) -> str:  # fmt: skip
+             runs: dict | None = None, noqty: dict | None = None) -> str:  # fmt: skip
     lines = [f"# Subgoal quality (Fig. 6), `{preset}` preset, test split",
              "", "Mean ± sample std (ddof=1) over the seeds, n seeds; no std with one seed.",
              "", "| variant | subgoal success | ultimate success | employee subgoal success, "
@@ -143,9 +165,19 @@ def markdown(table: dict, preset: str, meta: dict, check: dict | None = None,
             lines.append(f"  - p={step['from']:g} → {step['to']:g}: {step['change']:+.3f} on the "
                          f"means; bootstrap that it falls (p={step['from']:g} minus "
                          f"p={step['to']:g}): {test}")  # fmt: skip
+    lines += ["", "Do subgoals without quantities lower success (the paper's Fig. 6a: less "
+                  "explainable subgoals, lower ultimate success)?", ""]  # fmt: skip
+    claim = no_quantity_claim(table) if noqty is None else noqty
+    if claim is None:
+        lines.append("- not measured (the llm and noqty rows are both needed)")
+    for figure, found in (claim or {}).items():
+        test = common.claim_text(found["test"], found["untested"] or "not tested")
+        lines.append(f"- {figure.replace('_', ' ')}: llm {table['llm'][figure]['mean']:.3f}, "
+                     f"noqty {table['noqty'][figure]['mean']:.3f}: {found['change']:+.3f} on "
+                     f"the means; bootstrap that it falls (llm minus noqty): {test}")  # fmt: skip
     compared = ("in the figure pooled over the games (ultimate success: solved over games; "
                 "subgoal success: subgoals reached over subgoals proposed), at one p minus at "
-                "the next")  # fmt: skip
+                "the next (or the llm row minus the noqty row)")  # fmt: skip
     lines += ["", common.bootstrap_description(compared)]
     if runs is not None:
         lines += ["", common.commits_line(runs)]
@@ -184,15 +216,17 @@ def main(argv=None) -> int:
     try:
         runs = common.check_commits(made, args.allow_mixed_commits)
         check = monotone(table, games)
+        noqty = no_quantity_claim(table, games)
     except common.RefusedError as error:
         print(f"subgoal_quality: {error}", file=sys.stderr)
         return 2
     meta = common.provenance(argv, started, began, args.preset)
     data = {"preset": args.preset, "table": table, "per_seed": found,
             "remap_p": {v: p for v, _, p, _ in VARIANTS}, "monotone": check,
+            "no_quantities": noqty,
             "paper": {v: paper for v, _, _, paper in VARIANTS}, **runs, **meta}  # fmt: skip
-    common.write_results(f"subgoal_quality_{args.preset}", data,
-                         markdown(table, args.preset, meta, check, runs), args.results)  # fmt: skip
+    text = markdown(table, args.preset, meta, check, runs, noqty)
+    common.write_results(f"subgoal_quality_{args.preset}", data, text, args.results)
     return 0
 
 

@@ -449,6 +449,13 @@ def test_subgoal_quality_tabulates_runs_and_fig6_draws_them(tmp_path):
     assert ("  - p=0.25 → 1: +0.050 on the means; bootstrap that it falls (p=0.25 minus "
             "p=1): -0.050, 95% interval") in table  # fmt: skip
     assert "Test: paired bootstrap over games" in table
+    # The paper's no-quantity claim, llm against noqty by the same paired bootstrap.
+    noqty = data["no_quantities"]
+    assert noqty["success"]["change"] == pytest.approx(-0.10) and noqty["success"]["lower"]
+    assert noqty["success"]["test"]["difference"] == pytest.approx(0.10)  # llm minus noqty
+    assert noqty["subgoal_success"]["test"]["figure"] == "subgoal_success"
+    assert ("- success: llm 0.400, noqty 0.300: -0.100 on the means; bootstrap that it falls "
+            "(llm minus noqty): +0.100, 95% interval") in table  # fmt: skip
     assert data["run_commits"] == [COMMIT] and len(data["runs_made_by"]) == 4
     _assert_made_by_this_code(data, table)
 
@@ -483,6 +490,9 @@ def test_subgoal_quality_refuses_runs_of_other_commits_and_untested_steps_say_so
     assert steps[0]["untested"] == ("no per-game outcomes: not tested "
                                     "(remap-0.25 (seed 0))")  # fmt: skip
     assert "bootstrap that it falls (p=0 minus p=0.25): no per-game outcomes: not tested" in (
+        results / "subgoal_quality_smoke.md").read_text()  # fmt: skip
+    assert data["no_quantities"] is None  # no noqty run
+    assert "- not measured (the llm and noqty rows are both needed)" in (
         results / "subgoal_quality_smoke.md").read_text()  # fmt: skip
 
 
