@@ -10,13 +10,22 @@ Forms, each `jit(lax.scan(vmap(...)))` over T steps of a batch of B envs:
   step, the observation vector and the action mask of the new state, with no decoding
   and no auto-reset: the floor any interface that hands out this observation pays. The
   ratio gymnax / core_obs is the interface's own cost (decoding, auto-reset, `info`)
-  over the observation it hands out;
+  over the observation it hands out. The task passes every step through a select on a
+  condition that never holds (as the auto-reset's select on `done`): without it the task
+  is a loop constant, and XLA hoists everything that depends on it alone (the goal's
+  one-hot, the command ids, the mask's recipe lookups) out of the loop, which no loop
+  that resets can do (a floor too fast; `core_obs_hoisted` is that form, kept to show by
+  how much);
 * `gymnax`: the whole `TextCraft.step`: decode, `core.step`, reward and done, the
   auto-reset (cleared in place where done), the observation vector and
   `info["action_mask"]`. The scan carries the observation and the mask, as a training
   loop that reads them does (otherwise XLA would drop them);
 * `gymnax_no_mask`: the same step, the mask not read (XLA then drops its computation: what
   a library that ignores `info`, such as rejax's PPO, pays);
+* `gymnax_lookup_mask`: the same step with the mask as it was computed before
+  2026-12-24's dbaaf5d (each step looking up every command slot's recipe, then the
+  recipe's input kinds, items and counts, where the env now reads two precomputed rows
+  per slot): the change measured in one process, on the same streams;
 * `gymnax_base`: what gymnax's own `Environment.step` costs on the same env (a whole reset
   state and observation built every step and selected where done), with the mask read:
   the plain subclass, and this wrapper before it overrode `step`.
@@ -38,6 +47,7 @@ import sys
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -47,6 +57,7 @@ from gymnax.environments import environment  # noqa: E402
 from benchmarks.common import finish, run_header  # noqa: E402
 from scope_jax.env import core  # noqa: E402
 from scope_jax.gymnax import TextCraft, make_params  # noqa: E402
+from scope_jax.world.compiled import SLOT_ITEM, SLOT_TAG  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -91,6 +102,26 @@ def timed(fn, *args, repeats: int, min_time: float) -> dict:
     }
 
 
+def lookup_mask(env: TextCraft, state) -> jax.Array:
+    """The action mask as `TextCraft.action_mask` computed it before dbaaf5d: the same
+    values (tests/test_gymnax.py checks it on a random stream), the command's recipe and
+    the recipe's input kinds, items and counts looked up every step."""
+    world, s, task = env.world, state.core, state.core.task
+    filled = (jnp.arange(env.n_slots) < task.n_commands) & (task.commands >= 0)
+    recipe = world.command_recipe[jnp.maximum(task.commands, 0)]
+    kind = world.recipe_input_kind[recipe]  # [M, K]
+    index = jnp.maximum(world.recipe_input_index[recipe], 0)
+    held = jnp.where(s.present, s.counts, -1)
+    tag_best = jnp.where(env.members >= 0, held[jnp.maximum(env.members, 0)], -1).max(1)
+    n_tags = env.members.shape[0]
+    table = jnp.concatenate([held, tag_best, jnp.array([2**30], held.dtype)])
+    where = jnp.select([kind == SLOT_ITEM, kind == SLOT_TAG],
+                       [index, world.n_items + jnp.minimum(index, n_tags - 1)],
+                       world.n_items + n_tags)  # fmt: skip
+    have = table[where] >= world.recipe_input_count[recipe]
+    return jnp.concatenate([filled & jnp.all(have, axis=1), state.get_item >= 0])
+
+
 def forms(env: TextCraft, params):
     world = env.world
     step_core = jax.vmap(lambda s, a: core.step(world, s, a)[0])
@@ -99,17 +130,31 @@ def forms(env: TextCraft, params):
         final, _ = jax.lax.scan(lambda s, a: (step_core(s, a), None), state.core, actions)
         return final.counts.sum()
 
-    def run_core_obs(state, obs, mask, actions):  # actions: structured, [T, B]
+    def obs_floor(task_varies: bool):
+        """The `core_obs` form (`task_varies`) or `core_obs_hoisted` (the task a loop
+        constant); actions: structured, [T, B]."""
+
         def one(s, a):
-            s = s.replace(core=core.step(world, s.core, a)[0])
+            new = core.step(world, s.core, a)[0]
+            if task_varies:
+                # A select on a condition that never holds but XLA cannot prove, as an
+                # auto-reset's select on `done`: the task is then no loop constant. (An
+                # `optimization_barrier` also stops the hoisting, but blocks fusion too:
+                # that floor read slower than the whole `TextCraft.step`.)
+                never = new.steps < 0
+                new = new.replace(task=jax.tree.map(lambda x: jnp.where(never, -1, x), new.task))
+            s = s.replace(core=new)
             return s, env.get_obs(s), env.action_mask(s)
 
-        def body(carry, a):
-            s, _, _ = carry
-            return jax.vmap(one)(s, a), None
+        def run(state, obs, mask, actions):
+            def body(carry, a):
+                s, _, _ = carry
+                return jax.vmap(one)(s, a), None
 
-        (final, o, m), _ = jax.lax.scan(body, (state, obs, mask), actions)
-        return final.core.counts.sum() + o.sum() + m.sum()
+            (final, o, m), _ = jax.lax.scan(body, (state, obs, mask), actions)
+            return final.core.counts.sum() + o.sum() + m.sum()
+
+        return run
 
     def run_decode_core(state, actions):  # [T, B] ints
         def body(s, a):
@@ -142,6 +187,16 @@ def forms(env: TextCraft, params):
         (final, o), out = jax.lax.scan(body, (state, obs), (keys, actions))
         return final.core.counts.sum() + o.sum() + out.sum()
 
+    def run_gymnax_lookup_mask(state, obs, mask, keys, actions):
+        def body(carry, xs):
+            s, _, _ = carry
+            k, a = xs
+            o, s, r, d, _ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(k, s, a, params)
+            return (s, o, jax.vmap(lambda s: lookup_mask(env, s))(s)), r.sum() + d.sum()
+
+        (final, o, m), out = jax.lax.scan(body, (state, obs, mask), (keys, actions))
+        return final.core.counts.sum() + o.sum() + m.sum() + out.sum()
+
     def base_step(k, s, a):
         o, s, r, d, info = environment.Environment.step(env, k, s, a, params)
         return o, s, r, d, info | {"action_mask": env.action_mask(s)}
@@ -159,9 +214,11 @@ def forms(env: TextCraft, params):
     return {
         "core": run_core,
         "decode_core": run_decode_core,
-        "core_obs": run_core_obs,
+        "core_obs": obs_floor(task_varies=True),
+        "core_obs_hoisted": obs_floor(task_varies=False),
         "gymnax": run_gymnax,
         "gymnax_no_mask": run_gymnax_no_mask,
+        "gymnax_lookup_mask": run_gymnax_lookup_mask,
         "gymnax_base": run_gymnax_base,
     }
 
@@ -202,6 +259,7 @@ def main(argv=None) -> dict:
             "core": (state, structured),
             "decode_core": (state, actions),
             "core_obs": (state, obs, mask, structured),
+            "core_obs_hoisted": (state, obs, mask, structured),
         }
         row = {}
         for name, fn in runs.items():
@@ -211,6 +269,9 @@ def main(argv=None) -> dict:
         for name in runs:
             if name != "core":
                 row[f"ratio_{name}_to_core"] = row[name]["steps_per_s"] / row["core"]["steps_per_s"]
+        row["ratio_gymnax_to_gymnax_lookup_mask"] = (
+            row["gymnax"]["steps_per_s"] / row["gymnax_lookup_mask"]["steps_per_s"]
+        )
         row["ratio_gymnax_to_core_obs"] = (
             row["gymnax"]["steps_per_s"] / row["core_obs"]["steps_per_s"]
         )

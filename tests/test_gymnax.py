@@ -302,7 +302,7 @@ def test_token_view_renders_the_goal(env_all):
     assert view["commands"].shape == (env.n_slots, 32) and not np.asarray(view["inventory"]).any()
 
 
-def test_throughput_benchmark_runs_and_reports_the_ratio(tmp_path, capsys):
+def test_throughput_benchmark_runs_and_reports_the_ratio(tmp_path, capsys, env_all):
     import json
     import os
     import sys
@@ -320,15 +320,31 @@ def test_throughput_benchmark_runs_and_reports_the_ratio(tmp_path, capsys):
     gymnax_throughput.main(["--batch-sizes", "4", "--steps", "3", "--repeats", "1",
                             "--min-time", "0", "--tasks", "16", "--output", str(out)])  # fmt: skip
     row = json.loads(out.read_text())["forms"]["4"]
-    for form in ("core", "decode_core", "core_obs", "gymnax", "gymnax_no_mask", "gymnax_base"):
+    forms = ("core", "decode_core", "core_obs", "core_obs_hoisted", "gymnax", "gymnax_no_mask",
+             "gymnax_lookup_mask", "gymnax_base")  # fmt: skip
+    for form in forms:
         assert row[form]["steps_per_s"] == pytest.approx(3 * 4 / row[form]["best_s"])
-    for form in ("core_obs", "gymnax", "gymnax_no_mask", "gymnax_base"):
+    for form in forms[2:]:
         assert row[f"ratio_{form}_to_core"] == pytest.approx(
             row[form]["steps_per_s"] / row["core"]["steps_per_s"]
         )
     assert row["ratio_gymnax_to_core_obs"] == pytest.approx(
         row["gymnax"]["steps_per_s"] / row["core_obs"]["steps_per_s"]
     )
+    # The benchmark's earlier mask, its comparator, is the env's mask along random streams.
+    env, params = env_all
+
+    def body(state, key):
+        k_act, k_step = jax.random.split(key)
+        action = jax.random.randint(k_act, (), 0, env.num_actions)
+        _, state, _, _, info = env.step(k_step, state, action, params)
+        return state, jnp.all(gymnax_throughput.lookup_mask(env, state) == info["action_mask"])
+
+    def run(key):
+        _, state = env.reset(key, params)
+        return jax.lax.scan(body, state, jax.random.split(key, 100))[1]
+
+    assert np.asarray(jax.jit(jax.vmap(run))(jax.random.split(jax.random.key(2), 32))).all()
 
 
 def test_make_gives_a_steppable_env_on_the_reference_tasks():
