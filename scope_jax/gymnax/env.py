@@ -63,6 +63,31 @@ def _tag_members(world: World) -> np.ndarray:
     return out
 
 
+def _mask_tables(world: World, n_tags: int) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Per command id, where the action mask reads each input slot's count and how many it
+    needs: ([C + 1, K] int32 positions, [C + 1, K] int32 needs).
+
+    The mask reads every slot's count from one table, [held items (I) | each tag's best
+    held member (T) | an entry every need is covered by]: an item input at its item, a tag
+    input at I + its tag, an empty input slot at the last entry with need 0. Row C, for an
+    empty command slot, needs more than any count. Built once from the world, so that a
+    step gathers two rows per command slot instead of looking up the command's recipe and
+    then the recipe's kinds, items and counts: those lookups depend on the task alone,
+    which changes at every auto-reset, so no loop can hoist them (benchmarks/README.md
+    measures the gain)."""
+    recipe = np.asarray(world.command_recipe)
+    kind = np.asarray(world.recipe_input_kind)[recipe]
+    index = np.maximum(np.asarray(world.recipe_input_index)[recipe], 0)
+    count = np.asarray(world.recipe_input_count)[recipe]
+    covered = world.n_items + n_tags
+    where = np.select([kind == SLOT_ITEM, kind == SLOT_TAG],
+                      [index, world.n_items + np.minimum(index, n_tags - 1)], covered)  # fmt: skip
+    need = np.where(kind == SLOT_EMPTY, 0, count)
+    where = np.concatenate([where, np.full((1, where.shape[1]), covered)])
+    need = np.concatenate([need, np.full((1, need.shape[1]), np.iinfo(np.int32).max)])
+    return jnp.asarray(where, jnp.int32), jnp.asarray(need, jnp.int32)
+
+
 def get_slot_bound(world: World) -> int:
     """An upper bound on the gettable items a sampled task's commands name: the goal's
     tree commands' items plus the largest numbers of new ones that `MAX_DISTRACTORS`
@@ -140,6 +165,7 @@ class TextCraft(environment.Environment):
         # resolves that one alone (the general path stays for other recipe books).
         tags_per_recipe = (np.asarray(self.world.recipe_input_kind) == SLOT_TAG).sum(axis=1)
         self.one_tag_input = bool(tags_per_recipe.max(initial=0) <= 1)
+        self.mask_where, self.mask_need = _mask_tables(self.world, self.members.shape[0])
         self.layout = ObsLayout(self.world.n_items, self.n_slots, self.n_get, self.num_actions,
                                 self.mask_in_obs)  # fmt: skip
 
@@ -296,29 +322,19 @@ class TextCraft(environment.Environment):
 
     def action_mask(self, state: EnvState) -> jnp.ndarray:
         """[K] bool: the actions that succeed from `state` (see the module doc)."""
-        world, s = self.world, state.core
+        s = state.core
         task = s.task
         filled = (jnp.arange(self.n_slots) < task.n_commands) & (task.commands >= 0)
-        recipe = world.command_recipe[jnp.maximum(task.commands, 0)]
-        kind = world.recipe_input_kind[recipe]  # [M, K]
-        index = jnp.maximum(world.recipe_input_index[recipe], 0)
-        count = world.recipe_input_count[recipe]
+        # Empty slots read `_mask_tables`' last row, which no count covers.
+        row = jnp.where(filled, task.commands, self.mask_where.shape[0] - 1)
         held = jnp.where(s.present, s.counts, -1)
         # A tag slot is satisfiable iff its most held member covers the count.
         tag_best = jnp.where(self.members >= 0, held[jnp.maximum(self.members, 0)], -1).max(1)
-        # One gather from [held items | best member per tag | an always-covered entry for
-        # empty input slots], rather than a gather from each and a select between them,
-        # nor a `segment_max` for the tags: the mask 4.4x cheaper at batch 1024 on CPU
-        # (the select and the scatter were most of its cost; benchmarks/README.md).
-        n_tags = self.members.shape[0]
+        # One gather from [held items | best member per tag | always covered], rather
+        # than a gather from each and a select between them, nor a `segment_max` for the
+        # tags (the select and the scatter were most of the mask's cost, cfd80ab).
         table = jnp.concatenate([held, tag_best, jnp.array([2**30], held.dtype)])
-        where = jnp.select(
-            [kind == SLOT_ITEM, kind == SLOT_TAG],
-            [index, self.world.n_items + jnp.minimum(index, n_tags - 1)],
-            self.world.n_items + n_tags,
-        )
-        have = table[where] >= count
-        craft = filled & jnp.all(have, axis=1)
+        craft = jnp.all(table[self.mask_where[row]] >= self.mask_need[row], axis=1)
         return jnp.concatenate([craft, state.get_item >= 0])
 
     @staticmethod
