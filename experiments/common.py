@@ -138,17 +138,19 @@ class LoadedAgent:
     ctx: object  # the run's own stage context: the seeds and keys its stages drew from
 
 
-def load_agent(folder: str, games: int, manager_stage: str = "manager") -> LoadedAgent:
+def load_agent(folder: str, games: int, manager_stage: str = "manager",
+               budget=None) -> LoadedAgent:  # fmt: skip
     """The agent of the run in `folder` with the employee after its CEM and the manager
     of `manager_stage` ("manager": the imitation one, the manager CEM's start; or
-    "manager_cem"), on the run's own world, tokenizer and stage context."""
+    "manager_cem"), on the run's own world, tokenizer and stage context. `budget`: the one
+    the folder's stages were made with, where not its preset's (`trained.load_run`)."""
     from scope_jax.pipeline.graph import Context
     from scope_jax.pipeline.setup import agent_params
     from scope_jax.pipeline.trained import load_run, stage_outputs
     from scope_jax.text.tokenizer import default_tokenizer
     from scope_jax.world.compiled import default_world
 
-    run = load_run(folder)
+    run = load_run(folder, budget)
     budget = dataclasses.replace(
         run.budget, manager_cem=dataclasses.replace(run.budget.manager_cem, eval_games=games)
     )

@@ -34,6 +34,7 @@ import sys
 import time
 
 import common
+import manager_rl
 import numpy as np
 
 SETS = ("heldout", "train", "train_tasks")
@@ -94,6 +95,10 @@ def main(argv=None) -> int:
     parser.add_argument("--stage", default="manager", choices=STAGES,
                         help="the manager that plays: the imitation stage's (the CEM's "
                              "start) or the manager_cem stage's")  # fmt: skip
+    parser.add_argument("--manager-variant", default=None, choices=sorted(manager_rl.VARIANTS),
+                        metavar="V",
+                        help="the run is a folder of manager_rl.py's variant V (its manager_cem "
+                             "made with V's options, which its rollouts here use too)")  # fmt: skip
     parser.add_argument("--greedy-repeats", action="store_true",
                         help="also replay the greedy manager K times a game on other keys "
                              "(the manager's improvable games vs employee luck)")  # fmt: skip
@@ -113,7 +118,15 @@ def main(argv=None) -> int:
     from scope_jax.pipeline.starts import heldout_games, hierarchical_success, split_tasks
 
     started, began = common.now(), time.perf_counter()
-    loaded = common.load_agent(args.run, args.games, args.stage)
+    budget = None
+    if args.manager_variant is not None:
+        from scope_jax.pipeline.run import read_run, run_budget
+
+        identity = read_run(args.run)
+        budget = manager_rl.variant_budget(
+            run_budget(identity["preset"], identity["subgoals"]), args.manager_variant
+        )
+    loaded = common.load_agent(args.run, args.games, args.stage, budget)
     run, budget, world, tables = loaded.run, loaded.budget, loaded.world, loaded.tables
     agent, ctx, seed = loaded.agent, loaded.ctx, run.identity["seed"]
     train = stage.train_starts(ctx, world, budget)

@@ -103,6 +103,24 @@ def test_another_preset_in_the_same_folder_is_refused(finished, capsys):
     assert "preset" in capsys.readouterr().err
 
 
+def test_a_run_loads_with_the_budget_its_stages_were_made_with(finished):
+    """`trained.load_run(folder, budget)`: the stages are checked against the budget given
+    (a manager_rl.py variant folder's manager_cem ran with other options), so the preset's
+    own budget loads the run and one whose manager CEM differs is refused, naming it."""
+    import dataclasses
+
+    from scope_jax.pipeline.graph import StageMismatchError
+    from scope_jax.pipeline.trained import load_run
+
+    run = load_run(finished)
+    assert load_run(finished, run.budget).budget == run.budget
+    part = run.budget.manager_cem
+    faster = dataclasses.replace(part.cem, learning_rate=part.cem.learning_rate * 10)
+    other = dataclasses.replace(run.budget, manager_cem=dataclasses.replace(part, cem=faster))
+    with pytest.raises(StageMismatchError, match="manager_cem"):
+        load_run(finished, other)
+
+
 def test_eval_on_a_task_file_with_a_bad_line(finished, adapt_path, tmp_path, capsys):
     with open(adapt_path) as fp:
         lines = fp.read().splitlines()[:3]

@@ -77,8 +77,10 @@ def _check_run_file(folder: str, identity: dict) -> None:
         )
 
 
-def load_run(folder: str) -> TrainedRun:
-    """The trained agent of a finished run folder (its stages are loaded, none is rerun)."""
+def load_run(folder: str, budget: Budget | None = None) -> TrainedRun:
+    """The trained agent of a finished run folder (its stages are loaded, none is rerun).
+    `budget`: the one its stages were made with, where that is not its preset's (a folder
+    of `experiments/manager_rl.py`'s, whose manager_cem ran with a variant's options)."""
     from scope_jax.data.storage import load_dataset
 
     identity = read_run(folder)
@@ -94,7 +96,8 @@ def load_run(folder: str) -> TrainedRun:
             f"{folder} --resume`"
         )
     _check_run_file(folder, identity)
-    budget = run_budget(identity["preset"], identity["subgoals"])
+    if budget is None:
+        budget = run_budget(identity["preset"], identity["subgoals"])
     config = pipeline_config(get_preset(identity["preset"]).models)
     dataset = load_dataset(os.path.join(folder, "data"))
     agent = trained_agent(config, dataset, folder, identity["seed"], budget)
