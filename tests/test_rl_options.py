@@ -272,6 +272,38 @@ def test_the_rollouts_manager_decodes_greedily_only_when_asked(small, world):
     assert (sampled[0] != sampled[1]).any()
 
 
+def test_manager_cem_tuples_are_what_the_greedy_manager_saw_and_said(small, world):
+    """CEM learns (s, g̃) as the rollout made it: the greedy rollout manager, decoding
+    again from each learnt tuple's inputs (goal, s_{t-1}, s_t, commands as the learning
+    step reads them), says the tuple's tokens. Starts from given inventories, so that s_t
+    and s_{t-1} differ and the rows' views differ (a tuple built from the wrong view gives
+    other tokens: checked by swapping s_t and s_{t-1})."""
+    models, agent, _, task_starts, tables = small
+    n = task_starts.goal.shape[0]
+    counts = jnp.zeros((n, world.n_items), jnp.int32).at[:, jnp.array([3, 9, 40])].set(
+        jnp.array([[2, 1, 0], [0, 4, 7]]))  # fmt: skip
+    starts = task_starts.replace(counts=counts, prev_counts=counts.at[:, 9].set(0))
+    config = cem.manager_cem(n_rollouts=n, subgoal_budget=3, max_steps=1, exploration=0.0,
+                             greedy_rollout_manager=True)  # fmt: skip
+    _, iteration = cem.make_iteration(models, world, tables, config, "manager")
+
+    @jax.jit
+    def learnt_tuples(key):
+        _, learnt, tuples, _ = iteration.collect(agent, key, starts)
+        return tuples(learnt.astype(jnp.float32))
+
+    t = learnt_tuples(jax.random.key(0))
+    rows = np.asarray(t.weight) > 0
+    assert rows.sum() >= n
+    decode = jax.jit(models.manager.greedy)
+    said = np.asarray(decode(agent.manager, t.inputs(agent.command_latents)))
+    np.testing.assert_array_equal(said[rows], np.asarray(t.tokens)[rows])
+    assert len({tuple(r) for r in said[rows]}) > 1  # the views differ, and so do the texts
+    swapped = t.replace(state=t.state_prev, state_prev=t.state)
+    other = np.asarray(decode(agent.manager, swapped.inputs(agent.command_latents)))
+    assert (other[rows] != np.asarray(t.tokens)[rows]).any()
+
+
 def test_a_success_the_greedy_baseline_also_reaches_teaches_nothing_under_selection():
     learnt = jnp.array([[1, 1, 0], [1, 1, 1], [1, 0, 0], [1, 1, 0]], bool)
     success = jnp.array([True, True, False, False])
