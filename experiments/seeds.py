@@ -33,7 +33,6 @@ from scope_jax.evaluation.reports import PLAN_BUCKET_NAMES
 from scope_jax.pipeline.run import nested_get as _get
 
 SETS = ("test", "adapt")
-PLAN_LENGTHS = PLAN_BUCKET_NAMES
 PAPER_SCOPE = 0.56  # the paper's SCOPE (Table 1)
 TARGET_LIFT = 0.05  # manager RL's held-out lift, per seed
 TARGET_MWM_GAP = 0.05  # |MWM - true env| for the imitation manager
@@ -136,7 +135,7 @@ def seed_figures(data: dict) -> dict:
                     "success": _get(ours, "report", "success_by_plan_length", length, "success"),
                     "random": _get(random, "success_by_plan_length", length, "success"),
                 }
-                for length in PLAN_LENGTHS
+                for length in PLAN_BUCKET_NAMES
             },
         }
     manager = stages.get("manager_cem", {})
@@ -196,7 +195,7 @@ def summarise(rows: dict[int, dict]) -> dict:
                          "invalid_per_attempt", "invalid_per_decision")}  # fmt: skip
         summary[name]["by_plan_length"] = {
             length: {k: over(name, "by_plan_length", length, k) for k in ("success", "random")}
-            for length in PLAN_LENGTHS
+            for length in PLAN_BUCKET_NAMES
         }
     for stage in ("manager_cem", "employee_cem"):
         keys = [k for k in next(iter(rows.values()))[stage] if k != "sign_test"]
@@ -265,11 +264,11 @@ def table(preset, subgoals, rows, summary, tests, goals, commits, meta) -> str:
     lines += ["", "Success by the planner's plan length (mean ± std over the "
               f"{len(seeds)} seeds), the agent / the random agent at the same budget (games: "
               "over all the seeds; each seed has its own test split):", "",
-              "| set | " + " | ".join(PLAN_LENGTHS) + " |",
-              "|---|" + "---|" * len(PLAN_LENGTHS)]  # fmt: skip
+              "| set | " + " | ".join(PLAN_BUCKET_NAMES) + " |",
+              "|---|" + "---|" * len(PLAN_BUCKET_NAMES)]  # fmt: skip
     for name in SETS:
         cells = []
-        for length in PLAN_LENGTHS:
+        for length in PLAN_BUCKET_NAMES:
             b = s[name]["by_plan_length"][length]
             games = [rows[k][name]["by_plan_length"][length]["games"] for k in seeds]
             total = "-" if None in games else sum(games)

@@ -152,6 +152,11 @@ def markdown(table: dict, preset: str, meta: dict, check: dict | None = None,
         lines.append(f"| {label} | {common.spread_text(e['subgoal_success'])} | "
                      f"{common.spread_text(e['success'])} | "
                      f"{e['employee_subgoal_success_heldout']:.3f} | {paper} |")  # fmt: skip
+    if "noqty" in table:
+        lines += ["", "The no-quantities row's subgoal figures are measured against its own "
+                  "subgoals, which name no counts: one is reached once each item it names is "
+                  "held at all, so its subgoal columns do not compare with the other rows'; "
+                  "its ultimate success does."]  # fmt: skip
     lines += ["", "Does success degrade monotonically with p (on our means; each step by the "
                   "test below)?", ""]  # fmt: skip
     for figure, found in (monotone(table) if check is None else check).items():
@@ -174,7 +179,9 @@ def markdown(table: dict, preset: str, meta: dict, check: dict | None = None,
         test = common.claim_text(found["test"], found["untested"] or "not tested")
         lines.append(f"- {figure.replace('_', ' ')}: llm {table['llm'][figure]['mean']:.3f}, "
                      f"noqty {table['noqty'][figure]['mean']:.3f}: {found['change']:+.3f} on "
-                     f"the means; bootstrap that it falls (llm minus noqty): {test}")  # fmt: skip
+                     f"the means; bootstrap that it falls (llm minus noqty): {test}"
+                     + ("; subgoals of another kind (above): not the paper's claim"
+                        if figure == "subgoal_success" else ""))  # fmt: skip
     compared = ("in the figure pooled over the games (ultimate success: solved over games; "
                 "subgoal success: subgoals reached over subgoals proposed), at one p minus at "
                 "the next (or the llm row minus the noqty row)")  # fmt: skip

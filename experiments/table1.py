@@ -57,8 +57,6 @@ LABELS = {"llm": "LLM", "hand": "hand", "flat": "non-hierarchical",
           "no-manager-rl": "without manager RL"}  # fmt: skip
 BASELINE_FILE = "baseline_rows.json"
 BASELINE_META = ("seconds", "provenance")  # its keys that are no row
-# The planner-plan-length buckets' names, shortest plans first.
-PLAN_BUCKETS = PLAN_BUCKET_NAMES
 
 
 def baseline_file(root: str, preset: str, seed: int) -> str:
@@ -252,7 +250,7 @@ def by_plan_length(per_seed: dict[int, dict]) -> dict:
         if key == "random":  # it is beside every row
             continue
         for set_name in SETS:
-            cells = {b: {"games": 0, "success": [], "random": []} for b in PLAN_BUCKETS}
+            cells = {b: {"games": 0, "success": [], "random": []} for b in PLAN_BUCKET_NAMES}
             for rows in per_seed.values():
                 summary = rows.get(key, {}).get(set_name)
                 ours = _plan_split(summary)
@@ -351,10 +349,10 @@ def _split_lines(split: dict) -> list[str]:
             continue
         lines += ["", f"Success by the planner's plan length, {set_name} (mean over the seeds; "
                       "ours / the random agent at the same budget on the same games):", "",
-                  "| setting | " + " | ".join(f"{b} steps" for b in PLAN_BUCKETS) + " |",
-                  "|---|" + "---|" * len(PLAN_BUCKETS),
+                  "| setting | " + " | ".join(f"{b} steps" for b in PLAN_BUCKET_NAMES) + " |",
+                  "|---|" + "---|" * len(PLAN_BUCKET_NAMES),
                   "| games (summed over the seeds) | " + " | ".join(
-                      str(rows[0][1][b]["games"]) for b in PLAN_BUCKETS) + " |"]  # fmt: skip
+                      str(rows[0][1][b]["games"]) for b in PLAN_BUCKET_NAMES) + " |"]  # fmt: skip
 
         def mean(entry):
             return "-" if entry is None else f"{entry['mean']:.3f}"
@@ -365,7 +363,7 @@ def _split_lines(split: dict) -> list[str]:
             label = labels[key] + ("" if n == most else f" (n={n})")
             lines.append(f"| {label} | " + " | ".join(
                 f"{mean(cells[b]['success'])} / {mean(cells[b]['random'])}"
-                for b in PLAN_BUCKETS) + " |")  # fmt: skip
+                for b in PLAN_BUCKET_NAMES) + " |")  # fmt: skip
     return lines
 
 

@@ -23,6 +23,7 @@ import seeds  # noqa: E402
 import subgoal_quality  # noqa: E402
 import table1  # noqa: E402
 
+from scope_jax.evaluation.reports import PLAN_BUCKET_NAMES  # noqa: E402
 from scope_jax.pipeline.run import RESULTS_FILE  # noqa: E402
 
 
@@ -290,7 +291,7 @@ def test_table1_refuses_to_pair_rows_measured_on_other_games(tmp_path, capsys):
 
 def _split(*successes, games=(10, 20, 30, 0)):
     return {b: {"games": n, "success": None if n == 0 else s}
-            for b, s, n in zip(table1.PLAN_BUCKETS, successes, games, strict=True)}  # fmt: skip
+            for b, s, n in zip(PLAN_BUCKET_NAMES, successes, games, strict=True)}  # fmt: skip
 
 
 def test_table1_splits_each_row_by_plan_length_beside_the_random_agent(tmp_path):
@@ -456,6 +457,10 @@ def test_subgoal_quality_tabulates_runs_and_fig6_draws_them(tmp_path):
     assert noqty["subgoal_success"]["test"]["figure"] == "subgoal_success"
     assert ("- success: llm 0.400, noqty 0.300: -0.100 on the means; bootstrap that it falls "
             "(llm minus noqty): +0.100, 95% interval") in table  # fmt: skip
+    # Its subgoal figures are of another kind of subgoal, and the table says so.
+    assert "do not compare with the other rows'" in table
+    assert [line.endswith("not the paper's claim") for line in table.splitlines()
+            if line.startswith("- subgoal success: llm")] == [True]  # fmt: skip
     assert data["run_commits"] == [COMMIT] and len(data["runs_made_by"]) == 4
     _assert_made_by_this_code(data, table)
 
@@ -1082,8 +1087,8 @@ def test_cem_data_probe_arms_and_table():
 
 def _seed_run_file(results, seed, test, adapt, gain, made_by=CLEAN, preset=None):
     """A hand-made `run_preset.py` result file (no run folder: the bootstrap is not run)."""
-    by_length = {length: {"games": 10, "success": test} for length in seeds.PLAN_LENGTHS}
-    random_by_length = {length: {"games": 10, "success": 0.1} for length in seeds.PLAN_LENGTHS}
+    by_length = {length: {"games": 10, "success": test} for length in PLAN_BUCKET_NAMES}
+    random_by_length = {length: {"games": 10, "success": 0.1} for length in PLAN_BUCKET_NAMES}
 
     def one_set(rate):
         return {"success": rate, "random_agent": {"success": 0.2, "solved": _solved(0.2),
