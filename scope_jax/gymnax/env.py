@@ -88,6 +88,12 @@ def _mask_tables(world: World, n_tags: int) -> tuple[jnp.ndarray, jnp.ndarray]:
     return jnp.asarray(where, jnp.int32), jnp.asarray(need, jnp.int32)
 
 
+def filled_slots(task: Task) -> jnp.ndarray:
+    """[M] bool: the task's command slots that hold a command (the observation's fill
+    mask; the action mask and the token view read only these)."""
+    return (jnp.arange(task.commands.shape[-1]) < task.n_commands) & (task.commands >= 0)
+
+
 def get_slot_bound(world: World) -> int:
     """An upper bound on the gettable items a sampled task's commands name: the goal's
     tree commands' items plus the largest numbers of new ones that `MAX_DISTRACTORS`
@@ -261,7 +267,7 @@ class TextCraft(environment.Environment):
 
     def get_obs(self, state: EnvState, params=None, key=None):
         s, task = state.core, state.core.task
-        filled = (jnp.arange(self.n_slots) < task.n_commands) & (task.commands >= 0)
+        filled = filled_slots(task)
         parts = [
             s.counts,
             jax.nn.one_hot(task.goal, self.world.n_items),
@@ -324,7 +330,7 @@ class TextCraft(environment.Environment):
         """[K] bool: the actions that succeed from `state` (see the module doc)."""
         s = state.core
         task = s.task
-        filled = (jnp.arange(self.n_slots) < task.n_commands) & (task.commands >= 0)
+        filled = filled_slots(task)
         # Empty slots read `_mask_tables`' last row, which no count covers.
         row = jnp.where(filled, task.commands, self.mask_where.shape[0] - 1)
         held = jnp.where(s.present, s.counts, -1)
@@ -356,7 +362,7 @@ class TextCraft(environment.Environment):
         commands = jax.vmap(lambda c: render.render_command(tables, jnp.maximum(c, 0), length))(
             task.commands
         )
-        filled = (jnp.arange(self.n_slots) < task.n_commands) & (task.commands >= 0)
+        filled = filled_slots(task)
         return {
             "inventory": render.render_counts(tables, state.core.counts, length),
             "goal": render.render_goal(tables, task.goal, length),
