@@ -62,7 +62,26 @@ def headroom(greedy: np.ndarray, sampled: np.ndarray, ks) -> dict:
         "improvable": float((~greedy & any_sampled).mean()),
         # Greedy solves it, no rollout does: where learning from rollouts can only harm.
         "greedy_only": float((greedy & ~any_sampled).mean()),
+        # Per game, in the set's order: two calls on the same games (another stage's
+        # manager, say) then pair game by game (`paired_rollouts`), not only by their means.
+        "per_game": {
+            "greedy": greedy.astype(int).tolist(),
+            "rollouts_solved": sampled.sum(axis=1).astype(int).tolist(),
+        },  # fmt: skip
     }
+
+
+def paired_rollouts(before: dict, after: dict) -> dict:
+    """Two rows' rollout managers on the same games (each row's `per_game`, e.g. the
+    imitation manager's and the manager after CEM): the change in the rollouts' mean
+    success, and the exact two-sided sign test over the games whose count of solving
+    rollouts differs (won: more of its rollouts solve it after)."""
+    a = np.asarray(before["per_game"]["rollouts_solved"])
+    b = np.asarray(after["per_game"]["rollouts_solved"])
+    if a.shape != b.shape:
+        raise ValueError(f"the rows hold {a.size} and {b.size} games: not the same games")
+    return {"games": int(a.size), "change": after["sampled_mean"] - before["sampled_mean"],
+            **manager_rl.sign_test_of_counts(int((b > a).sum()), int((b < a).sum()))}  # fmt: skip
 
 
 def repeats_row(greedy_repeats: np.ndarray, sampled: np.ndarray, ks) -> dict:

@@ -17,6 +17,10 @@ stage redone on N of the train proposals (the preset's number otherwise) in a fo
 `<run>-mgr<N>` whose other stages are the run's; the variants' folders are made from it.
 Does the CEM lift where the manager it starts from has more to learn?
 
+`--eval-games N`: every variant's before and after on N held-out games (the base run's
+row, on the preset's number, is left out; ask for `preset` to have the preset's CEM on
+the same N games).
+
 `--employee-cem V`: the run's employee comes from `employee_rl.py`'s variant V (e.g. a
 `<run>-erl-V` folder, with the run's `manager` linked into it): the budget is the
 preset's with that variant's employee CEM, so the stages load.
@@ -218,6 +222,13 @@ def with_manager_examples(budget, examples: int):
     )
 
 
+def with_eval_games(budget, games: int):
+    """The budget with the manager CEM's before / after figures on `games` held-out games."""
+    return dataclasses.replace(
+        budget, manager_cem=dataclasses.replace(budget.manager_cem, eval_games=games)
+    )
+
+
 def weaker_manager_folder(base: str, examples: int) -> str:
     """`<base>-mgr<N>`: links to the stages `manager` does not feed, its own `manager`
     (trained there) and no `manager_cem` or evaluation."""
@@ -384,6 +395,15 @@ def main(argv=None) -> int:
         help="redo the imitation manager on this many train proposals first (in "
         "<run>-mgr<N>) and run the variants from it: a weaker start (default: the run's)",
     )
+    parser.add_argument(
+        "--eval-games",
+        type=int,
+        default=None,
+        help="measure each variant before and after on this many held-out games, not the "
+        "preset's manager_cem.eval_games (the quick preset's 32 cannot show a 0.05 lift); the "
+        "base run's own row, measured on the preset's games, is then left out and the "
+        "folders are <run>-mrl-<variant>-g<N>",
+    )
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
     from scope_jax.data.storage import load_dataset
@@ -416,11 +436,17 @@ def main(argv=None) -> int:
         has_base = False  # its manager_cem is the `preset` variant's
     else:
         base = args.run
+    suffix = ""
+    if args.eval_games is not None:
+        if args.eval_games < 1:
+            parser.error(f"--eval-games must be >= 1, got {args.eval_games}")
+        budget = with_eval_games(budget, args.eval_games)
+        has_base, suffix = False, f"-g{args.eval_games}"  # the base row's games are others
     rows = {}
     if has_base:
         rows["base"] = {"about": "the base run's own stage", **stage_figures(args.run)}
     for variant in args.variants:
-        out = variant_folder(base, variant)
+        out = variant_folder(base, variant + suffix)
         began = time.perf_counter()
         run_stages(spec.models, dataset, out, run["seed"], variant_budget(budget, variant),
                    ("manager_cem",), progress=not args.quiet)  # fmt: skip

@@ -771,6 +771,17 @@ def test_manager_rl_variant_folder_links_all_but_the_redone_stages(tmp_path):
     assert json.loads(open(os.path.join(out, "run.json")).read())["seed"] == 0
 
 
+def test_manager_rl_eval_games_changes_only_the_manager_cem_measure():
+    from scope_jax.presets import get_preset
+
+    budget = get_preset("quick").budget
+    more = manager_rl.with_eval_games(budget, 256)
+    assert more.manager_cem.eval_games == 256 and budget.manager_cem.eval_games == 32
+    assert dataclasses.replace(more, manager_cem=budget.manager_cem) == budget
+    # A variant keeps the games asked for.
+    assert manager_rl.variant_budget(more, "longer").manager_cem.eval_games == 256
+
+
 def test_manager_rl_weaker_start_redoes_the_manager_on_fewer_examples(tmp_path):
     from scope_jax.presets import get_preset
 
@@ -1351,6 +1362,16 @@ def test_manager_headroom_counts_improvable_games_and_best_of_k():
     assert row["best_of"] == {"1": 0.0, "2": 0.25, "4": 0.5}
     assert row["improvable"] == 0.25 and row["greedy_only"] == 0.25
     assert row["greedy"] == 0.5 and row["sampled_mean"] == 2 / 16 and row["games"] == 4
+    assert row["per_game"] == {"greedy": [1, 0, 0, 1], "rollouts_solved": [1, 1, 0, 0]}
+    # Paired over the same games: game 2 gains two solving rollouts, game 0 loses one.
+    after = manager_headroom.headroom(greedy, np.array([[False] * 4, [False, True, False, False],
+                                                        [True, True, False, False],
+                                                        [False] * 4]), [4])  # fmt: skip
+    paired = manager_headroom.paired_rollouts(row, after)
+    assert paired == {"games": 4, "change": 1 / 16, "wins": 1, "losses": 1, "p_two_sided": 1.0}
+    with pytest.raises(ValueError, match="not the same games"):
+        fewer = manager_headroom.headroom(greedy[:2], sampled[:2], [4])
+        manager_headroom.paired_rollouts(row, fewer)
 
     data = {"command": "hand-made", "machine": "here", "wall_s": 60.0, "folder": "run",
             "stage": "manager", "k": 4, "exploration": 0.1, "train_starts": "phi0",
