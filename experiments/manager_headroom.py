@@ -34,6 +34,7 @@ import sys
 import time
 
 import common
+import employee_rl
 import manager_rl
 import numpy as np
 
@@ -96,6 +97,25 @@ def repeats_row(greedy_repeats: np.ndarray, sampled: np.ndarray, ks) -> dict:
     }
 
 
+def made_with(folder: str, employee_variant: str | None, manager_variant: str | None):
+    """The budget a run folder's stages were made with, when a variant of
+    `employee_rl.py` (its employee_cem) or of `manager_rl.py` (its manager_cem) made them,
+    composed as those scripts compose them; None (the preset's own) when neither did."""
+    if employee_variant is None and manager_variant is None:
+        return None
+    from scope_jax.pipeline.run import read_run, run_budget
+
+    identity = read_run(folder)
+    if identity is None:
+        raise SystemExit(f"{folder} holds no run (run.json)")
+    budget = run_budget(identity["preset"], identity["subgoals"])
+    if employee_variant is not None:
+        budget = employee_rl.variant_budget(budget, employee_variant)
+    if manager_variant is not None:
+        budget = manager_rl.variant_budget(budget, manager_variant)
+    return budget
+
+
 def powers_of_two(k: int) -> list[int]:
     ks, j = [], 1
     while j < k:
@@ -118,6 +138,11 @@ def main(argv=None) -> int:
                         metavar="V",
                         help="the run is a folder of manager_rl.py's variant V (its manager_cem "
                              "made with V's options, which its rollouts here use too)")  # fmt: skip
+    parser.add_argument("--employee-cem", default=None, choices=sorted(employee_rl.VARIANTS),
+                        metavar="V",
+                        help="the run's employee comes from employee_rl.py's variant V (as "
+                             "manager_rl.py --employee-cem V: the budget its stages were "
+                             "made with)")  # fmt: skip
     parser.add_argument("--greedy-repeats", action="store_true",
                         help="also replay the greedy manager K times a game on other keys "
                              "(the manager's improvable games vs employee luck)")  # fmt: skip
@@ -137,14 +162,7 @@ def main(argv=None) -> int:
     from scope_jax.pipeline.starts import heldout_games, hierarchical_success, split_tasks
 
     started, began = common.now(), time.perf_counter()
-    budget = None
-    if args.manager_variant is not None:
-        from scope_jax.pipeline.run import read_run, run_budget
-
-        identity = read_run(args.run)
-        budget = manager_rl.variant_budget(
-            run_budget(identity["preset"], identity["subgoals"]), args.manager_variant
-        )
+    budget = made_with(args.run, args.employee_cem, args.manager_variant)
     loaded = common.load_agent(args.run, args.games, args.stage, budget)
     run, budget, world, tables = loaded.run, loaded.budget, loaded.world, loaded.tables
     agent, ctx, seed = loaded.agent, loaded.ctx, run.identity["seed"]

@@ -1398,6 +1398,26 @@ def test_manager_headroom_counts_improvable_games_and_best_of_k():
     assert "| heldout/true_env | 0.500 | 0.500 | 0.750 | 0.250 | 0.000 |" in text
 
 
+def test_manager_headroom_loads_a_run_with_the_budget_its_variants_made(tmp_path):
+    """`--employee-cem V` and `--manager-variant W` compose as employee_rl.py and
+    manager_rl.py compose them, so a folder made by either loads with its own stages."""
+    import employee_rl
+    import manager_headroom
+
+    from scope_jax.pipeline.run import run_budget
+
+    (tmp_path / "run.json").write_text(json.dumps({"preset": "cpu", "subgoals": "llm"}))
+    preset = run_budget("cpu", "llm")
+    assert manager_headroom.made_with(str(tmp_path), None, None) is None
+    both = manager_headroom.made_with(str(tmp_path), "lr1e-5", "lr1e-3")
+    assert both == manager_rl.variant_budget(employee_rl.variant_budget(preset, "lr1e-5"), "lr1e-3")
+    assert both.employee_cem != preset.employee_cem and both.manager_cem != preset.manager_cem
+    only = manager_headroom.made_with(str(tmp_path), None, "lr1e-3")
+    assert only.employee_cem == preset.employee_cem
+    with pytest.raises(SystemExit, match="holds no run"):
+        manager_headroom.made_with(str(tmp_path / "nothing"), "lr1e-5", None)
+
+
 def test_manager_ceiling_oracle_names_the_subgoal_after_the_last_satisfied_one():
     """The demonstration-subgoal oracle proposes the row after the last subgoal row the
     inventory satisfies (every named item held in at least its count): the first when
