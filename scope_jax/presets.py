@@ -159,7 +159,9 @@ PRESETS: dict[str, Preset] = {
                 eval_starts=256,
                 autoencoder=AutoencoderBudget(epochs=4),
                 ewm=EWMBudget(examples=4_000, **EWM_METHOD),
-                employee=EmployeeBudget(examples=36_000, rollout_modes=()),
+                # Every train Φ row (~61.5K at these data sizes), as the cpu preset: there
+                # 60K rows against all of them moved ADaPT 0.545 -> 0.670 (cpu seed 0).
+                employee=EmployeeBudget(examples=10**9, rollout_modes=()),
                 employee_cem=EmployeeCEMBudget(
                     cem=employee_cem(n_rollouts=64, batch_size=32),
                     iterations=3,
