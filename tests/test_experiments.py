@@ -1527,6 +1527,33 @@ def test_compare_runs_tests_two_runs_on_the_same_games_and_refuses_others(tmp_pa
     assert "test_games.jsonl not found" in capsys.readouterr().err
 
 
+def test_compare_runs_pools_pairs_of_runs_over_seeds(tmp_path, capsys):
+    """Several --a / --b runs pair in order; the pooled figures are over all their games."""
+    a0, b0, a1, b1 = (tmp_path / n for n in ("a0", "b0", "a1", "b1"))
+    _run_with_games(a0, [1, 1, 0, 0, 0, 0, 1, 0])
+    _run_with_games(b0, [1, 0, 1, 1, 1, 1, 1, 0], commit="def")  # +4 / -1
+    _run_with_games(a1, [0, 0, 1, 1], goals=["p", "q", "r", "s"])
+    _run_with_games(b1, [1, 0, 1, 0], goals=["p", "q", "r", "s"], commit="def")  # +1 / -1
+    results = tmp_path / "results"
+    argv = ["--a", str(a0), str(a1), "--b", str(b0), str(b1), "--name", "two",
+            "--results", str(results)]  # fmt: skip
+    assert compare_runs.main(argv) == 0
+    data = json.loads((results / "compare_two.json").read_text())
+    assert data["games"] == 12 and len(data["pairs"]) == 2
+    assert data["a_success"] == pytest.approx(5 / 12) and data["b_success"] == pytest.approx(8 / 12)
+    assert data["sign_test_b_vs_a"]["wins"] == 5 and data["sign_test_b_vs_a"]["losses"] == 2
+    assert data["bootstrap_b_over_a"]["difference"] == pytest.approx(3 / 12)
+    assert data["pairs"][1]["sign_test_b_vs_a"] == {"wins": 1, "losses": 1, "p_two_sided": 1.0}
+    table = (results / "compare_two.md").read_text()
+    assert "| 1 |" in table and "B solves 5 that A does not, A 2 that B does not" in table
+    # Unequal numbers of runs, or a pair on other games: refused, named.
+    assert compare_runs.main(["--a", str(a0), str(a1), "--b", str(b0),
+                              "--results", str(results)]) == 2  # fmt: skip
+    assert "give one B run for each A run" in capsys.readouterr().err
+    assert compare_runs.main(["--a", str(a0), str(a1), "--b", str(b1), str(b0),
+                              "--results", str(results)]) == 2  # fmt: skip
+
+
 def test_budget_probe_reads_budgets_as_proposals_by_steps_and_names_a_bad_one():
     import argparse
 
