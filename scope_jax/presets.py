@@ -146,11 +146,14 @@ PRESETS: dict[str, Preset] = {
             # on one machine (run_quick_llm_seed0_3474c6e.md) and 0.335 / 0.310 in 7.9 min
             # on a faster one (run_quick_llm_seed0_421978b.md: another CPU rounds
             # differently, so the trained numbers differ too), 0.285 / 0.290 in 6.2 min
-            # since the held-out splits hold distinct instances (run_quick_llm_seed0.md;
-            # seeds 0-2 on ADaPT 0.303 +- 0.024, seeds_quick_llm.md); every train Φ row
-            # for the employee (61.5K, not 36K), 2x the EWM's examples, 5 CEM iterations
-            # each and 200 test games gave 0.420 / 0.305 in 16.5 min (quick_tuning_seed0.md,
-            # candidate A, before the split change). Most of the two CEM
+            # since the held-out splits hold distinct instances (run_quick_llm_seed0_
+            # bccabd6.md; seeds 0-2 on ADaPT 0.303 +- 0.024, seeds_quick_llm_bccabd6.md).
+            # With every train Φ row for the employee (below) seeds 0-2 reach 0.365 on
+            # ADaPT, +0.062 paired over their 600 games (p 0.0002;
+            # compare_quick_employee_all_rows_adapt.md; seeds_quick_llm.md). Every train Φ
+            # row, 2x the EWM's examples, 5 CEM iterations each and 200 test games gave
+            # 0.420 / 0.305 in 16.5 min before the split change (quick_tuning_seed0.md,
+            # candidate A). Most of the two CEM
             # stages' time is compiling and measuring, not iterating.
             "cpu",
             Budget(
