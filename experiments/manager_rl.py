@@ -52,7 +52,7 @@ VARIANTS = {
               {"kept_failure_weight": 0.0}, {}),
     "kept0.25": ("a kept failure weighs a quarter of a success",
                  {"kept_failure_weight": 0.25}, {}),
-    "longer": ("3x the iterations (60), kept failures at 0, the preset's rate",
+    "longer": ("60 iterations (3x the cpu preset's 20), kept failures at 0, the preset's rate",
                {"kept_failure_weight": 0.0}, {"iterations": 60}),
     "wider": ("4x the rollouts per iteration (64) and batch (64), kept failures at 0, the "
               "preset's rate",
@@ -63,8 +63,8 @@ VARIANTS = {
                    {"exploration": 0.0}, {}),
     "tasks": ("starts from the empty inventories of train tasks, not Φ0 states",
               {}, {"starts": "tasks"}),
-    "x10": ("10x the iterations (200), the preset's options otherwise (does a lift come "
-            "with budget?)", {}, {"iterations": 200}),
+    "x10": ("200 iterations (10x the cpu preset's 20), the preset's options otherwise (does "
+            "a lift come with budget?)", {}, {"iterations": 200}),
     "replay-early": ("replay from 64 buffered tuples, not 4,096 (never reached in 20 "
                      "iterations of 16 rollouts: every update learns from one rollout alone)",
                      {"replay_after": 64}, {}),
@@ -81,7 +81,7 @@ VARIANTS = {
     "lr1e-3": ("10x Appendix B's rate (1e-3) on the NLL alone: at 1e-4, 20 iterations changed "
                "7 of 256 held-out outcomes; at 1e-3 under the imitation objective success "
                "fell 0.379 -> 0.219", {"learning_rate": 1e-3}, {}),
-    "lr1e-3-longer": ("1e-3 on the NLL alone for 3x the iterations (60)",
+    "lr1e-3-longer": ("1e-3 on the NLL alone for 60 iterations (3x the cpu preset's 20)",
                       {"learning_rate": 1e-3}, {"iterations": 60}),
     "lr1e-3-tasks": ("1e-3 on the NLL alone, the rollouts from train tasks' empty "
                      "inventories (as the held-out games start) instead of Φ0 states",
@@ -158,7 +158,7 @@ VARIANTS = {
                           "preset's rate", {"select_over_greedy": True,
                                             "kept_failure_weight": 0.0,
                                             "demonstration_share": 0.5}, {}),
-    "select-demos-half-x10": ("select-demos-half for 10x the iterations (200)",
+    "select-demos-half-x10": ("select-demos-half for 200 iterations (10x the cpu preset's 20)",
                               {"select_over_greedy": True, "kept_failure_weight": 0.0,
                                "demonstration_share": 0.5}, {"iterations": 200}),
     "lr1e-3-select-demos-half": ("select-demos-half at 1e-3",
