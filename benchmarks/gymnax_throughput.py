@@ -57,6 +57,7 @@ from gymnax.environments import environment  # noqa: E402
 from benchmarks.common import finish, run_header  # noqa: E402
 from scope_jax.env import core  # noqa: E402
 from scope_jax.gymnax import TextCraft, make_params  # noqa: E402
+from scope_jax.gymnax.env import filled_slots  # noqa: E402
 from scope_jax.world.compiled import SLOT_ITEM, SLOT_TAG  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -107,7 +108,7 @@ def lookup_mask(env: TextCraft, state) -> jax.Array:
     values (tests/test_gymnax.py checks it on a random stream), the command's recipe and
     the recipe's input kinds, items and counts looked up every step."""
     world, s, task = env.world, state.core, state.core.task
-    filled = (jnp.arange(env.n_slots) < task.n_commands) & (task.commands >= 0)
+    filled = filled_slots(task)
     recipe = world.command_recipe[jnp.maximum(task.commands, 0)]
     kind = world.recipe_input_kind[recipe]  # [M, K]
     index = jnp.maximum(world.recipe_input_index[recipe], 0)
