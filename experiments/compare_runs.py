@@ -45,15 +45,23 @@ def run_record(folder: str) -> dict:
             "subgoals": run.get("subgoals")}  # fmt: skip
 
 
-def compare(a_folder: str, b_folder: str, set_name: str) -> dict:
-    """The comparison's numbers; `common.RefusedError` if the runs' games differ or one has
-    no per-game outcomes on the set."""
+def read_pair(a_folder: str, b_folder: str, set_name: str):
+    """The two runs' per-game outcomes on the set, checked to be the same games;
+    `common.RefusedError` if they differ or one run has none on the set."""
     a, b = (common.read_games(f, set_name) for f in (a_folder, b_folder))
     for folder, games in ((a_folder, a), (b_folder, b)):
         if games is None:
             raise common.RefusedError(f"{common.games_file(folder, set_name)} not found: "
                                       "is the run finished, and did it play that set?")  # fmt: skip
     common.check_same_games(a, b)
+    return a, b
+
+
+def compare(a_folder: str, b_folder: str, set_name: str, games=None) -> dict:
+    """The comparison's numbers, from `games` (`read_pair`'s, read here when not given);
+    `common.RefusedError` if the runs' games differ or one has no per-game outcomes on the
+    set."""
+    a, b = games if games is not None else read_pair(a_folder, b_folder, set_name)
     as_string = lambda g: "".join("1" if s else "0" for s in g.success)  # noqa: E731
     return {
         "set": set_name,
@@ -73,18 +81,18 @@ def compare_pairs(a_folders: list[str], b_folders: list[str], set_name: str) -> 
     if len(a_folders) != len(b_folders):
         raise common.RefusedError(f"{len(a_folders)} A runs against {len(b_folders)} B runs: "
                                   "give one B run for each A run, in the same order")  # fmt: skip
-    pairs = [compare(a, b, set_name) for a, b in zip(a_folders, b_folders, strict=True)]
+    folders = list(zip(a_folders, b_folders, strict=True))
+    read = [read_pair(a, b, set_name) for a, b in folders]  # each run's games read once
+    pairs = [compare(a, b, set_name, g) for (a, b), g in zip(folders, read, strict=True)]
     games = sum(p["games"] for p in pairs)
     pooled = {side: sum(p[side]["success"] * p["games"] for p in pairs) / games
               for side in ("a", "b")}  # fmt: skip
     wins = sum(p["sign_test_b_vs_a"]["wins"] for p in pairs)
     losses = sum(p["sign_test_b_vs_a"]["losses"] for p in pairs)
-    games_of = [(common.read_games(b, set_name), common.read_games(a, set_name))
-                for a, b in zip(a_folders, b_folders, strict=True)]  # fmt: skip
     return {"set": set_name, "games": games, "pairs": pairs,
             "a_success": pooled["a"], "b_success": pooled["b"],
             "sign_test_b_vs_a": manager_rl.sign_test_of_counts(wins, losses),
-            "bootstrap_b_over_a": common.paired_bootstrap(games_of)}  # fmt: skip
+            "bootstrap_b_over_a": common.paired_bootstrap([(b, a) for a, b in read])}  # fmt: skip
 
 
 def markdown_pairs(data: dict, meta: dict) -> str:
