@@ -63,6 +63,13 @@ VARIANTS = {
                    {"exploration": 0.0}, {}),
     "tasks": ("starts from the empty inventories of train tasks, not Φ0 states",
               {}, {"starts": "tasks"}),
+    "phi0-60": ("60 iterations from the preset's Φ0 starts, its options otherwise (the control "
+                "of generated-60)", {}, {"iterations": 60}),
+    "generated-60": ("60 iterations from the empty inventories of task instances drawn afresh "
+                     "as the demonstrations' generator draws them, none a held-out or ADaPT "
+                     "game (not the paper's: the quick manager's losses are on games it has "
+                     "not seen, not on train tasks)", {}, {"starts": "generated",
+                                                           "iterations": 60}),
     "x10": ("200 iterations (10x the cpu preset's 20), the preset's options otherwise (does "
             "a lift come with budget?)", {}, {"iterations": 200}),
     "replay-early": ("replay from 64 buffered tuples, not 4,096 (never reached in 20 "

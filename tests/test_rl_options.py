@@ -245,6 +245,49 @@ def test_a_manager_episode_begins_with_the_start_inventory(small, world):
     assert (np.asarray(from_state.view.prev_counts[0]) == np.asarray(before)).all()
 
 
+def test_generated_manager_starts_are_fresh_draws_without_the_excluded_instances(world):
+    """`starts.generated_tasks` (`ManagerCEMBudget.starts="generated"`, not the paper's):
+    the generator's own draws in order, from the empty inventory, the same for the same
+    seed, and an excluded instance (goal and command *set*, in any order) never among them."""
+    from scope_jax.env.tasks import sample_task
+    from scope_jax.pipeline.starts import generated_tasks, instance_keys
+
+    plain = generated_tasks(world, 40, 3)
+    draws = jax.vmap(lambda k: sample_task(k, world))(
+        jax.random.split(jax.random.fold_in(jax.random.key(3), 0), 256)
+    )
+    np.testing.assert_array_equal(np.asarray(plain.goal), np.asarray(draws.goal)[:40])
+    np.testing.assert_array_equal(np.asarray(plain.commands), np.asarray(draws.commands)[:40])
+    assert plain.counts is None and plain.prev_counts is None  # the empty inventory
+    again = generated_tasks(world, 40, 3)
+    np.testing.assert_array_equal(np.asarray(again.commands), np.asarray(plain.commands))
+    assert not np.array_equal(np.asarray(generated_tasks(world, 40, 4).commands),
+                              np.asarray(plain.commands))  # fmt: skip
+
+    # Exclude draws 0, 2 and 5, given with their commands in reverse order in a narrower
+    # table (an instance is its goal and command set, whatever the order and width).
+    pick = np.array([0, 2, 5])
+    rows = [row[row >= 0][::-1] for row in np.asarray(plain.commands)[pick]]
+    width = max(r.size for r in rows) + 1
+    reordered = np.stack([np.pad(r, (0, width - r.size), constant_values=-1) for r in rows])
+    assert width < plain.commands.shape[1]
+    excluded = cem.TaskStarts(goal=plain.goal[pick], commands=jnp.asarray(reordered))
+    fresh = generated_tasks(world, 40, 3, [excluded])
+    keys_plain = instance_keys(draws.goal, draws.commands)
+    banned = set(instance_keys(excluded.goal, excluded.commands))
+    expected = [k for k in keys_plain if k not in banned][:40]
+    assert instance_keys(fresh.goal, fresh.commands) == expected
+    assert len(expected) == 40 and sum(k in banned for k in keys_plain[:40]) >= 3
+
+    def sets(goal, commands):  # the instances, computed here, not by `instance_keys`
+        return {(int(g), frozenset(int(c) for c in row if c >= 0))
+                for g, row in zip(np.asarray(goal), np.asarray(commands), strict=True)}  # fmt: skip
+
+    assert not sets(fresh.goal, fresh.commands) & sets(plain.goal[pick], plain.commands[pick])
+    with pytest.raises(ValueError, match="n >= 1"):
+        generated_tasks(world, 0, 3)
+
+
 def test_the_rollouts_manager_decodes_greedily_only_when_asked(small, world):
     models, agent, _, task_starts, tables = small
 

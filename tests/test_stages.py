@@ -298,3 +298,43 @@ def test_recovery_starts_are_the_employees_own_misses_on_train_games(smoke_run):
     phi0 = St.heldout_employee_starts(run.dataset, world, run.identity["seed"], run.budget)
     table = St.with_recovery(phi0, found, 0.5, 0)
     assert int(table.goal.shape[0]) == 2 * int(phi0.goal.shape[0])
+
+
+def test_generated_manager_starts_leave_out_every_game_measured(smoke_run, tmp_path):
+    """`manager_cem.train_starts` with `starts="generated"`: the stage's seeded draws with
+    the held-out splits' instances (and the ADaPT file's, when the budget names one) left
+    out, from the empty inventory."""
+    from scope_jax.pipeline import manager_cem
+    from scope_jax.pipeline.starts import generated_tasks, instance_keys
+    from scope_jax.pipeline.trained import stage_inputs
+    from scope_jax.world.compiled import default_world
+
+    run, ctx, _ = stage_inputs(smoke_run, manager_cem)
+    world = default_world()
+    part = dataclasses.replace(run.budget.manager_cem, starts="generated")
+    with_generated = dataclasses.replace(run.budget, manager_cem=part)
+    starts = manager_cem.train_starts(ctx, world, with_generated)
+    assert starts.goal.shape == (part.tasks,) and starts.counts is None
+    measured = manager_cem.evaluated_tasks(run.dataset, world, with_generated)
+    split_tasks = [run.dataset[s].demos.tasks(world) for s in ("valid", "test")]
+    split_keys = [instance_keys(t.goal, t.commands) for t in split_tasks]
+    measured_keys = [instance_keys(t.goal, t.commands) for t in measured]
+    assert measured_keys == split_keys  # the smoke budget names no ADaPT file
+    expected = generated_tasks(world, part.tasks, ctx.seed_for(manager_cem.NAME), measured)
+    np.testing.assert_array_equal(np.asarray(starts.commands), np.asarray(expected.commands))
+    drawn = set(instance_keys(starts.goal, starts.commands))
+    assert not drawn & {k for keys in split_keys for k in keys}
+
+    # A budget that names an ADaPT-format file: its games are left out too.
+    from scope_jax.env.tasks import task_commands, task_goal_name
+    from scope_jax.world.compiled import default_book
+
+    book, first = default_book(), jax.tree.map(lambda x: x[0], split_tasks[1])
+    games = tmp_path / "games.jsonl"
+    games.write_text(json.dumps({"goal": task_goal_name(book, first),
+                                 "commands": task_commands(book, first)}) + "\n")  # fmt: skip
+    evaluation = dataclasses.replace(run.budget.evaluation, adapt_file=str(games))
+    with_file = dataclasses.replace(with_generated, evaluation=evaluation)
+    measured = manager_cem.evaluated_tasks(run.dataset, world, with_file)
+    assert len(measured) == 3
+    assert instance_keys(measured[2].goal, measured[2].commands) == split_keys[1][:1]

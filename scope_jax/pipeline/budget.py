@@ -85,7 +85,7 @@ class ManagerBudget:
     epochs: int = 1
 
 
-MANAGER_STARTS = ("tasks", "phi0")
+MANAGER_STARTS = ("tasks", "phi0", "generated")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,7 +96,9 @@ class ManagerCEMBudget:
     eval_games: int = 256  # held-out games of the before / after figures
     # Where the manager's rollouts start: "tasks", train tasks from the empty inventory;
     # "phi0", the paper's (s, g~, g, I) of Φ0: each subtrajectory's start state s of a
-    # train trajectory, with its task.
+    # train trajectory, with its task; "generated" (not the paper's): task instances drawn
+    # afresh as the demonstrations' generator draws them, none a held-out or evaluation
+    # game, from the empty inventory (`starts.generated_tasks`).
     starts: str = "tasks"
 
     def __post_init__(self):

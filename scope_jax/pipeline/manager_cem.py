@@ -25,6 +25,7 @@ from scope_jax.pipeline.setup import (
     with_ewm_threshold,
 )
 from scope_jax.pipeline.starts import (
+    generated_tasks,
     heldout_games,
     hierarchical_success,
     mwm_success,
@@ -53,6 +54,9 @@ def train_starts(ctx, world, budget) -> cem.TaskStarts:
     part = budget.manager_cem
     if part.starts == "tasks":
         return split_tasks(ctx.dataset, "train", world, part.tasks, ctx.seed_for(NAME))
+    if part.starts == "generated":
+        return generated_tasks(world, part.tasks, ctx.seed_for(NAME),
+                               evaluated_tasks(ctx.dataset, world, budget))  # fmt: skip
     prev, state, *_ = phi0_starts(
         ctx.dataset, world, part.tasks, ctx.seed_for(NAME), "train", budget.decomposition
     )
@@ -62,6 +66,19 @@ def train_starts(ctx, world, budget) -> cem.TaskStarts:
         counts=held(state),
         prev_counts=held(prev),
     )
+
+
+def evaluated_tasks(dataset, world, budget) -> list:
+    """Every task the agent is measured on: the held-out splits' and the evaluation's ADaPT
+    file's (when the budget names one that exists), which generated starts leave out."""
+    from scope_jax.evaluation.games import adapt_path, load_games
+    from scope_jax.world.compiled import default_book
+
+    tasks = [dataset[split].demos.tasks(world) for split in ("valid", "test")]
+    path = adapt_path(budget.evaluation.adapt_file)
+    if path is not None and os.path.exists(path):
+        tasks.append(load_games(path, default_book(), world)[0])
+    return tasks
 
 
 def _setup(ctx, inputs, budget):

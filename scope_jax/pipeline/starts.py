@@ -160,6 +160,51 @@ def split_tasks(dataset, split: str, world, n: int | None = None, seed: int = 0)
     return cem.TaskStarts(goal=tasks.goal[index], commands=tasks.commands[index])
 
 
+def instance_keys(goal, commands) -> list[tuple]:
+    """A task instance as the split tells instances apart (`demos.task_instance_ids`): its
+    goal item and the set of its commands, as `(goal, command, ...)` with the commands
+    ascending, whatever the width of the command table."""
+    goal, commands = np.asarray(goal), np.asarray(commands)
+    return [(int(g), *sorted(int(c) for c in row if c >= 0))
+            for g, row in zip(goal, commands, strict=True)]  # fmt: skip
+
+
+@cached_by_identity
+def _task_sampler(world):
+    """Jitted `keys [N] -> Task [N]`: a uniform goal, then `sample_task`, as the
+    demonstrations' generator draws its tasks (`data.demos`)."""
+    from scope_jax.env.tasks import sample_task
+
+    return jax.jit(jax.vmap(lambda key: sample_task(key, world)))
+
+
+def generated_tasks(world, n: int, seed: int, exclude=()) -> cem.TaskStarts:
+    """`n` task instances drawn afresh as the demonstrations' generator draws them (not
+    from any split), from the empty inventory, none of them an instance of a task in
+    `exclude` (`Task`s or `TaskStarts`: same goal and the same set of commands).  Drawn
+    in chunks of `max(n, 256)` on `fold_in(key(seed), chunk)`; the first `n` kept, in draw
+    order, so the set depends on `seed` and `exclude` alone.  A drawn instance may repeat
+    (a goal without distractors has one instance), as tasks do in the train split."""
+    if n < 1:
+        raise ValueError(f"generated_tasks needs n >= 1, got {n}")
+    excluded = {key for t in exclude for key in instance_keys(t.goal, t.commands)}
+    draw, base = _task_sampler(world), jax.random.key(seed)
+    size, goals, commands, kept, chunk = max(n, 256), [], [], 0, 0
+    while kept < n:
+        if chunk >= 1000:  # every goal's instances excluded: say so instead of looping
+            raise ValueError(f"generated_tasks kept {kept} of {n} after {chunk} chunks: "
+                             "does `exclude` hold every instance the generator draws?")  # fmt: skip
+        task = draw(jax.random.split(jax.random.fold_in(base, chunk), size))
+        chunk += 1
+        keys_drawn = instance_keys(task.goal, task.commands)
+        fresh = np.flatnonzero([key not in excluded for key in keys_drawn])[: n - kept]
+        goals.append(np.asarray(task.goal)[fresh])
+        commands.append(np.asarray(task.commands)[fresh])
+        kept += fresh.size
+    return cem.TaskStarts(goal=jnp.asarray(np.concatenate(goals), jnp.int32),
+                          commands=jnp.asarray(np.concatenate(commands), jnp.int32))  # fmt: skip
+
+
 @cached_by_identity
 def mwm_episodes(models, world, tables, config: cem.CEMConfig, shown_to_true=None):
     """Jitted `(agent, keys [N], tasks [N]) -> ManagerTrace` of the greedy manager without
