@@ -515,11 +515,26 @@ def demo_stats(demos: Demos) -> dict:
     }
 
 
+def instance_rows(goal, commands, width: int | None = None) -> np.ndarray:
+    """[N, 1 + width] int32: each task instance as one row, its goal (index or item, one
+    kind within a comparison) then its commands as a set (ascending, -1 pads first), so
+    that two tasks are one instance exactly when their rows are equal: neither the order
+    a task lists its commands in nor the width of its table (padded to `width`, default
+    its own) makes another instance."""
+    commands = np.asarray(commands).astype(np.int32)
+    width = commands.shape[1] if width is None else width
+    if commands.shape[1] > width:
+        raise ValueError(f"a command table of width {commands.shape[1]} is wider than {width}")
+    pad = np.full((commands.shape[0], width - commands.shape[1]), -1, np.int32)
+    commands = np.sort(np.concatenate([pad, commands], 1), axis=1)
+    return np.concatenate([np.asarray(goal).astype(np.int32).reshape(-1, 1), commands], 1)
+
+
 def task_instance_ids(demos: Demos) -> np.ndarray:
     """[S] int: trajectories with the same goal and the same *set* of commands share an id
-    (the order in which a task lists its commands does not make another instance)."""
-    commands = np.sort(np.asarray(demos.commands).astype(np.int32), axis=1)  # -1 pads first
-    rows = np.concatenate([np.asarray(demos.goal_index)[:, None].astype(np.int32), commands], 1)
+    (`instance_rows`: the order in which a task lists its commands does not make another
+    instance)."""
+    rows = instance_rows(demos.goal_index, demos.commands)
     _, ids = np.unique(rows, axis=0, return_inverse=True)
     return ids.reshape(-1)
 

@@ -69,14 +69,15 @@ def train_starts(ctx, world, budget) -> cem.TaskStarts:
 
 
 def evaluated_tasks(dataset, world, budget) -> list:
-    """Every task the agent is measured on: the held-out splits' and the evaluation's ADaPT
-    file's (when the budget names one that exists), which generated starts leave out."""
+    """Every task the agent is measured on, which generated starts leave out: the held-out
+    splits' and the ADaPT file's, read as the evaluation stage reads it (when the budget
+    names one)."""
     from scope_jax.evaluation.games import adapt_path, load_games
     from scope_jax.world.compiled import default_book
 
     tasks = [dataset[split].demos.tasks(world) for split in ("valid", "test")]
     path = adapt_path(budget.evaluation.adapt_file)
-    if path is not None and os.path.exists(path):
+    if path is not None:
         tasks.append(load_games(path, default_book(), world)[0])
     return tasks
 

@@ -13,6 +13,7 @@ from scope_jax import keys
 from scope_jax.agents import cem, policies, rollout
 from scope_jax.agents.rollout import held
 from scope_jax.data import corpus
+from scope_jax.data.demos import instance_rows
 from scope_jax.data.subgoals import dense_subgoals
 from scope_jax.data.types import Dataset, shown_items
 from scope_jax.env import core
@@ -160,15 +161,6 @@ def split_tasks(dataset, split: str, world, n: int | None = None, seed: int = 0)
     return cem.TaskStarts(goal=tasks.goal[index], commands=tasks.commands[index])
 
 
-def instance_keys(goal, commands) -> list[tuple]:
-    """A task instance as the split tells instances apart (`demos.task_instance_ids`): its
-    goal item and the set of its commands, as `(goal, command, ...)` with the commands
-    ascending, whatever the width of the command table."""
-    goal, commands = np.asarray(goal), np.asarray(commands)
-    return [(int(g), *sorted(int(c) for c in row if c >= 0))
-            for g, row in zip(goal, commands, strict=True)]  # fmt: skip
-
-
 @cached_by_identity
 def _task_sampler(world):
     """Jitted `keys [N] -> Task [N]`: a uniform goal, then `sample_task`, as the
@@ -181,13 +173,19 @@ def _task_sampler(world):
 def generated_tasks(world, n: int, seed: int, exclude=()) -> cem.TaskStarts:
     """`n` task instances drawn afresh as the demonstrations' generator draws them (not
     from any split), from the empty inventory, none of them an instance of a task in
-    `exclude` (`Task`s or `TaskStarts`: same goal and the same set of commands).  Drawn
-    in chunks of `max(n, 256)` on `fold_in(key(seed), chunk)`; the first `n` kept, in draw
-    order, so the set depends on `seed` and `exclude` alone.  A drawn instance may repeat
+    `exclude` (`Task`s or `TaskStarts`: the same `demos.instance_rows`, goal and command
+    set, as the split tells instances apart).  Drawn in chunks of `max(n, 256)` on
+    `fold_in(key(seed), chunk)`; the first `n` kept, in draw order, so the set depends on
+    `seed` and `exclude` alone.  A drawn instance may repeat
     (a goal without distractors has one instance), as tasks do in the train split."""
     if n < 1:
         raise ValueError(f"generated_tasks needs n >= 1, got {n}")
-    excluded = {key for t in exclude for key in instance_keys(t.goal, t.commands)}
+    width = world.max_commands
+
+    def rows(task):  # one hashable row per instance
+        return [row.tobytes() for row in instance_rows(task.goal, task.commands, width)]
+
+    excluded = {row for t in exclude for row in rows(t)}
     draw, base = _task_sampler(world), jax.random.key(seed)
     size, goals, commands, kept, chunk = max(n, 256), [], [], 0, 0
     while kept < n:
@@ -196,8 +194,7 @@ def generated_tasks(world, n: int, seed: int, exclude=()) -> cem.TaskStarts:
                              "does `exclude` hold every instance the generator draws?")  # fmt: skip
         task = draw(jax.random.split(jax.random.fold_in(base, chunk), size))
         chunk += 1
-        keys_drawn = instance_keys(task.goal, task.commands)
-        fresh = np.flatnonzero([key not in excluded for key in keys_drawn])[: n - kept]
+        fresh = np.flatnonzero([row not in excluded for row in rows(task)])[: n - kept]
         goals.append(np.asarray(task.goal)[fresh])
         commands.append(np.asarray(task.commands)[fresh])
         kept += fresh.size
