@@ -29,6 +29,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 
+from scope_jax.data.demos import instance_rows
 from scope_jax.planning.planner import rollout_plan
 
 # (low, high) plan lengths, high None: unbounded.
@@ -320,11 +321,10 @@ def set_report(trace, plan_length=None) -> dict:
 
 
 def instance_keys(goals, commands) -> list[tuple]:
-    """Per game its task instance: the goal and the set of its commands (slot order and
-    padding ignored), as `data.demos.split_by_task` groups trajectories."""
-    commands = np.asarray(commands)
-    return [(int(g), tuple(sorted(int(c) for c in row if c >= 0)))
-            for g, row in zip(np.asarray(goals).reshape(-1), commands, strict=True)]  # fmt: skip
+    """Per game its task instance, `(goal, commands...)`: the row `data.demos.
+    instance_rows` gives it, as `data.demos.split_by_task` groups trajectories (slot order
+    and padding ignored)."""
+    return [tuple(int(v) for v in row) for row in instance_rows(goals, commands)]
 
 
 def goal_coverage(success, goals, commands, train_goals) -> dict:
