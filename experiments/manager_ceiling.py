@@ -4,8 +4,9 @@ game's own demonstration subgoals, beside the greedy manager.
     python experiments/manager_ceiling.py --run runs/cpu-llm-seed0
 
 Why: manager RL can only raise held-out success as far as a better manager would take it
-with the same employee. The imitation manager's targets are the LLM subgoals (`f_dc`) of
-each game's demonstration, so the *demonstration-subgoal oracle* is the manager the
+with the same employee. The imitation manager's targets are the subgoals of the run's
+decomposition in each game's demonstration (the LLM's `f_dc` in an llm run, the inventory
+after each craft in a hand run), so the *demonstration-subgoal oracle* is the manager the
 imitation aims at, made perfect: at every proposal it names the game's own demonstration
 subgoal after the last one the inventory satisfies (the first when none is, the goal after
 the last), and the same employee, steps and retry rule play it out in the true env. Per
@@ -88,10 +89,11 @@ def main(argv=None) -> int:
     # The same agent with the manager CEM's start, the imitation manager.
     imitation_agent = after.agent.replace(manager=stage_outputs(run, "manager"))
     seed = run.identity["seed"]
-    if budget.decomposition != "llm":
-        raise SystemExit(f"the run's decomposition is {budget.decomposition!r}: the oracle "
-                         "reads the demonstrations' llm subgoals, which only an llm run's "
-                         "manager imitates")  # fmt: skip
+    # The oracle names the subgoals the run's manager imitates: its own decomposition's.
+    decomposition = budget.decomposition
+    if decomposition not in run.dataset["train"].subgoals:
+        raise SystemExit(f"the run's dataset holds no {decomposition!r} subgoals (it has "
+                         f"{', '.join(run.dataset['train'].subgoals)})")  # fmt: skip
 
     def split_set(split, n, split_seed):
         """`split_tasks`'s subset, as whole tasks with their positions in the split."""
@@ -115,7 +117,8 @@ def main(argv=None) -> int:
     for set_name, (split, index, tasks) in sets.items():
         task = as_task(tasks)
         lengths = plan_lengths(world, task)
-        sequences = demonstration_sequences(run.dataset[split], index, world.n_items)
+        sequences = demonstration_sequences(run.dataset[split], index, world.n_items,
+                                            decomposition)  # fmt: skip
         n = sequences[2]
         measured = {
             "greedy_after_cem": hierarchical_success(
@@ -161,6 +164,7 @@ def main(argv=None) -> int:
 
     meta = common.provenance(argv, started, began)
     data = {**meta, "run": run.identity, "folder": args.run, "games": args.games,
+            "decomposition": decomposition,
             "acting": options, "subgoal_budget": budget.subgoal_budget,
             "rollout_steps": budget.rollout_steps, "rows": rows}  # fmt: skip
     stem = f"manager_ceiling_{run.identity['preset']}_seed{seed}" + (
@@ -186,8 +190,8 @@ def table(data: dict) -> str:
         f"The run `{data['folder']}`'s employee (after its CEM) in the true env, "
         f"{data['subgoal_budget']} subgoals x {data['rollout_steps']} steps, guided by each "
         "manager below; the oracle names, at every proposal, the game's own demonstration "
-        "subgoal (llm, the imitation manager's targets) after the last one the inventory "
-        "satisfies. "
+        f"subgoal ({data.get('decomposition', 'llm')}, the imitation manager's targets) after "
+        "the last one the inventory satisfies. "
         "Manager's loss: the oracle solves it, the greedy manager does not; employee's "
         "loss: the oracle fails too.",
         "",
