@@ -2,6 +2,7 @@
 first, with and without the action mask.
 
     python experiments/ppo_flat.py --preset cpu        # <= 30 min on 2 CPU cores
+    python experiments/ppo_flat.py --preset quick      # the same training, quick splits
 
 Each variant is one program: `jax.vmap(PPO.train)` over three seeds. Training draws
 tasks from the reference's `reset(seed=s)` tasks for seeds 10_000.. (the goals in turn,
@@ -12,11 +13,18 @@ test split and on ADaPT's 200 games; success, mean env steps and invalid-action 
 in Table 1, success split by the planner's plan length, and two floors over the same
 discrete actions (a uniform choice among all K, and among the mask's allowed ones).
 
-Seed k's agent is scored on seed k's test split: the cpu pipeline run's
-(`<root>/cpu/seed<k>/llm/data`, the games Table 1's seed-k rows are scored on) when that
-dataset exists; otherwise `--test-games` reference tasks for seeds 1_000_000.. (sampled
-the way the pipeline's generator samples its task instances). The JSON's `test_source`
-says, per seed, which it was; Table 1 takes a seed's test cell only from its own split.
+Seed k's agent is scored on seed k's test split: the pipeline run's of the same preset
+(`<root>/<preset>/seed<k>/llm/data`, the games Table 1's seed-k rows are scored on) when
+that dataset exists, as many games as that preset's evaluation plays (`--test-games`
+overrides); otherwise as many reference tasks for seeds 1_000_000..
+(sampled the way the pipeline's generator samples its task instances). The JSON's
+`test_source` says, per seed, which it was; Table 1 takes a seed's test cell only from
+its own split.
+
+The `quick` preset trains PPO exactly as `cpu` does (the training is about 10 min for
+both variants and three seeds, which a quick session affords; a shorter one would only
+weaken the row) and differs in where it is scored: the quick pipeline's test splits, so
+that Table 1 at the quick preset has the flat PPO rows beside its own.
 
 The mask: rejax's PPO has no action-mask input, so the masked variant uses the env's
 `mask_in_obs` (the mask is the observation's tail) and a `DiscretePolicy` subclass that
@@ -68,6 +76,7 @@ PRESETS = {  # total_timesteps per seed and the PPO settings that differ from re
         num_minibatches=8,
     ),
 }
+PRESETS["quick"] = dict(PRESETS["cpu"])  # same training; scored on the quick splits
 SEEDS = (0, 1, 2)
 BUDGET = 80  # Table 1's step budget: subgoal_budget (10) x rollout_steps (8)
 PLAN_BINS = ((1, 4), (5, 8), (9, 16), (17, BUDGET))  # planner steps, inclusive
@@ -185,15 +194,16 @@ def summary(solved, steps, invalid, plan_length) -> dict:
     }
 
 
-def held_out_source(root: str, seed: int) -> dict:
-    """Where seed `seed`'s test games come from: `{"kind": "pipeline", "seed", "data"}` (that
-    seed's cpu pipeline dataset) or `{"kind": "reference", "seed", "data"}` (no such dataset:
-    reference tasks)."""
+def held_out_source(root: str, seed: int, preset: str = "cpu") -> dict:
+    """Where seed `seed`'s test games come from: `{"kind": "pipeline", "seed", "data",
+    "preset"}` (that seed's pipeline dataset of `preset`) or `{"kind": "reference", ...}` (no
+    such dataset: reference tasks)."""
     data = os.path.abspath(
-        os.path.join(common.run_folder(root, "cpu", seed, common.BASE_VARIANT), "data")
+        os.path.join(common.run_folder(root, preset, seed, common.BASE_VARIANT), "data")
     )
     found = os.path.exists(os.path.join(data, "manifest.json"))
-    return {"kind": "pipeline" if found else "reference", "seed": seed, "data": data}
+    return {"kind": "pipeline" if found else "reference", "seed": seed, "data": data,
+            "preset": preset}  # fmt: skip
 
 
 def source_text(source) -> str:
@@ -203,14 +213,14 @@ def source_text(source) -> str:
     parts = []
     for seed, s in sorted(source.items(), key=lambda kv: int(kv[0])):
         if s["kind"] == "pipeline":
-            what = f"its cpu pipeline test split ({s['data']})"
+            what = f"its {s.get('preset', 'cpu')} pipeline test split ({s['data']})"
         else:
             what = f"reference tasks for seeds 1000000.. (no dataset at {s['data']})"
         parts.append(f"seed {seed}: {what}")
     return "; ".join(parts)
 
 
-def eval_sets(env, root: str, test_games: int):
+def eval_sets(env, root: str, test_games: int, preset: str = "cpu"):
     """({seed: {name: (pool, planner plan lengths)}}, {seed: test source}): each seed's own
     test split (see `held_out_source`) and ADaPT's 200 games (the same for every seed)."""
     import jax
@@ -230,7 +240,7 @@ def eval_sets(env, root: str, test_games: int):
     shared = {"adapt": prepared(load_games(adapt, book, world)[0])} if adapt else {}
     sets, sources = {}, {}
     for seed in SEEDS:
-        source = held_out_source(root, seed)
+        source = held_out_source(root, seed, preset)
         if source["kind"] == "pipeline":
             from scope_jax.data.storage import load_dataset
             from scope_jax.pipeline.evaluation import test_games as evaluation_test_games
@@ -404,7 +414,9 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--preset", default="cpu", choices=tuple(PRESETS))
     parser.add_argument("--root", default=common.DEFAULT_ROOT, help="where pipeline runs live")
-    parser.add_argument("--test-games", type=int, default=1000)
+    parser.add_argument("--test-games", type=int, default=None,
+                        help="test games per seed (default: the pipeline preset's own "
+                             "evaluation count, the games Table 1 scores on)")  # fmt: skip
     parser.add_argument("--train-tasks", type=int, default=4096)
     parser.add_argument("--results", default=common.RESULTS)
     args = parser.parse_args(argv)
@@ -414,6 +426,12 @@ def main(argv=None) -> int:
     from scope_jax.gymnax import TextCraft, make_params
 
     settings = PRESETS[args.preset]
+    if args.test_games is None:
+        from scope_jax.presets import get_preset
+
+        args.test_games = get_preset(args.preset).budget.evaluation.test_games
+    if args.test_games < 1:
+        parser.error("--test-games must be >= 1")
     first_seed = 10_000
     # The task pool (and its get actions) does not depend on the variant: built once.
     params = make_params(
@@ -423,7 +441,7 @@ def main(argv=None) -> int:
     for variant in VARIANTS:
         env, algo, ts, curve, timing = train_variant(variant, settings, params)
         if sets is None:
-            sets, source = eval_sets(env, args.root, args.test_games)
+            sets, source = eval_sets(env, args.root, args.test_games, args.preset)
         # The pools are arguments, not constants: XLA would constant-fold them.
         params_all = (ts.actor_ts.params, ts.obs_rms_state)
         per_seed, per_seed_sampled = {}, {}

@@ -149,6 +149,19 @@ def ppo_rows(results: str, preset: str, seed: int, root: str) -> dict:
     return rows
 
 
+def unequal_test_games(ppo: dict, rows: dict) -> int | None:
+    """Drops (in place) the test cell of `ppo`'s rows where they played another number of
+    test games than the table's random row, and returns that number (None: none differ).
+    The same split and seed select the games in the same order, so a different count is
+    a different set of games."""
+    want = rows.get("random", {}).get("test", {}).get("games")
+    found = None
+    for row in ppo.values():
+        if want is not None and "test" in row and row["test"]["games"] != want:
+            found = row.pop("test")["games"]
+    return found
+
+
 def ppo_scored_on_own_split(source, root: str, preset: str, seed: int) -> bool:
     """Whether `ppo_flat.py`'s `test_source` says seed `seed` was scored on the test split
     of `root`'s seed-`seed` dataset."""
@@ -435,6 +448,11 @@ def main(argv=None) -> int:
             print(f"seed {seed}: no finished {', '.join(lacking)} run: its rows left out",
                   file=sys.stderr)  # fmt: skip
         ppo = ppo_rows(args.results, args.preset, seed, args.root)
+        unequal = unequal_test_games(ppo, found.rows)
+        if unequal:
+            print(f"seed {seed}: the PPO rows' test cell left out: they played {unequal} "
+                  "test games where the rows beside them played "
+                  f"{found.rows['random']['test']['games']}", file=sys.stderr)  # fmt: skip
         per_seed[seed] = found.rows | ppo
         made |= found.made_by
         if ppo:

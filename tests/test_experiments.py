@@ -696,11 +696,34 @@ def test_ppo_flat_says_per_seed_where_its_test_games_come_from(tmp_path):
     os.makedirs(data)
     (data / "manifest.json").write_text("{}")
     assert ppo_flat.held_out_source(str(tmp_path), 1) == {"kind": "pipeline", "seed": 1,
-                                                           "data": str(data)}  # fmt: skip
+                                                           "data": str(data),
+                                                           "preset": "cpu"}  # fmt: skip
     assert ppo_flat.held_out_source(str(tmp_path), 2)["kind"] == "reference"
     text = ppo_flat.source_text({str(k): ppo_flat.held_out_source(str(tmp_path), k)
                                  for k in (1, 2)})  # fmt: skip
     assert text.startswith(f"seed 1: its cpu pipeline test split ({data}); seed 2: reference")
+    # The quick preset scores on the quick pipeline's split, never on the cpu one's.
+    assert ppo_flat.held_out_source(str(tmp_path), 1, "quick")["kind"] == "reference"
+    quick = tmp_path / "quick" / "seed1" / "llm" / "data"
+    os.makedirs(quick)
+    (quick / "manifest.json").write_text("{}")
+    source = ppo_flat.held_out_source(str(tmp_path), 1, "quick")
+    assert source == {"kind": "pipeline", "seed": 1, "data": str(quick), "preset": "quick"}
+    assert ppo_flat.source_text({"1": source}).startswith("seed 1: its quick pipeline test")
+    assert ppo_flat.PRESETS["quick"] == ppo_flat.PRESETS["cpu"]  # the same training
+
+
+def test_table1_drops_a_ppo_test_cell_played_on_another_number_of_games():
+    rows = {"random": {"test": {"games": 100, "success": 0.2}}}
+    ppo = {
+        "ppo": {"test": {"games": 1000, "success": 0.1}, "adapt": {"games": 200}},
+        "ppo-masked": {"test": {"games": 1000, "success": 0.3}, "adapt": {"games": 200}},
+    }
+    assert table1.unequal_test_games(ppo, rows) == 1000
+    assert all("test" not in r and r["adapt"] == {"games": 200} for r in ppo.values())
+    same = {"ppo": {"test": {"games": 100, "success": 0.1}}}
+    assert table1.unequal_test_games(same, rows) is None
+    assert same["ppo"]["test"]["games"] == 100
 
 
 def test_ppo_flat_table_gives_the_sample_std_and_none_for_one_seed():
