@@ -158,3 +158,17 @@ def test_trace_prints_the_game_as_the_appendix(finished, capsys):
     assert text.startswith("Final goal: ") and "Available commands:" in text
     assert "Policy inference:" in text and "Outcome: goal" in text
     assert main(["trace", "--checkpoint", finished, "--game", "99"]) == 2
+
+
+def test_the_results_table_gives_the_ewm_at_the_threshold_the_world_models_use():
+    def stages(ewm):
+        return {"stages": {"ewm": ewm}, "run": {"preset": "quick", "seed": 0, "subgoals": "llm"}}
+
+    raw = {"heldout_recorded": {"accuracy": 0.143, "invalid_recall": 0.987}}
+    calibrated = raw | {"calibrated": {"heldout_recorded": {"accuracy": 0.925,
+                                                            "invalid_recall": 0.0}}}  # fmt: skip
+    line = "EWM at its calibrated threshold"
+    table = R.results_table(stages(calibrated))
+    assert "| EWM accuracy, held-out recorded transitions | 0.143 | - |" in table
+    assert [x for x in table.splitlines() if line in x][0].endswith("| 0.925 / 0.000 | - |")
+    assert line not in R.results_table(stages(raw))  # no calibration: no such line

@@ -347,6 +347,13 @@ def results_table(summary: dict, timings: dict | None = None) -> str:
         f"| EWM accuracy, held-out recorded transitions | "
         f"{_fmt(nested_get(st, 'ewm', 'heldout_recorded', 'accuracy'))} | - |",
     ]
+    calibrated = nested_get(st, "ewm", "calibrated", "heldout_recorded")
+    if calibrated:  # the threshold the world models use, where the EWM stage calibrated one
+        lines.append(
+            "| EWM at its calibrated threshold (the one the world models use), held-out "
+            "recorded transitions: accuracy / invalid recall | "
+            f"{_fmt(calibrated.get('accuracy'))} / {_fmt(calibrated.get('invalid_recall'))} | - |"
+        )
     for name, figures in (("test split", test), ("ADaPT 200", adapt)):
         random = figures.get("random_agent") or {}
         report = figures.get("report") or {}
