@@ -469,11 +469,14 @@ def claim_text(result: dict | None, missing: str = "no per-game outcomes: not te
             f"{result['verdict']}")  # fmt: skip
 
 
-def play_sets(run, employees: dict, test_games: int) -> dict:
+def play_sets(run, employees: dict, test_games: int, role: str = "employee") -> dict:
     """Each employee ({name: params}) under `run`'s manager, as the evaluation stage plays
     it (its key and acting options), on ADaPT's 200 games and, with `test_games` > 0, on
     the first `test_games` of the run's test games: {set: {name: figures}}, each with its
-    success by planner-plan length."""
+    success by planner-plan length. `role="manager"`: the params are managers, each over
+    `run`'s employee."""
+    if role not in ("employee", "manager"):
+        raise ValueError(f"role must be 'employee' or 'manager', got {role!r}")
     import jax
 
     from scope_jax import keys
@@ -506,7 +509,7 @@ def play_sets(run, employees: dict, test_games: int) -> dict:
         out[set_name] = {}
         for name, params in employees.items():
             summary, trace = evaluate_games(
-                models, run.agent.replace(employee=params), world, tokenizer.tables, task,
+                models, run.agent.replace(**{role: params}), world, tokenizer.tables, task,
                 key, budget.subgoal_budget, budget.rollout_steps, single_games=0,
                 decomposition=budget.decomposition, **acting(budget),
             )  # fmt: skip

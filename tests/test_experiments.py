@@ -1713,10 +1713,11 @@ def test_employee_replays_take_the_runs_own_evaluation_key(monkeypatch):
     from scope_jax import keys
     from scope_jax.presets import get_preset
 
-    seen = []
+    seen, roles = [], []
 
     def fake_evaluate(models, agent, world, tables, task, key, *args, **kwargs):
         seen.append((agent.employee, np.asarray(jax.random.key_data(key))))
+        roles.append((agent.employee, getattr(agent, "manager", None)))
         n = task.goal.shape[0]
         summary = {"success": 0.0, "subgoal_success": 0.0, "invalid_action_rate": 0.0}
         return summary, types.SimpleNamespace(success=jnp.zeros(n, bool))
@@ -1755,6 +1756,11 @@ def test_employee_replays_take_the_runs_own_evaluation_key(monkeypatch):
     assert [employee for employee, _ in seen] == ["A", "B", "C"]
     assert all((key == expected).all() for _, key in seen)
     assert not (expected == seed0).all()
+    # Managers in turn over the run's own employee.
+    played = common.play_sets(run, {"m": "M"}, 0, role="manager")
+    assert roles[-1] == ("own", "M") and set(played["adapt"]) == {"m"}
+    with pytest.raises(ValueError, match="role"):
+        common.play_sets(run, {"m": "M"}, 0, role="ewm")
 
 
 def _employee_rl_file(path, seed, imitation, cem, repeats=True, commit="a" * 40):
@@ -1806,3 +1812,37 @@ def test_employee_cem_seeds_pools_the_sign_test_and_refuses_untrusted_rows(tmp_p
     assert "refusing to combine runs" in capsys.readouterr().err
     assert employee_cem_seeds.main([a, d, "--results", str(results),
                                     "--allow-mixed-commits"]) == 0  # fmt: skip
+
+
+def test_manager_budget_links_what_the_manager_needs_and_tests_against_the_imitation(tmp_path):
+    import manager_budget
+
+    run = tmp_path / "run"
+    for part in ("data", "autoencoder", "latents", "ewm", "employee", "manager", "manager_cem"):
+        (run / part).mkdir(parents=True)
+    (run / "run.json").write_text('{"preset": "smoke"}')
+    out = manager_budget.manager_folder(str(run), 500)
+    assert out == str(run) + "-mgr500"
+    assert sorted(os.listdir(out)) == ["autoencoder", "data", "latents", "run.json"]
+
+    def played(solved):
+        split = {"3-4": {"games": len(solved), "success": solved.count("1") / len(solved)}}
+        return {"games": len(solved), "success": solved.count("1") / len(solved),
+                "invalid_action_rate": 0.5, "solved": solved,
+                "success_by_plan_length": split}  # fmt: skip
+
+    imitation, bigger = manager_budget.IMITATION, "imitation, 500 examples"
+    fit = {"heldout_proposals": {"exact_match": 0.75, "token_accuracy": 0.9}}
+    managers = {imitation: (100, None, {"heldout_proposals": {"exact_match": 0.5,
+                                                              "token_accuracy": 0.8}}),
+                bigger: (500, None, fit)}  # fmt: skip
+    rows = manager_budget.rows_of(managers, {"test": {imitation: played("0011"),
+                                                      bigger: played("1110")}})  # fmt: skip
+    assert "sign_test" not in rows[imitation]["sets"]["test"]
+    test = rows[bigger]["sets"]["test"]["sign_test"]
+    assert (test["wins"], test["losses"]) == (2, 1)  # games 0, 1 won; game 3 lost
+    assert rows[bigger]["heldout_exact_match"] == 0.75 and rows[bigger]["examples"] == 500
+    data = {"command": "c", "machine": "m", "wall_s": 1.0, "folder": "run",
+            "run": {"subgoals": "hand"}, "rows": rows}  # fmt: skip
+    text = manager_budget.table(data)
+    assert f"| {bigger} | 500 | 0.750 / 0.900 | test (4) | 0.750 | 3-4: 0.750 | 2 / 1, 1 |" in text
