@@ -44,8 +44,13 @@ ROWS = (  # (key, label, paper success)
     ("random", "random agent (floor)", None),
     ("ppo", "flat PPO (rejax), no action mask, greedy", None),
     ("ppo-masked", "flat PPO (rejax), with the action mask, greedy", None),
+    ("ppo-masked-sampled", "flat PPO (rejax), with the action mask, sampled actions", None),
 )
-PPO_VARIANTS = {"ppo": "plain", "ppo-masked": "masked"}  # row -> experiments/ppo_flat.py's
+# row -> (experiments/ppo_flat.py's variant, its per-seed figures: greedy or sampled). The
+# masked policy's sampled actions are PPO's best form in ppo_flat's own results (its argmax
+# solves far fewer games), so that row is the one to compare with.
+PPO_VARIANTS = {"ppo": ("plain", "per_seed"), "ppo-masked": ("masked", "per_seed"),
+                "ppo-masked-sampled": ("masked", "per_seed_sampled")}  # fmt: skip
 TRAINED = ("llm", "hand", "flat")
 ADAPT_ROWS = (("ADaPT GPT-3.5", 0.52), ("ADaPT GPT-4o", 0.58), ("ADaPT Mistral Small 3", 0.58),
               ("ADaPT GPT-4o mini", 0.43))  # fmt: skip
@@ -141,8 +146,8 @@ def ppo_rows(results: str, preset: str, seed: int, root: str) -> dict:
     with open(path) as fp:
         data = json.load(fp)
     variants = data["variants"]
-    rows = {row: dict(variants[v]["per_seed"][str(seed)]) for row, v in PPO_VARIANTS.items()
-            if str(seed) in variants.get(v, {}).get("per_seed", {})}  # fmt: skip
+    rows = {row: dict(variants[v][form][str(seed)]) for row, (v, form) in PPO_VARIANTS.items()
+            if str(seed) in variants.get(v, {}).get(form, {})}  # fmt: skip
     if rows and not ppo_scored_on_own_split(data.get("test_source"), root, preset, seed):
         for row in rows.values():
             row.pop("test", None)

@@ -556,6 +556,7 @@ def test_table1_reads_the_ppo_rows_of_ppo_flat_and_checks_their_commit(tmp_path,
     os.makedirs(results)
     variants = {v: {"per_seed": {"0": _sets(t, a)}} for v, (t, a) in
                 (("plain", (0.01, 0.02)), ("masked", (0.11, 0.12)))}  # fmt: skip
+    variants["masked"]["per_seed_sampled"] = {"0": _sets(0.61, 0.62)}
     ppo = results / "ppo_flat_smoke.json"
     own = {"kind": "pipeline", "seed": 0, "data": str(root / "smoke" / "seed0" / "llm" / "data")}
     ppo.write_text(json.dumps({"variants": variants, "code": CLEAN, "test_source": {"0": own}}))
@@ -564,6 +565,8 @@ def test_table1_reads_the_ppo_rows_of_ppo_flat_and_checks_their_commit(tmp_path,
     assert "| flat PPO (rejax), no action mask, greedy | 0.010 (n=1) | 0.020 (n=1) | - |" in table
     masked = "| flat PPO (rejax), with the action mask, greedy | 0.110 (n=1) | 0.120 (n=1) | - |"
     assert masked in table
+    sampled = "| flat PPO (rejax), with the action mask, sampled actions | 0.610 (n=1) | 0.620"
+    assert sampled in table
     # Scored on another seed's split, or another root's: the test cell is not comparable.
     for other in ({**own, "seed": 1}, {**own, "data": str(tmp_path / "elsewhere")}):
         ppo.write_text(json.dumps({"variants": variants, "code": CLEAN,
