@@ -1042,3 +1042,28 @@ def test_plan_lengths_are_the_planners_and_minus_one_when_unsolved(world, stick)
     expected = int(rollout_plan(world, task, 64).length)
     assert expected >= 3 and plan_lengths(world, batch).tolist() == [expected]
     assert plan_lengths(world, batch, max_steps=1).tolist() == [-1]
+
+
+def test_demonstration_sequences_read_the_decomposition_asked_for():
+    """The ceiling's oracle names the subgoals of the run's own decomposition: a hand run's
+    whole inventories, not the llm rows, and the llm rows by default."""
+    from scope_jax.data.types import SubgoalSet
+    from scope_jax.pipeline.starts import demonstration_sequences
+
+    def subgoal_set(name, n, items, counts):
+        items, counts = np.asarray(items, np.int16), np.asarray(counts, np.int16)
+        return SubgoalSet(name=name, completion="count", n=np.asarray(n, np.int16),
+                          items=items, counts=counts,
+                          boundaries=np.zeros(items.shape[0], np.int16))  # fmt: skip
+
+    # Two trajectories: llm one item a subgoal; hand the whole inventory after each craft.
+    llm = subgoal_set("llm", [1, 2], [[3], [3], [5]], [[4], [4], [1]])
+    hand = subgoal_set("hand", [2, 1], [[3, -1], [3, 5], [2, 5]], [[4, 0], [2, 1], [1, 1]])
+    split = types.SimpleNamespace(subgoals={"llm": llm, "hand": hand})
+    true, seen, n = demonstration_sequences(split, np.array([1, 0]), 8, "hand")
+    assert n.tolist() == [1, 2] and true.shape == (2, 2, 8) and (seen == true).all()
+    assert {i: int(c) for i, c in enumerate(true[0, 0]) if c} == {2: 1, 5: 1}
+    assert {i: int(c) for i, c in enumerate(true[1, 1]) if c} == {3: 2, 5: 1}
+    assert not true[0, 1].any()  # padding past trajectory 1's one subgoal
+    true, _, n = demonstration_sequences(split, np.array([1, 0]), 8)
+    assert n.tolist() == [2, 1] and int(true[0, 1, 5]) == 1 and int(true[1, 0, 3]) == 4
