@@ -170,7 +170,13 @@ PRESETS: dict[str, Preset] = {
                     iterations=3,
                     starts=4096,
                 ),
-                manager=ManagerBudget(examples=8_000),
+                # Every train row for the manager too (~20.7K llm, ~35K hand at these data
+                # sizes). At 8,000 the imitation manager was under-trained: held-out
+                # proposal exact match 0.76 (llm) and 0.44 (hand, whole inventories),
+                # and the same runs' managers retrained on every row lift seed 0 on
+                # ADaPT from 0.360 to 0.450 (llm) and 0.190 to 0.425 (hand), paired sign
+                # tests p 1e-4 and 2e-13 (experiments/results/manager_budget_quick_*.md).
+                manager=ManagerBudget(examples=10**9),
                 manager_cem=ManagerCEMBudget(
                     cem=manager_cem(),
                     iterations=3,
