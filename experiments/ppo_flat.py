@@ -21,9 +21,9 @@ overrides); otherwise as many reference tasks for seeds 1_000_000..
 `test_source` says, per seed, which it was; Table 1 takes a seed's test cell only from
 its own split.
 
-The `quick` preset trains PPO exactly as `cpu` does (the training is about 10 min for
-both variants and three seeds, which a quick session affords; a shorter one would only
-weaken the row) and differs in where it is scored: the quick pipeline's test splits, so
+The `quick` preset trains PPO exactly as `cpu` does (the whole script took 5 to 11 min
+here for both variants and three seeds, which a quick session affords; a shorter training
+would only weaken the row) and differs in where it is scored: the quick pipeline's test splits, so
 that Table 1 at the quick preset has the flat PPO rows beside its own.
 
 The mask: rejax's PPO has no action-mask input, so the masked variant uses the env's
