@@ -137,7 +137,7 @@ PRESETS: dict[str, Preset] = {
         ),
         Preset(
             "quick",
-            "the README's first command: the whole pipeline, 8-14 min on 2 CPU cores",
+            "the README's first command: the whole pipeline, 9-11 min on 2 CPU cores",
             DataSizes(8_000, 1_000, 1_000, DemoConfig(n_trajectories=8192)),
             # The cpu preset's widths, fewer examples and iterations. Seed 0, ADaPT / test
             # split (experiments/results/): at the quick widths (half of these) the agent
@@ -150,7 +150,7 @@ PRESETS: dict[str, Preset] = {
             # bccabd6.md; seeds 0-2 on ADaPT 0.303 +- 0.024, seeds_quick_llm_bccabd6.md).
             # With every train Φ row for the employee (below) seeds 0-2 reach 0.365 on
             # ADaPT, +0.062 paired over their 600 games (p 0.0002;
-            # compare_quick_employee_all_rows_adapt.md; seeds_quick_llm.md). Every train Φ
+            # compare_quick_employee_all_rows_adapt.md; seeds_quick_llm_18a101d.md). Every train Φ
             # row, 2x the EWM's examples, 5 CEM iterations each and 200 test games gave
             # 0.420 / 0.305 in 16.5 min before the split change (quick_tuning_seed0.md,
             # candidate A). Most of the two CEM
