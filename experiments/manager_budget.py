@@ -5,8 +5,8 @@
 The manager's twin of `employee_budget.py`. Why: at the quick preset the hand-engineered
 row loses to its own employee under fixed hand sequences, and `manager_ceiling.py` puts
 the loss on the manager; its imitation reaches a lower held-out exact match on the hand
-subgoals (whole inventories) than on the LLM's (one item each) with the same 8,000
-examples. Is the manager's imitation budget the cause?
+subgoals (whole inventories) than on the LLM's (short ones) with the same 8,000 examples.
+Is the manager's imitation budget the cause?
 
 For a finished run (`--run`), each `--examples N` trains the imitation manager on N
 examples in a folder `<run>-mgr<N>` (its data, autoencoder and latents are links to the
@@ -32,7 +32,6 @@ import common
 
 LINKED = ("data", "autoencoder", "latents")
 IMITATION = "imitation (the run's)"
-SETS = ("test", "adapt")
 
 
 def manager_folder(run: str, examples: int) -> str:
@@ -109,10 +108,11 @@ def main(argv=None) -> int:
     budget, seed = run.budget, run.identity["seed"]
     imitation = run_stages(run.config, run.dataset, run.folder, seed, budget, ("manager",),
                            progress=False)["manager"]  # fmt: skip
+    own = imitation.metrics.get("train_examples", budget.manager.examples)
     managers = {
-        IMITATION: (budget.manager.examples, imitation.outputs, imitation.metrics),
+        IMITATION: (own, imitation.outputs, imitation.metrics),
         "after CEM (the run's)": (
-            budget.manager.examples,
+            own,
             stage_outputs(run, "manager_cem"),
             None,
         ),  # fmt: skip
@@ -122,7 +122,8 @@ def main(argv=None) -> int:
                                                                           examples=n))  # fmt: skip
         done = run_stages(run.config, run.dataset, manager_folder(args.run, n), seed, changed,
                           ("manager",), progress=True)["manager"]  # fmt: skip
-        # The split may hold fewer examples than asked for: the stage uses them all.
+        # The split may hold fewer examples than asked for: the stage uses them all (two
+        # such N train the same manager, and the row is named by the rows it used).
         used = done.metrics.get("train_examples", n)
         managers[f"imitation, {used} examples"] = (used, done.outputs, done.metrics)
     played = common.play_sets(run, {name: params for name, (_, params, _) in managers.items()},
