@@ -249,12 +249,12 @@ def test_generated_manager_starts_are_fresh_draws_without_the_excluded_instances
     """`starts.generated_tasks` (`ManagerCEMBudget.starts="generated"`, not the paper's):
     the generator's own draws in order, from the empty inventory, the same for the same
     seed, and an excluded instance (goal and command *set*, in any order) never among them."""
-    from scope_jax.data.demos import instance_rows
     from scope_jax.env.tasks import sample_task
+    from scope_jax.evaluation.reports import instance_keys as keys_of
     from scope_jax.pipeline.starts import generated_tasks
 
     def instance_keys(goal, commands):
-        return [tuple(r) for r in instance_rows(goal, commands, world.max_commands)]
+        return keys_of(goal, commands, world.max_commands)
 
     plain = generated_tasks(world, 40, 3)
     draws = jax.vmap(lambda k: sample_task(k, world))(

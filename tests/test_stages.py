@@ -304,7 +304,7 @@ def test_generated_manager_starts_leave_out_every_game_measured(smoke_run, tmp_p
     """`manager_cem.train_starts` with `starts="generated"`: the stage's seeded draws with
     the held-out splits' instances (and the ADaPT file's, when the budget names one) left
     out, from the empty inventory."""
-    from scope_jax.data.demos import instance_rows
+    from scope_jax.evaluation.reports import instance_keys as keys_of
     from scope_jax.pipeline import manager_cem
     from scope_jax.pipeline.starts import generated_tasks
     from scope_jax.pipeline.trained import stage_inputs
@@ -314,7 +314,7 @@ def test_generated_manager_starts_leave_out_every_game_measured(smoke_run, tmp_p
     world = default_world()
 
     def instance_keys(goal, commands):
-        return [tuple(r) for r in instance_rows(goal, commands, world.max_commands)]
+        return keys_of(goal, commands, world.max_commands)
 
     part = dataclasses.replace(run.budget.manager_cem, starts="generated")
     with_generated = dataclasses.replace(run.budget, manager_cem=part)

@@ -320,11 +320,12 @@ def set_report(trace, plan_length=None) -> dict:
     return out
 
 
-def instance_keys(goals, commands) -> list[tuple]:
+def instance_keys(goals, commands, width: int | None = None) -> list[tuple]:
     """Per game its task instance, `(goal, commands...)`: the row `data.demos.
     instance_rows` gives it, as `data.demos.split_by_task` groups trajectories (slot order
-    and padding ignored)."""
-    return [tuple(int(v) for v in row) for row in instance_rows(goals, commands)]
+    and padding ignored). `width`: pad to it, so that keys of command tables of other
+    widths compare (default: the table's own)."""
+    return [tuple(int(v) for v in row) for row in instance_rows(goals, commands, width)]
 
 
 def goal_coverage(success, goals, commands, train_goals) -> dict:
