@@ -188,6 +188,9 @@ def summary(solved, steps, invalid, plan_length) -> dict:
     return {
         "games": int(solved.size),
         "success": float(solved.mean()),
+        # Per game, in the set's order, as `pipeline.starts.solved_string` writes them: Table
+        # 1 pairs these with its other rows' outcomes on the same games.
+        "solved": "".join("1" if s else "0" for s in solved.reshape(-1)),
         "mean_env_steps": float(steps.mean()),
         "invalid_action_rate": float(invalid.sum() / max(steps.sum(), 1)),
         "by_plan_length": split,
@@ -221,8 +224,11 @@ def source_text(source) -> str:
 
 
 def eval_sets(env, root: str, test_games: int, preset: str = "cpu"):
-    """({seed: {name: (pool, planner plan lengths)}}, {seed: test source}): each seed's own
-    test split (see `held_out_source`) and ADaPT's 200 games (the same for every seed)."""
+    """({seed: {name: (pool, planner plan lengths)}}, {seed: test source}, {seed: {name:
+    [game identity]}}): each seed's own test split (see `held_out_source`) and ADaPT's 200
+    games (the same for every seed). A game's identity is what the pipeline's per-game
+    files record of it (the goal's item name on the test split, the file line on ADaPT's),
+    so that Table 1 checks it pairs outcomes on the same games."""
     import jax
 
     from scope_jax.evaluation.games import adapt_path, load_games
@@ -237,8 +243,12 @@ def eval_sets(env, root: str, test_games: int, preset: str = "cpu"):
         return pool_from_tasks(env, tasks), np.asarray(plans(tasks))
 
     adapt = adapt_path("default")
-    shared = {"adapt": prepared(load_games(adapt, book, world)[0])} if adapt else {}
-    sets, sources = {}, {}
+    shared, shared_identity = {}, {}
+    if adapt:
+        tasks, meta, _ = load_games(adapt, book, world)
+        shared["adapt"] = prepared(tasks)
+        shared_identity["adapt"] = [{"line": m["line"]} for m in meta]
+    sets, sources, identity = {}, {}, {}
     for seed in SEEDS:
         source = held_out_source(root, seed, preset)
         if source["kind"] == "pipeline":
@@ -252,7 +262,10 @@ def eval_sets(env, root: str, test_games: int, preset: str = "cpu"):
             test = reference_tasks(world, np.arange(1_000_000, 1_000_000 + test_games))
         sets[seed] = {"test": prepared(test)} | shared
         sources[str(seed)] = source
-    return sets, sources
+        identity[str(seed)] = {
+            "test": [{"goal": book.items[int(g)]} for g in np.asarray(test.goal)]
+        } | shared_identity
+    return sets, sources, identity
 
 
 def evaluate(run, policy_params, sets) -> dict:
@@ -437,11 +450,11 @@ def main(argv=None) -> int:
     params = make_params(
         TextCraft(), n_tasks=args.train_tasks, first_seed=first_seed, max_steps=BUDGET
     )
-    variants, curves, sets, source = {}, {}, None, ""
+    variants, curves, sets, source, identity = {}, {}, None, "", {}
     for variant in VARIANTS:
         env, algo, ts, curve, timing = train_variant(variant, settings, params)
         if sets is None:
-            sets, source = eval_sets(env, args.root, args.test_games, args.preset)
+            sets, source, identity = eval_sets(env, args.root, args.test_games, args.preset)
         # The pools are arguments, not constants: XLA would constant-fold them.
         params_all = (ts.actor_ts.params, ts.obs_rms_state)
         per_seed, per_seed_sampled = {}, {}
@@ -487,6 +500,7 @@ def main(argv=None) -> int:
         "budget": BUDGET,
         "train_seeds": f"{first_seed}..{first_seed + args.train_tasks - 1}",
         "test_source": source,
+        "game_identity": identity,
         "variants": variants,
         "floors": floors,
         "curves": curves,

@@ -23,6 +23,7 @@ experiments/results/table1_<preset>.{json,md}.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -58,8 +59,12 @@ SETS = ("test", "adapt")
 # The paper's ordering, hand-engineered >= LLM > non-hierarchical > without manager RL,
 # as pairwise claims (higher row, lower row, strict).
 PAPER_ORDER = (("hand", "llm", False), ("llm", "flat", True), ("flat", "no-manager-rl", True))
+# Ours, beyond the paper's: SCOPE against the flat baseline a JAX RL user tries first, PPO
+# over the discrete actions in its best form (masked, sampled), on the same games.
+BEYOND_PAPER = (("llm", "ppo-masked-sampled", True),)
 LABELS = {"llm": "LLM", "hand": "hand", "flat": "non-hierarchical",
-          "no-manager-rl": "without manager RL"}  # fmt: skip
+          "no-manager-rl": "without manager RL",
+          "ppo-masked-sampled": "flat PPO (masked, sampled)"}  # fmt: skip
 BASELINE_FILE = "baseline_rows.json"
 BASELINE_META = ("seconds", "provenance")  # its keys that are no row
 
@@ -152,6 +157,28 @@ def ppo_rows(results: str, preset: str, seed: int, root: str) -> dict:
         for row in rows.values():
             row.pop("test", None)
     return rows
+
+
+def ppo_games(results: str, preset: str, seed: int, ppo: dict) -> dict:
+    """{row: {set: common.Games}}: the per-game outcomes of one seed's PPO rows `ppo` (as
+    `ppo_rows` keeps them), each game's identity from the file's `game_identity` (what
+    `common.check_same_games` compares with the pipeline rows' files); rows written
+    before `ppo_flat.py` kept outcomes have none."""
+    with open(ppo_file(results, preset)) as fp:
+        identity = json.load(fp).get("game_identity", {}).get(str(seed), {})
+    games: dict = {}
+    for row, sets in ppo.items():
+        for name, summary in sets.items():
+            source = f"{ppo_file(results, preset)} ({row}, seed {seed}, {name})"
+            found = common.solved_games(summary.get("solved"), source)
+            if found is None:
+                continue
+            known = identity.get(name)
+            if known is not None and len(known) == found.success.size:
+                found = dataclasses.replace(found, identity=tuple(
+                    {"game": g} | dict(k) for g, k in enumerate(known)))  # fmt: skip
+            games.setdefault(row, {})[name] = found
+    return games
 
 
 def unequal_test_games(ppo: dict, rows: dict) -> int | None:
@@ -292,8 +319,10 @@ def by_plan_length(per_seed: dict[int, dict]) -> dict:
     return out
 
 
-def ordering(table: dict, games: dict[int, dict] | None = None) -> dict:
-    """{set: [claim]}: each pairwise claim of the paper's ordering.
+def ordering(table: dict, games: dict[int, dict] | None = None,
+             claims: tuple = PAPER_ORDER) -> dict:  # fmt: skip
+    """{set: [claim]}: each pairwise claim of `claims` ((higher row, lower row, strict);
+    by default the paper's ordering).
 
     `holds` says whether our means satisfy it (`>=` or `>`); `test` is the paired
     bootstrap over games (`common.paired_bootstrap`) on the per-game outcomes `games`
@@ -302,8 +331,8 @@ def ordering(table: dict, games: dict[int, dict] | None = None) -> dict:
     games = games or {}
     out = {}
     for set_name in SETS:
-        claims = []
-        for higher, lower, strict in PAPER_ORDER:
+        judged = []
+        for higher, lower, strict in claims:
             a, b = table.get(higher, {}).get(set_name), table.get(lower, {}).get(set_name)
             if not a or not b:
                 continue
@@ -316,7 +345,7 @@ def ordering(table: dict, games: dict[int, dict] | None = None) -> dict:
             if not missing:
                 pairs = [(games[s][higher][set_name], games[s][lower][set_name]) for s in seeds]
                 test = common.paired_bootstrap(pairs)
-            claims.append({
+            judged.append({
                 "higher": higher, "lower": lower, "relation": ">" if strict else ">=",
                 "difference": difference,
                 "holds": bool(difference > 0 if strict else difference >= 0),
@@ -324,7 +353,7 @@ def ordering(table: dict, games: dict[int, dict] | None = None) -> dict:
                 "untested": (f"no per-game outcomes: not tested ({', '.join(missing)})"
                              if missing else None),
             })  # fmt: skip
-        out[set_name] = claims
+        out[set_name] = judged
     return out
 
 
@@ -334,10 +363,16 @@ def _mean_over(entry: dict, seeds) -> float:
     return sum(values) / len(values)
 
 
-def _ordering_lines(order: dict, seeds: list[int] | None = None) -> list[str]:
-    lines = ["", "The paper's ordering (hand ≥ LLM > non-hierarchical > without manager RL), "
+PAPER_HEADING = ("The paper's ordering (hand ≥ LLM > non-hierarchical > without manager RL), "
                  "each claim on our means over the seeds both its rows have and by the test "
-                 "below:", ""]  # fmt: skip
+                 "below:")  # fmt: skip
+BEYOND_HEADING = ("Beyond the paper: SCOPE against flat PPO in its best form, on the same "
+                  "games, by the test above:")  # fmt: skip
+
+
+def _ordering_lines(order: dict, seeds: list[int] | None = None,
+                    heading: str = PAPER_HEADING, test_text: bool = True) -> list[str]:  # fmt: skip
+    lines = ["", heading, ""]
     for set_name, claims in order.items():
         lines.append(f"- {set_name}:" + ("" if claims else " not measured"))
         for c in claims:
@@ -349,7 +384,8 @@ def _ordering_lines(order: dict, seeds: list[int] | None = None) -> list[str]:
             lines.append(f"  - {LABELS[c['higher']]} {relation} {LABELS[c['lower']]}: "
                          f"{'holds' if c['holds'] else 'does not hold'} on the means "
                          f"({c['difference']:+.3f}{over}); bootstrap: {test}")  # fmt: skip
-    lines += ["", common.bootstrap_description()]
+    if test_text:
+        lines += ["", common.bootstrap_description()]
     return lines
 
 
@@ -391,7 +427,8 @@ def _seeds_in(cells: dict) -> int:
 
 
 def markdown(table: dict, preset: str, seeds: list[int], meta: dict, order: dict | None = None,
-             split: dict | None = None, runs: dict | None = None) -> str:  # fmt: skip
+             split: dict | None = None, runs: dict | None = None,
+             beyond: dict | None = None) -> str:  # fmt: skip
     lines = [
         f"# Table 1, `{preset}` preset: ultimate success (seeds {', '.join(map(str, seeds))})",
         "",
@@ -408,6 +445,8 @@ def markdown(table: dict, preset: str, seeds: list[int], meta: dict, order: dict
         lines.append(f"| {label} (paper's Table 2) | - | - | {paper} |")
     lines += _split_lines(split or {})
     lines += _ordering_lines(ordering(table) if order is None else order, seeds)
+    if beyond is not None and any(beyond.values()):
+        lines += _ordering_lines(beyond, seeds, BEYOND_HEADING, test_text=False)
     if runs is not None:
         lines += ["", common.commits_line(runs)]
     lines += ["", common.provenance_line(meta)]
@@ -467,7 +506,8 @@ def main(argv=None) -> int:
                 print(f"seed {seed}: the PPO rows' test cell left out: {path} did not score "
                       f"seed {seed} on this table's test split (rerun "
                       "experiments/ppo_flat.py with this --root)", file=sys.stderr)  # fmt: skip
-        games[seed] = found.games
+        games[seed] = found.games | (ppo_games(args.results, args.preset, seed, ppo) if ppo
+                                     else {})  # fmt: skip
     if not per_seed:
         print("no seed has finished runs: nothing to tabulate", file=sys.stderr)
         return 1
@@ -475,6 +515,7 @@ def main(argv=None) -> int:
     try:
         runs = common.check_commits(made, args.allow_mixed_commits)
         order = ordering(table, games)
+        beyond = ordering(table, games, BEYOND_PAPER)
     except common.RefusedError as error:
         print(f"table1: {error}", file=sys.stderr)
         return 2
@@ -484,9 +525,10 @@ def main(argv=None) -> int:
     paper = {k: p for k, _, p in ROWS}
     data = {"preset": args.preset, "seeds": seeds, "table": table,
             "per_seed": _without_solved(per_seed), "paper": paper,
-            "paper_adapt": dict(ADAPT_ROWS), "ordering": order, "by_plan_length": split,
+            "paper_adapt": dict(ADAPT_ROWS), "ordering": order,
+            "ordering_beyond_paper": beyond, "by_plan_length": split,
             **runs, **meta}  # fmt: skip
-    table_md = markdown(table, args.preset, seeds, meta, order, split, runs)
+    table_md = markdown(table, args.preset, seeds, meta, order, split, runs, beyond)
     common.write_results(f"table1_{args.preset}", data, table_md, args.results)
     return 0
 

@@ -581,6 +581,61 @@ def test_table1_reads_the_ppo_rows_of_ppo_flat_and_checks_their_commit(tmp_path,
     assert f"{ppo}: beef (clean tree)" in capsys.readouterr().err
 
 
+def test_table1_tests_scope_against_the_sampled_ppo_row_on_the_same_games(tmp_path, capsys):
+    """The PPO rows' per-game outcomes (`ppo_flat.py`'s `solved`) enter a paired bootstrap
+    against SCOPE's, the games checked by the identity the file records; an ADaPT game
+    whose line differs is refused by name, and a file without outcomes leaves the claim
+    untested (and says so)."""
+    root, results = tmp_path / "runs", tmp_path / "results"
+    _write_seed(root, 0)
+    os.makedirs(results)
+    sampled = _sets(0.61, 0.62)
+    for summary in sampled.values():
+        summary["solved"] = _solved(summary["success"])
+    variants = {
+        "masked": {"per_seed": {"0": _sets(0.11, 0.12)}, "per_seed_sampled": {"0": sampled}}
+    }
+    own = {"kind": "pipeline", "seed": 0, "data": str(root / "smoke" / "seed0" / "llm" / "data")}
+    identity = {
+        "test": [{"goal": f"item {g}"} for g in range(GAMES)],
+        "adapt": [{"line": g + 1} for g in range(GAMES)],
+    }  # as _game_rows' lines
+    ppo = results / "ppo_flat_smoke.json"
+
+    def write(identity, variants=variants):
+        ppo.write_text(json.dumps({"variants": variants, "code": CLEAN, "test_source": {"0": own},
+                                   "game_identity": {"0": identity}}))  # fmt: skip
+
+    write(identity)
+    assert table1.main(_argv(root, results, 0)) == 0
+    table = (results / "table1_smoke.md").read_text()
+    data = json.loads((results / "table1_smoke.json").read_text())
+    beyond = table.split("Beyond the paper")[1]
+    # SCOPE's 40 solved test games are among PPO's 61 (nested): no resample puts SCOPE
+    # ahead, so the claim is contradicted, not merely unmet.
+    line = next(x for x in beyond.split("\n") if x.startswith("  - LLM > flat PPO"))
+    assert line.startswith("  - LLM > flat PPO (masked, sampled): does not hold on the means "
+                           "(-0.210); bootstrap: -0.210, 95% interval [")  # fmt: skip
+    assert line.endswith("p = 1.0000: contradicted")
+    claim = data["ordering_beyond_paper"]["adapt"][0]
+    assert (claim["higher"], claim["lower"]) == ("llm", "ppo-masked-sampled")
+    assert claim["test"]["difference"] == pytest.approx(0.50 - 0.62)
+    assert "solved" not in json.dumps(data["per_seed"])  # the strings stay in the PPO file
+    # One ADaPT game's line differs from the run's: not the same games, refused by name.
+    shifted = {**identity, "adapt": [{"line": g + 2} for g in range(GAMES)]}
+    write(shifted)
+    assert table1.main(_argv(root, results, 0)) == 2
+    err = capsys.readouterr().err
+    assert "not the same games: game 0 is {'line': 1}" in err and "ppo-masked-sampled" in err
+    # A file from before the outcomes were kept: the claim is listed, untested.
+    for summary in sampled.values():
+        del summary["solved"]
+    write(identity)
+    assert table1.main(_argv(root, results, 0)) == 0
+    beyond = (results / "table1_smoke.md").read_text().split("Beyond the paper")[1]
+    assert "no per-game outcomes: not tested (ppo-masked-sampled (seed 0))" in beyond
+
+
 def test_an_archive_of_the_runs_tabulates_as_the_runs_do_and_keeps_only_small_files(
     tmp_path, capsys
 ):
@@ -690,6 +745,7 @@ def test_ppo_flat_scores_each_seed_on_its_own_split_and_a_shared_set_once():
     rows = ppo_flat.evaluate(run, None, sets)
     for k in ppo_flat.SEEDS:  # seed k's split holds k solvable games of 4
         assert rows[str(k)]["test"]["success"] == k / 4
+        assert rows[str(k)]["test"]["solved"] == "1" * k + "0" * (4 - k)  # per game, in order
     assert all(rows[str(k)]["adapt"]["success"] == 0.25 for k in ppo_flat.SEEDS)
     assert len(calls) == len(ppo_flat.SEEDS) + 1  # one run per test split, one for ADaPT
 
