@@ -13,6 +13,8 @@ import sys
 def machine_info() -> dict:
     import jax
 
+    from scope_jax.provenance import usable_cores
+
     cpu = "unknown"
     with contextlib.suppress(OSError), open("/proc/cpuinfo") as fp:
         for line in fp:
@@ -24,6 +26,7 @@ def machine_info() -> dict:
         "python": platform.python_version(),
         "cpu_model": cpu,
         "cores": os.cpu_count(),
+        "cores_usable": usable_cores(),  # a pinned benchmark runs on fewer
         "jax_version": jax.__version__,
         "device": str(jax.devices()[0]),
         "device_kind": jax.devices()[0].device_kind,

@@ -175,13 +175,13 @@ def provenance(argv, started: str, began: float, preset: str | None = None) -> d
     import jax
 
     from scope_jax.presets import get_preset, preset_dict
-    from scope_jax.provenance import cpu_model
+    from scope_jax.provenance import cores_text, cpu_model
 
     return {
         "command": "python " + " ".join(map(shlex.quote, [sys.argv[0], *(argv or sys.argv[1:])])),
         "started": started,
         "wall_s": time.perf_counter() - began,
-        "machine": f"{platform.machine()} ({cpu_model()}), {os.cpu_count()} cores, jax "
+        "machine": f"{platform.machine()} ({cpu_model()}), {cores_text()}, jax "
                    f"{jax.__version__} on {jax.default_backend()}",
         "code": dict(CODE_AT_START),
         "preset_full": None if preset is None else preset_dict(get_preset(preset)),

@@ -70,8 +70,27 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+def usable_cores() -> int:
+    """The cores this process may run on: its CPU affinity (`taskset`), `os.cpu_count()`
+    where the platform has none. XLA's CPU work split follows it, and with it the low bits
+    of every gradient: the same key gives the same numbers for the same number of usable
+    cores, not across numbers (README, "Same key, same numbers")."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # no affinity on this platform
+        return os.cpu_count() or 1
+
+
+def cores_text() -> str:
+    """'2 cores', or '1 of 2 cores usable' for a process pinned to fewer than the machine
+    has: what a result's machine line says, since the count changes the numbers."""
+    usable, total = usable_cores(), os.cpu_count() or 1
+    return f"{total} cores" if usable == total else f"{usable} of {total} cores usable"
+
+
 def provenance() -> dict:
-    """The code version, package versions, Python version and CPU model (no time: results
-    files that must be identical run to run can hold it)."""
+    """The code version, package versions, Python version, CPU model and the cores the
+    process may use (no time: results files that must be identical run to run can hold
+    it)."""
     return {**code_version(), "packages": package_versions(), "python": platform.python_version(),
-            "cpu": cpu_model()}  # fmt: skip
+            "cpu": cpu_model(), "cores_usable": usable_cores()}  # fmt: skip

@@ -15,6 +15,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(__file__)), "exp
 import archive_runs  # noqa: E402
 import common  # noqa: E402
 import compare_runs  # noqa: E402
+import core_count_probe  # noqa: E402
 import figures  # noqa: E402
 import manager_rl  # noqa: E402
 import ppo_flat  # noqa: E402
@@ -146,6 +147,39 @@ def test_a_result_file_leaves_the_code_clean_but_a_source_file_does_not(tmp_path
     assert version()["dirty"] is False
     (tmp_path / "more.py").write_text("y = 2\n")
     assert version()["dirty"] is True
+
+
+def test_a_result_says_how_many_cores_its_process_could_use(monkeypatch):
+    """The same key gives other low bits on another number of usable cores, so a result's
+    machine line names a pinned process's count beside the machine's."""
+    from scope_jax import provenance
+
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0}, raising=False)
+    assert provenance.usable_cores() == 1 and provenance.cores_text() == "1 of 2 cores usable"
+    assert provenance.provenance()["cores_usable"] == 1
+    assert "1 of 2 cores usable, jax" in common.provenance(["--x"], "now", 0.0)["machine"]
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1})
+    assert provenance.cores_text() == "2 cores"
+
+
+def test_the_core_count_probe_calls_a_part_independent_only_when_every_count_agrees(
+    tmp_path, monkeypatch, capsys
+):
+    by_cores = {1: {"forward": "aa", "gradient": "bb"}, 2: {"forward": "aa", "gradient": "cc"}}
+    assert core_count_probe.compare(by_cores) == {"forward": True, "gradient": False}
+    # Its table, from made-up hashes: one row a part, one column a flag set.
+    monkeypatch.setattr(core_count_probe, "FLAG_SETS", ("", "--x=false"))
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1})
+    monkeypatch.setattr(core_count_probe, "run_pinned",
+                        lambda n, flags: by_cores[n] if flags else by_cores[1])  # fmt: skip
+    assert core_count_probe.main(["--results", str(tmp_path)]) == 0
+    table = (tmp_path / "core_count_probe.md").read_text()
+    assert "| gradient | same | differs |" in table and "| forward | same | same |" in table
+    # One usable core has nothing to compare with: refused, saying why.
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0})
+    assert core_count_probe.main(["--results", str(tmp_path)]) == 2
+    assert "it needs two to compare" in capsys.readouterr().err
 
 
 def test_table1_tabulates_finished_seeds_and_checks_the_papers_ordering(tmp_path):

@@ -70,6 +70,8 @@ def test_every_stage_finishes_and_the_run_writes_its_results(finished, capsys):
     assert results["preset"]["name"] == "smoke" and results["preset"]["budget"]["sampled_retry"]
     assert set(results["provenance"]) >= {"commit", "dirty", "packages", "python", "cpu"}
     assert isinstance(results["provenance"]["cpu"], str) and results["provenance"]["cpu"]
+    # The cores the run may use change its low bits: recorded, as the affinity says.
+    assert results["provenance"]["cores_usable"] == len(os.sched_getaffinity(0))
 
 
 def test_rerun_skips_every_stage_and_gives_the_same_results(finished):
