@@ -167,15 +167,15 @@ def load_agent(folder: str, games: int, manager_stage: str = "manager",
 
 def provenance(argv, started: str, began: float, preset: str | None = None) -> dict:
     """What a result file records of its making: the command, the date it started, the wall
-    time, the machine, the commit and tree state of the tabulating code when the script
-    started (`code`, `CODE_AT_START`) and the preset in full (`preset_full`; None for a
-    script whose presets are its own)."""
+    time, the machine, the package versions, the commit and tree state of the tabulating
+    code when the script started (`code`, `CODE_AT_START`) and the preset in full
+    (`preset_full`; None for a script whose presets are its own)."""
     import time
 
     import jax
 
     from scope_jax.presets import get_preset, preset_dict
-    from scope_jax.provenance import cores_text, cpu_model
+    from scope_jax.provenance import cores_text, cpu_model, package_versions
 
     return {
         "command": "python " + " ".join(map(shlex.quote, [sys.argv[0], *(argv or sys.argv[1:])])),
@@ -184,6 +184,8 @@ def provenance(argv, started: str, began: float, preset: str | None = None) -> d
         "machine": f"{platform.machine()} ({cpu_model()}), {cores_text()}, jax "
                    f"{jax.__version__} on {jax.default_backend()}",
         "code": dict(CODE_AT_START),
+        # Training's numbers move with these (None: not installed).
+        "packages": package_versions(),
         "preset_full": None if preset is None else preset_dict(get_preset(preset)),
     }  # fmt: skip
 

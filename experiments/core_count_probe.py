@@ -96,8 +96,8 @@ def markdown(data: dict, meta: dict) -> str:
         lines.append(f"| {part} | " + " | ".join(cells) + " |")
     lines += ["", "The quick preset's autoencoder at its initial parameters on one synthetic "
               "batch (`training.synthetic.benchmark_setup`); each configuration a fresh "
-              "process pinned with `os.sched_setaffinity`.", "", common.provenance_line(meta),
-              "", common.commit_line(meta["code"])]  # fmt: skip
+              "process pinned with `os.sched_setaffinity`.", "",
+              common.provenance_line(meta)]  # fmt: skip
     return "\n".join(lines)
 
 

@@ -151,14 +151,20 @@ def test_a_result_file_leaves_the_code_clean_but_a_source_file_does_not(tmp_path
 
 def test_a_result_says_how_many_cores_its_process_could_use(monkeypatch):
     """The same key gives other low bits on another number of usable cores, so a result's
-    machine line names a pinned process's count beside the machine's."""
+    machine line names a pinned process's count beside the machine's; it records the
+    package versions too."""
     from scope_jax import provenance
 
     monkeypatch.setattr(os, "cpu_count", lambda: 2)
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0}, raising=False)
     assert provenance.usable_cores() == 1 and provenance.cores_text() == "1 of 2 cores usable"
     assert provenance.provenance()["cores_usable"] == 1
-    assert "1 of 2 cores usable, jax" in common.provenance(["--x"], "now", 0.0)["machine"]
+    meta = common.provenance(["--x"], "now", 0.0)
+    assert "1 of 2 cores usable, jax" in meta["machine"]
+    # And the versions its numbers move with, the RL extra's among them.
+    import jax
+
+    assert meta["packages"]["jax"] == jax.__version__ and "rejax" in meta["packages"]
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1})
     assert provenance.cores_text() == "2 cores"
 
