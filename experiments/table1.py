@@ -10,12 +10,15 @@ Rows, each on the generated test split and on ADaPT's 200 games:
   * SCOPE without manager RL: the hand run's employee (after its CEM), guided by the
     hand-engineered subgoal sequence of a validation trajectory with the game's goal;
   * the planner (the ceiling) and a random agent (the floor), same games and budgets;
-  * flat PPO with and without the action mask, greedy (as every row here decodes), read
-    from experiments/ppo_flat.py's result file when it is there (`ppo_flat_<preset>.json`).
+  * flat PPO with and without the action mask, greedy (as every row here decodes), and
+    the masked policy's sampled actions (PPO's best form), read from
+    experiments/ppo_flat.py's result file when it is there (`ppo_flat_<preset>.json`).
 Mean +- sample std over the seeds that finished (n is given per row; no std with one
 seed); beside it, each row's success by the planner's plan length with the random agent's.
 Each pairwise claim of the paper's ordering is judged by a paired bootstrap over games
-(`common.paired_bootstrap`) on the rows' per-game outcomes.  The runs combined must be one
+(`common.paired_bootstrap`) on the rows' per-game outcomes, and so is one claim of ours
+beside it (`BEYOND_PAPER`: SCOPE against flat PPO, masked and sampled, whose outcomes and
+game identities `ppo_flat.py` records).  The runs combined must be one
 commit on a clean tree (`--allow-mixed-commits` overrides).  Output:
 experiments/results/table1_<preset>.{json,md}.
 """
