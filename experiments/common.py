@@ -382,12 +382,16 @@ def read_games(folder: str, set_name: str) -> Games | None:
     )  # fmt: skip
 
 
-def solved_games(solved: str | None, source: str) -> Games | None:
-    """Per-game outcomes from a '0'/'1' string (`pipeline.starts.solved_string`)."""
+def solved_games(solved: str | None, source: str, identity: list | None = None) -> Games | None:
+    """Per-game outcomes from a '0'/'1' string (`pipeline.starts.solved_string`). Each game
+    is named by its index, and by the fields of `identity` ([G] {field: value}, e.g. the
+    goal or file line `ppo_flat.py` records) when one is given for as many games."""
     if not isinstance(solved, str) or set(solved) - {"0", "1"}:
         return None
+    named = identity if identity is not None and len(identity) == len(solved) else None
     return Games(source=source, success=np.array([c == "1" for c in solved], bool),
-                 identity=tuple({"game": g} for g in range(len(solved))))  # fmt: skip
+                 identity=tuple({"game": g} | (dict(named[g]) if named else {})
+                                for g in range(len(solved))))  # fmt: skip
 
 
 def check_same_games(a: Games, b: Games) -> None:

@@ -26,7 +26,6 @@ experiments/results/table1_<preset>.{json,md}.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import sys
@@ -141,18 +140,26 @@ def ppo_file(results: str, preset: str) -> str:
     return os.path.join(results, f"ppo_flat_{preset}.json")
 
 
-def ppo_rows(results: str, preset: str, seed: int, root: str) -> dict:
-    """{row: {set: summary}} of `experiments/ppo_flat.py`'s result for one seed, if any.
+def read_ppo(results: str, preset: str) -> dict | None:
+    """`experiments/ppo_flat.py`'s result file for `preset` in `results`, or None: read once
+    for every seed's rows, outcomes and commit."""
+    path = ppo_file(results, preset)
+    if not os.path.exists(path):
+        return None
+    with open(path) as fp:
+        return json.load(fp)
+
+
+def ppo_rows(data: dict | None, seed: int, root: str, preset: str) -> dict:
+    """{row: {set: summary}} of `experiments/ppo_flat.py`'s result `data` (`read_ppo`) for
+    one seed, if any.
 
     The test cell is kept only where that seed's PPO agent was scored on this table's own
     test split of the seed (`root`'s seed-`seed` dataset): on other games it would not be
     comparable with the rows beside it. Files from before `ppo_flat.py` scored each seed on
     its own split (`test_source` one string) were scored on seed 0's alone."""
-    path = ppo_file(results, preset)
-    if not os.path.exists(path):
+    if data is None:
         return {}
-    with open(path) as fp:
-        data = json.load(fp)
     variants = data["variants"]
     rows = {row: dict(variants[v][form][str(seed)]) for row, (v, form) in PPO_VARIANTS.items()
             if str(seed) in variants.get(v, {}).get(form, {})}  # fmt: skip
@@ -162,25 +169,19 @@ def ppo_rows(results: str, preset: str, seed: int, root: str) -> dict:
     return rows
 
 
-def ppo_games(results: str, preset: str, seed: int, ppo: dict) -> dict:
+def ppo_games(data: dict, path: str, seed: int, ppo: dict) -> dict:
     """{row: {set: common.Games}}: the per-game outcomes of one seed's PPO rows `ppo` (as
-    `ppo_rows` keeps them), each game's identity from the file's `game_identity` (what
-    `common.check_same_games` compares with the pipeline rows' files); rows written
-    before `ppo_flat.py` kept outcomes have none."""
-    with open(ppo_file(results, preset)) as fp:
-        identity = json.load(fp).get("game_identity", {}).get(str(seed), {})
+    `ppo_rows` keeps them from `data`, the file at `path`), each game's identity from the
+    file's `game_identity` (what `common.check_same_games` compares with the pipeline rows'
+    files); rows written before `ppo_flat.py` kept outcomes have none."""
+    identity = data.get("game_identity", {}).get(str(seed), {})
     games: dict = {}
     for row, sets in ppo.items():
         for name, summary in sets.items():
-            source = f"{ppo_file(results, preset)} ({row}, seed {seed}, {name})"
-            found = common.solved_games(summary.get("solved"), source)
-            if found is None:
-                continue
-            known = identity.get(name)
-            if known is not None and len(known) == found.success.size:
-                found = dataclasses.replace(found, identity=tuple(
-                    {"game": g} | dict(k) for g, k in enumerate(known)))  # fmt: skip
-            games.setdefault(row, {})[name] = found
+            found = common.solved_games(summary.get("solved"), f"{path} ({row}, seed {seed}, "
+                                        f"{name})", identity.get(name))  # fmt: skip
+            if found is not None:
+                games.setdefault(row, {})[name] = found
     return games
 
 
@@ -209,11 +210,9 @@ def ppo_scored_on_own_split(source, root: str, preset: str, seed: int) -> bool:
     return os.path.abspath(mine["data"]) == os.path.abspath(own)
 
 
-def ppo_made_by(results: str, preset: str) -> dict:
-    """{commit, dirty} of the code that made `ppo_flat.py`'s result (`code`, or `git` in
-    files written before `common.provenance` recorded it)."""
-    with open(ppo_file(results, preset)) as fp:
-        data = json.load(fp)
+def ppo_made_by(data: dict) -> dict:
+    """{commit, dirty} of the code that made `ppo_flat.py`'s result `data` (`code`, or `git`
+    in files written before `common.provenance` recorded it)."""
     return common.made_by(data.get("code") or data.get("git"))
 
 
@@ -484,6 +483,8 @@ def main(argv=None) -> int:
     began, started = time.perf_counter(), common.now()
     common.enable_compilation_cache(args.root)
     per_seed, made, games = {}, {}, {}
+    ppo_path = ppo_file(args.results, args.preset)
+    ppo_data = read_ppo(args.results, args.preset)
     for seed in args.seeds:
         found = seed_rows(args.root, args.preset, seed, not args.no_train, not args.quiet,
                           partial=args.partial_seeds)  # fmt: skip
@@ -494,7 +495,7 @@ def main(argv=None) -> int:
         if lacking:
             print(f"seed {seed}: no finished {', '.join(lacking)} run: its rows left out",
                   file=sys.stderr)  # fmt: skip
-        ppo = ppo_rows(args.results, args.preset, seed, args.root)
+        ppo = ppo_rows(ppo_data, seed, args.root, args.preset)
         unequal = unequal_test_games(ppo, found.rows)
         if unequal:
             print(f"seed {seed}: the PPO rows' test cell left out: they played {unequal} "
@@ -503,14 +504,12 @@ def main(argv=None) -> int:
         per_seed[seed] = found.rows | ppo
         made |= found.made_by
         if ppo:
-            path = ppo_file(args.results, args.preset)
-            made[path] = ppo_made_by(args.results, args.preset)
+            made[ppo_path] = ppo_made_by(ppo_data)
             if any("test" not in r for r in ppo.values()):
-                print(f"seed {seed}: the PPO rows' test cell left out: {path} did not score "
+                print(f"seed {seed}: the PPO rows' test cell left out: {ppo_path} did not score "
                       f"seed {seed} on this table's test split (rerun "
                       "experiments/ppo_flat.py with this --root)", file=sys.stderr)  # fmt: skip
-        games[seed] = found.games | (ppo_games(args.results, args.preset, seed, ppo) if ppo
-                                     else {})  # fmt: skip
+        games[seed] = found.games | (ppo_games(ppo_data, ppo_path, seed, ppo) if ppo else {})
     if not per_seed:
         print("no seed has finished runs: nothing to tabulate", file=sys.stderr)
         return 1
