@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import datetime
 import json
 import os
@@ -13,18 +12,12 @@ import sys
 def machine_info() -> dict:
     import jax
 
-    from scope_jax.provenance import usable_cores
+    from scope_jax.provenance import cpu_model, usable_cores
 
-    cpu = "unknown"
-    with contextlib.suppress(OSError), open("/proc/cpuinfo") as fp:
-        for line in fp:
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
     return {
         "platform": platform.platform(),
         "python": platform.python_version(),
-        "cpu_model": cpu,
+        "cpu_model": cpu_model(),
         "cores": os.cpu_count(),
         "cores_usable": usable_cores(),  # a pinned benchmark runs on fewer
         "jax_version": jax.__version__,

@@ -28,7 +28,6 @@ import dataclasses
 import datetime
 import json
 import os
-import platform
 import shlex
 import shutil
 import sys
@@ -172,17 +171,14 @@ def provenance(argv, started: str, began: float, preset: str | None = None) -> d
     (`preset_full`; None for a script whose presets are its own)."""
     import time
 
-    import jax
-
     from scope_jax.presets import get_preset, preset_dict
-    from scope_jax.provenance import cores_text, cpu_model, package_versions
+    from scope_jax.provenance import machine_line, package_versions
 
     return {
         "command": "python " + " ".join(map(shlex.quote, [sys.argv[0], *(argv or sys.argv[1:])])),
         "started": started,
         "wall_s": time.perf_counter() - began,
-        "machine": f"{platform.machine()} ({cpu_model()}), {cores_text()}, jax "
-                   f"{jax.__version__} on {jax.default_backend()}",
+        "machine": machine_line(),
         "code": dict(CODE_AT_START),
         # Training's numbers move with these (None: not installed).
         "packages": package_versions(),

@@ -90,6 +90,16 @@ def cores_text() -> str:
     return f"{total} cores" if usable == total else f"{usable} of {total} cores usable"
 
 
+def machine_line(cpu: bool = True) -> str:
+    """'x86_64 (AMD EPYC), 2 cores, jax 0.10.2 on cpu': the machine as a result's line
+    names it (`cpu=False` leaves the model out, as a run's timings write it)."""
+    import jax
+
+    model = f" ({cpu_model()})" if cpu else ""
+    return (f"{platform.machine()}{model}, {cores_text()}, "
+            f"jax {jax.__version__} on {jax.default_backend()}")  # fmt: skip
+
+
 def provenance() -> dict:
     """The code version, package versions, Python version, CPU model and the cores the
     process may use (no time: results files that must be identical run to run can hold

@@ -20,11 +20,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import platform
 import time
 from collections.abc import Sequence
-
-import jax
 
 from scope_jax import parallel
 from scope_jax.errors import ConfigError
@@ -32,7 +29,7 @@ from scope_jax.pipeline.budget import DECOMPOSITION, Budget
 from scope_jax.pipeline.graph import RESULT, StageMismatchError, json_default
 from scope_jax.pipeline.stages import STAGES, run_stages
 from scope_jax.presets import get_preset, preset_dict
-from scope_jax.provenance import cores_text, provenance
+from scope_jax.provenance import machine_line, provenance
 
 RUN_FILE = "run.json"
 RESULTS_FILE = "results.json"
@@ -226,8 +223,7 @@ def run_pipeline(
         **{k: r.wall_s for k, r in results.items()},
         "skipped": [k for k, r in results.items() if r.skipped],
         "total_this_call": time.perf_counter() - began,
-        "machine": f"{platform.machine()}, {cores_text()}, "
-        f"jax {jax.__version__} on {jax.default_backend()}",
+        "machine": machine_line(cpu=False),
         "devices": 1 if mesh is None else int(mesh.devices.size),
     }
     timings["evaluation_sets"] = {
