@@ -56,10 +56,21 @@ def test_ewm_rejects_unparseable_actions_without_the_network(setup, book):
     assert (np.asarray(next_state.counts) == np.asarray(state.counts)).all()
 
 
-def test_manager_proposal_is_parsed_and_unmapped(setup, book):
+def test_manager_proposal_is_parsed_and_unmapped(setup, book, monkeypatch):
+    """The manager's text is parsed in the names the agents see, and its completion check
+    reads the true items: with items 0 and 1 swapped, a proposal "1 <item 0>, 3 <item 2>"
+    is seen as items 0 and 2 and checked as items 1 and 2. The decoder is stubbed to say
+    exactly that (random weights would say nothing parseable, and the check would pass
+    whatever the un-mapping did)."""
+    from scope_jax.text.render import render_counts
+
     models, params, tables, world = setup
     n = world.n_items
     swap = jnp.arange(n).at[0].set(1).at[1].set(0)
+    said = jnp.zeros(n, jnp.int32).at[0].set(1).at[2].set(3)
+    monkeypatch.setattr(
+        policies, "_decode", lambda *a, **k: render_counts(tables, said, models.length)
+    )
     view = rollout.AgentView(
         counts=jnp.zeros(n, jnp.int32), prev_counts=jnp.zeros(n, jnp.int32),
         target=jnp.zeros(n, jnp.int32), goal=jnp.int32(5),
@@ -68,9 +79,17 @@ def test_manager_proposal_is_parsed_and_unmapped(setup, book):
     tokens, seen, true, ok = jax.jit(
         policies.manager_fn(models, params, tables, shown_to_true=swap)
     )(jax.random.key(0), view)
-    assert tokens.shape == (models.length,)
-    assert int(seen.sum()) == int(true.sum())
-    assert int(seen[0]) == int(true[1]) and int(seen[1]) == int(true[0])
+    assert tokens.shape == (models.length,) and bool(ok)
+    assert (np.asarray(seen) == np.asarray(said)).all()
+    expected_true = np.zeros(n, np.int32)
+    expected_true[[1, 2]] = [1, 3]
+    assert (np.asarray(true) == expected_true).all()
+    # Without a mapping the two are the same vector.
+    _, seen_plain, true_plain, _ = jax.jit(policies.manager_fn(models, params, tables))(
+        jax.random.key(0), view
+    )
+    assert (np.asarray(true_plain) == np.asarray(said)).all()
+    assert (np.asarray(seen_plain) == np.asarray(said)).all()
 
 
 def test_exploring_manager_shows_its_random_subgoal_in_the_remapped_names(setup, book):
