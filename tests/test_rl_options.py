@@ -180,6 +180,43 @@ def test_an_unreached_subgoal_returns_the_start_state_only_in_the_reverting_mwm(
     assert (np.asarray(reverted.view.counts) == 0).all()
 
 
+def test_the_revert_returns_the_state_before_the_missed_episode_not_an_empty_one(
+        world, tokenizer, stick):  # fmt: skip
+    """From a held inventory (4 planks), a reached subgoal (2 logs) then a missed one (the
+    stick, while the employee only gets logs): the reverting MWM ends where the missed
+    episode began (4 planks, 2 logs), not at the empty inventory nor at the game's start
+    (4 planks alone); the true env keeps the missed episode's logs too (5)."""
+    task, ids, get_log, _ = stick
+    planks = jnp.zeros(world.n_items, jnp.int32).at[ids["oak_planks"]].set(4)
+    start = core.state_from_counts(world, task, planks)
+    logs = jnp.zeros(world.n_items, jnp.int32).at[ids["oak_logs"]].set(2)
+    stick_goal = jnp.zeros(world.n_items, jnp.int32).at[ids["stick"]].set(1)
+    fixed = jnp.stack([logs, stick_goal])
+
+    def propose(key, view, subgoal):
+        del key, view
+        return jnp.zeros(30, jnp.int32), subgoal, subgoal, jnp.any(subgoal > 0)
+
+    manager = rollout.Manager(propose, deterministic=True)
+    employee = _scripted(tokenizer.tables, get_log)
+
+    def run(revert):
+        return jax.jit(lambda k: rollout.manager_rollout(
+            k, manager, employee, rollout.env_transition(world), start, budget=2,
+            employee_steps=3, proposals=fixed,
+            revert_unreached=revert))(jax.random.key(0))  # fmt: skip
+
+    kept, reverted = run(False), run(True)
+    assert np.asarray(kept.reached).tolist() == [True, False]
+    assert np.asarray(reverted.reached).tolist() == [True, False]
+    held = lambda trace: {  # noqa: E731
+        n: int(trace.final_state.counts[i]) for n, i in ids.items() if trace.final_state.present[i]
+    }
+    assert held(kept) == {"oak_logs": 5, "oak_planks": 4}
+    assert held(reverted) == {"oak_logs": 2, "oak_planks": 4}
+    assert int(reverted.steps) == int(kept.steps) == 5
+
+
 def test_a_reached_subgoal_is_kept_by_the_reverting_mwm(world, tokenizer, stick):
     task, ids, get_log, _ = stick
     start = core.reset(world, task)
