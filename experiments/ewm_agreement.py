@@ -19,6 +19,7 @@ Writes `experiments/results/ewm_agreement_<preset>_seed<k>.{json,md}`.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import json
 import os
@@ -138,6 +139,12 @@ def main(argv=None) -> int:
     ewm = out["ewm"].outputs
     calibrated = float(ewm["threshold"])
     thresholds = args.thresholds or sorted({0.0, calibrated}, reverse=True)
+    # The milestones roll the employee out in the decodings its budget names; a preset
+    # that names none (the quick preset skips them during training) would leave the table
+    # empty, so this measurement asks for both whatever the run's stage did.
+    measured = dataclasses.replace(
+        budget, employee=dataclasses.replace(budget.employee, rollout_modes=("greedy", "sampled"))
+    )
     rows = []
     for threshold in thresholds:
         milestones = employee_milestones(
@@ -147,13 +154,15 @@ def main(argv=None) -> int:
             out["autoencoder"].outputs,
             ewm["params"],
             out["latents"].outputs["command_latents"],
-            budget,
+            measured,
             run["seed"],
             ewm_threshold=threshold,
         )
         label = "calibrated" if threshold == calibrated else "given"
         rows += rows_of(milestones, threshold, label)
         print(table(rows, args.run), flush=True)
+    if not rows:
+        raise SystemExit(f"{args.run}: the employee milestones measured no actions")
     sampled = [r for r in rows if r["employee"] == "sampled" and r["which"] == "calibrated"]
     met = {}
     for prefix in ("", "gated_"):
