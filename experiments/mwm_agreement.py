@@ -35,7 +35,7 @@ import sys
 import time
 
 import common
-from manager_rl import sign_test, sign_test_cell
+from manager_rl import sign_test, sign_test_cell, with_eval_games
 
 TARGET_GAP = 0.05  # |MWM - true env|, the manager-RL issue's
 VARIANTS = {  # name: (what, the CEM options it changes)
@@ -85,8 +85,10 @@ def check_against_stage(folder: str, true_env: dict, preset: dict) -> None:
 
 def table(data: dict) -> str:
     true_env = data["true_env"]
+    # Files written before --eval-games have no `eval_games`: theirs are the stage's games.
+    which = "the manager CEM stage's" if data.get("eval_games") is None else "the first"
     lines = [
-        f"The imitation manager on the manager CEM stage's {true_env['games']} held-out "
+        f"The imitation manager on {which} {true_env['games']} held-out "
         f"games of `{data['folder']}`, in the true env and in the MWM with one option "
         "changed at a time (the same games, key and models)",
         "",
@@ -118,7 +120,13 @@ def main(argv=None) -> int:
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--tag", default="")
     parser.add_argument("--results", default=common.RESULTS, help="where the table goes")
+    parser.add_argument("--eval-games", type=int, default=None,
+                        help="measure on this many held-out games instead of the stage's "
+                        "manager_cem.eval_games (the quick preset's 32 cannot show a 0.05 "
+                        "gap); the stage's own figure is then not checked against")  # fmt: skip
     args = parser.parse_args(argv)
+    if args.eval_games is not None and args.eval_games < 1:
+        parser.error(f"--eval-games must be >= 1, got {args.eval_games}")
     if not os.path.exists(os.path.join(args.run, "manager_cem", "result.json")):
         parser.error(f"{args.run} holds no run with a finished manager_cem stage")
     from scope_jax.pipeline import manager_cem
@@ -127,13 +135,17 @@ def main(argv=None) -> int:
     started, began = common.now(), time.perf_counter()
     run, ctx, inputs = stage_inputs(args.run, manager_cem)
     variants = {name: VARIANTS[name][1] for name in args.variants}
-    measured = manager_cem.world_model_variants(ctx, inputs, run.budget, variants)
+    budget = run.budget
+    if args.eval_games is not None:
+        budget = with_eval_games(budget, args.eval_games)
+    measured = manager_cem.world_model_variants(ctx, inputs, budget, variants)
     true_env = measured.pop("true_env")
-    if "preset" in measured:
+    if "preset" in measured and args.eval_games is None:
         check_against_stage(args.run, true_env, measured["preset"])
     rows = {name: gap_row(true_env, m) for name, m in measured.items()}
     meta = common.provenance(argv, started, began, run.identity["preset"])
     data = {**meta, "run": run.identity, "folder": args.run, "target_gap": TARGET_GAP,
+            "eval_games": args.eval_games,
             "true_env": {k: true_env[k] for k in ("games", "success", "subgoal_success",
                                                   "solved")},
             "rows": rows}  # fmt: skip
