@@ -128,7 +128,7 @@ def _data(args) -> int:
     from tqdm import tqdm
 
     from scope_jax.data.build import build_dataset, format_summary
-    from scope_jax.data.storage import save_dataset
+    from scope_jax.data.storage import overwrite_problem, save_dataset
     from scope_jax.data.types import check_decompositions
     from scope_jax.presets import get_preset
 
@@ -140,6 +140,10 @@ def _data(args) -> int:
     if os.path.exists(args.out) and not args.overwrite:
         print(f"error: --out {args.out} exists (pass --overwrite to replace it)", file=sys.stderr)
         return 2
+    # Before the minutes of generation, not after: a path under a file, a file, or a folder
+    # that is not a dataset (which --overwrite would delete).
+    if (problem := _out_folder_problem(args.out)) or (problem := overwrite_problem(args.out)):
+        return _error(f"--out: {problem}" if not problem.startswith("--out") else problem)
     preset = get_preset(args.preset).data
     n_train = preset.n_train if args.n is None else args.n
     n_valid = preset.n_valid if args.n_valid is None else args.n_valid

@@ -68,6 +68,19 @@ def test_bad_arguments_get_clear_messages(tmp_path, capsys):
     os.makedirs(out)
     assert main(["data", "--preset", "smoke", "--out", out]) == 2
     assert "--overwrite" in capsys.readouterr().err
+    # --overwrite replaces a dataset, never a folder of something else or a file, and the
+    # refusal comes before generation.
+    (tmp_path / "x" / "notes.txt").write_text("keep me")
+    assert main(["data", *SMALL, "--out", out, "--overwrite"]) == 2
+    assert "not a dataset folder" in capsys.readouterr().err
+    assert os.listdir(out) == ["notes.txt"]
+    assert (tmp_path / "x" / "notes.txt").read_text() == "keep me"
+    afile = tmp_path / "afile.txt"
+    afile.write_text("a file")
+    assert main(["data", *SMALL, "--out", str(afile), "--overwrite"]) == 2
+    assert "is a file" in capsys.readouterr().err and afile.read_text() == "a file"
+    assert main(["data", *SMALL, "--out", str(afile / "sub")]) == 2
+    assert "is a file, so the folder cannot be made" in capsys.readouterr().err
     for argv, words in (
         (["--n", "0"], "--n: expected an integer >= 1"),
         (["--preset", "huge"], "invalid choice: 'huge'"),

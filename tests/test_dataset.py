@@ -197,6 +197,13 @@ def test_writes_are_atomic(built, saved, tmp_path, monkeypatch):
     assert load_dataset(str(target), splits=["test"])["test"].n == built["test"].n
     with pytest.raises(FileExistsError, match="overwrite"):
         save_dataset(built, str(target))
+    # Overwriting replaces a dataset folder, never another one (a run's checkpoints).
+    other = tmp_path / "run"
+    (other / "employee").mkdir(parents=True)
+    (other / "employee" / "result.json").write_text("{}")
+    with pytest.raises(DatasetError, match="not a dataset folder"):
+        save_dataset(built, str(other), overwrite=True)
+    assert (other / "employee" / "result.json").read_text() == "{}"
 
 
 # --------------------------------------------------------------------------- hand-checked

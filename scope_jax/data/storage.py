@@ -99,13 +99,30 @@ def file_sha256(path: str) -> str:
     return digest.hexdigest()
 
 
+def overwrite_problem(path: str) -> str | None:
+    """Why `path` may not be replaced by a dataset, or None: only a dataset folder (one
+    with a manifest, even a damaged one) or an empty folder may be. A file, or a folder
+    of anything else (a run's checkpoints, a mistyped --out), is never deleted."""
+    if not os.path.exists(path):
+        return None
+    if not os.path.isdir(path):
+        return f"{path} is a file, not a dataset folder; refusing to replace it"
+    if os.path.exists(os.path.join(path, MANIFEST)) or not os.listdir(path):
+        return None
+    return (f"{path} is not a dataset folder (it has no {MANIFEST}); refusing to replace it "
+            "and what it holds")  # fmt: skip
+
+
 def save_dataset(dataset: Dataset, path: str, overwrite: bool = False) -> str:
     """Write `dataset` to the folder `path` atomically: everything goes to a temporary
     sibling folder, which is renamed to `path` only when complete (an existing `path` is
-    refused unless `overwrite`, then replaced)."""
+    refused unless `overwrite`, then replaced; with `overwrite`, anything but a dataset
+    folder or an empty one is still refused, `overwrite_problem`)."""
     path = os.path.abspath(path)
     if os.path.exists(path) and not overwrite:
         raise FileExistsError(f"{path} exists; pass overwrite=True (CLI: --overwrite)")
+    if problem := overwrite_problem(path):
+        raise DatasetError(problem)
     parent = os.path.dirname(path)
     os.makedirs(parent, exist_ok=True)
     tmp = tempfile.mkdtemp(prefix=f".{os.path.basename(path)}.partial-", dir=parent)
