@@ -164,8 +164,15 @@ def _data(args) -> int:
     return 0
 
 
+def _integer(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+
+
 def _at_least_one(text: str) -> int:
-    value = int(text)
+    value = _integer(text)
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text}")
     return value
@@ -329,15 +336,19 @@ def _trace(args) -> int:
         trace = evaluate(run.agent, key, task)
         print(format_trace(trace, task, 0, tokenizer, book))
         return 0
+    for error in errors:
+        print(f"warning: {error}", file=sys.stderr)
     if not 0 <= args.game < n:
         print(f"error: --game must be in 0..{n - 1} (the games of {args.tasks})", file=sys.stderr)
         return 2
+    if errors and "line" in rows[args.game]:  # dropped lines shift the game numbers
+        print(f"game {args.game}: line {rows[args.game]['line']} of {args.tasks}")
     print(format_trace(trace, task, args.game, tokenizer, book))
     return 0
 
 
-def _positive_int(text: str) -> int:
-    value = int(text)
+def _non_negative_int(text: str) -> int:
+    value = _integer(text)
     if value < 0:
         raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text}")
     return value
@@ -353,7 +364,7 @@ def build_parser() -> argparse.ArgumentParser:
     play = sub.add_parser("play", help="play TextCraft in the terminal")
     play.add_argument(
         "--seed",
-        type=_positive_int,
+        type=_non_negative_int,
         default=0,
         help="goal by seed, as the reference's reset(seed) (default 0)",
     )
@@ -374,7 +385,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--tasks", default=DEFAULT_TASKS, help=f"JSONL task file (default {DEFAULT_TASKS})"
     )
     plan.add_argument(
-        "--max-steps", type=_positive_int, default=64, help="step cap per game (default 64)"
+        "--max-steps", type=_at_least_one, default=64, help="step cap per game (default 64)"
     )
     plan.add_argument(
         "--out",
@@ -395,12 +406,14 @@ def build_parser() -> argparse.ArgumentParser:
         "(default quick)",
     )
     data.add_argument("--out", required=True, help="dataset folder to write")
-    data.add_argument("--seed", type=_positive_int, default=0, help="PRNG seed (default 0)")
+    data.add_argument("--seed", type=_non_negative_int, default=0, help="PRNG seed (default 0)")
     data.add_argument("--n", type=_at_least_one, help="train trajectories (default: preset's)")
     data.add_argument(
-        "--n-valid", type=_positive_int, help="valid trajectories (default: preset's)"
+        "--n-valid", type=_non_negative_int, help="valid trajectories (default: preset's)"
     )
-    data.add_argument("--n-test", type=_positive_int, help="test trajectories (default: preset's)")
+    data.add_argument(
+        "--n-test", type=_non_negative_int, help="test trajectories (default: preset's)"
+    )
     data.add_argument(
         "--decompositions",
         default="llm,hand,noqty,flat,remap-0.25,remap-0.5,remap-1.0",
@@ -422,7 +435,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="subgoal decomposition: llm (f_dc), hand, noqty, flat, "
                      "remap-0.25, remap-0.5, remap-1.0 (default llm)")  # fmt: skip
     run.add_argument("--out", help="run folder (default runs/<preset>-<subgoals>-seed<seed>)")
-    run.add_argument("--seed", type=_positive_int, default=0, help="PRNG seed (default 0)")
+    run.add_argument("--seed", type=_non_negative_int, default=0, help="PRNG seed (default 0)")
     run.add_argument(
         "--resume",
         action="store_true",
@@ -435,7 +448,7 @@ def build_parser() -> argparse.ArgumentParser:
                      "CPU, XLA_FLAGS=--xla_force_host_platform_device_count=N gives N")  # fmt: skip
     multi = run.add_argument_group("several hosts (jax.distributed.initialize)")
     multi.add_argument("--coordinator", help="address:port of process 0")
-    multi.add_argument("--num-processes", type=_positive_int, help="processes in all")
+    multi.add_argument("--num-processes", type=_non_negative_int, help="processes in all")
     multi.add_argument("--process-id", type=int, help="this process's index, from 0")
     run.set_defaults(func=_run)
 
@@ -453,7 +466,7 @@ def build_parser() -> argparse.ArgumentParser:
     trace.add_argument("--checkpoint", required=True, help="a finished `scope-jax run` folder")
     trace.add_argument(
         "--game",
-        type=_positive_int,
+        type=_non_negative_int,
         default=0,
         help="game index: in the run's test split, or in --tasks (default 0)",
     )
@@ -464,7 +477,7 @@ def build_parser() -> argparse.ArgumentParser:
     params.add_argument("--preset", choices=list(PRESETS), default="paper")
     params.add_argument(
         "--vocab-size",
-        type=_positive_int,
+        type=_non_negative_int,
         default=None,
         help="vocabulary size (default: the world's tokenizer)",
     )
@@ -483,8 +496,14 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 0
+    from scope_jax.training.checkpoint import CheckpointMismatchError
+
     try:
         return int(args.func(args) or 0)
+    except (ConfigError, CheckpointMismatchError) as error:
+        # A user can fix these (scope_jax/errors.py): the message, not a traceback, for
+        # every command, also where the command itself does not catch them.
+        return _error(str(error))
     except KeyboardInterrupt:  # the other commands have nothing to resume
         _settle()
         interrupts.clear()

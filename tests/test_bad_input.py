@@ -67,6 +67,7 @@ def inputs(tmp_path_factory):
     (base / "empty.jsonl").write_text("")
     (base / "blank.jsonl").write_text("\n  \n")
     (base / "good.jsonl").write_text(GOOD_LINE)
+    (base / "all_bad.jsonl").write_text('{"goal": "unobtainium", "commands": []}\n')
     return base
 
 
@@ -96,6 +97,11 @@ BEFORE_ANY_WORK = [
      "--out {d}/a_file.txt is a file, not a folder"),
     (["eval", "--checkpoint", "{d}/a_folder", "--tasks", "{d}/good.jsonl"],
      "is not a run folder (no run.json)"),
+    # The planner's own loader: a file with no loadable line is named with each line's
+    # reason (it ended in a TypeError from stacking no tasks).
+    (["plan", "--tasks", "{d}/empty.jsonl", "--out", "{d}/plan_out"], "holds no task lines"),
+    (["plan", "--tasks", "{d}/all_bad.jsonl", "--out", "{d}/plan_out"],
+     "no task could be loaded:\n  {d}/all_bad.jsonl:1: unknown goal 'unobtainium'"),
 ]  # fmt: skip
 
 
@@ -113,6 +119,9 @@ def test_bad_arguments_are_refused_before_any_work(inputs, capsys, argv, message
 @pytest.mark.parametrize("argv, message", [
     (["run", "--devices", "0"], "argument --devices: expected an integer >= 1, got 0"),
     (["run", "--devices", "-2"], "argument --devices: expected an integer >= 1, got -2"),
+    (["plan", "--tasks", "x.jsonl", "--max-steps", "0"],
+     "argument --max-steps: expected an integer >= 1, got 0"),
+    (["data", "--seed", "abc"], "argument --seed: expected an integer, got 'abc'"),
 ])  # fmt: skip
 def test_bad_argument_values_are_named_by_argparse(capsys, argv, message):
     with pytest.raises(SystemExit) as stop:
