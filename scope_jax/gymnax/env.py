@@ -194,6 +194,36 @@ class TextCraft(environment.Environment):
     def observation_space(self, params: EnvParams | None = None) -> spaces.Box:
         return spaces.Box(-1.0, float(2**31 - 1), (self.layout.size,), jnp.float32)
 
+    @property
+    def world_sizes(self) -> tuple[int, ...]:
+        """(items, recipes, commands, command slots, get slots): what params made for this
+        env record (`EnvParams.world_sizes`) and every step and reset checks."""
+        w = self.world
+        return (w.n_items, int(w.recipe_output.shape[0]), int(w.command_recipe.shape[0]),
+                self.n_slots, self.n_get)  # fmt: skip
+
+    def check_params(self, params: EnvParams) -> None:
+        """Refuse, at trace time, params made for another world or env (`ConfigError`
+        naming what differs): their goal, command and item indices would be read as this
+        world's, silently."""
+        from scope_jax.errors import ConfigError
+
+        pool = params.pool
+        width, n_get = pool.task.commands.shape[-1], pool.get_item.shape[-1]
+        if params.world_sizes is not None and tuple(params.world_sizes) != self.world_sizes:
+            names = ("items", "recipes", "commands", "command slots", "get slots")
+            said = ", ".join(f"{n} {a} here, {b} in the params" for n, a, b in
+                             zip(names, self.world_sizes, params.world_sizes, strict=True)
+                             if a != b)  # fmt: skip
+            raise ConfigError(f"params were made for another world or env ({said}); "
+                              "make them with make_params(this env)")  # fmt: skip
+        if width != self.n_slots or n_get != self.n_get:
+            raise ConfigError(f"params' tasks have {width} command slots and {n_get} get "
+                              f"slots, this env {self.n_slots} and {self.n_get}; make them "
+                              "with make_params(this env)")  # fmt: skip
+        if pool.get_item.shape[0] < 1:
+            raise ConfigError("params' task pool is empty")
+
     @functools.partial(jax.jit, static_argnames=("self",))
     def step(self, key, state, action, params=None):
         """gymnax's step (transition, then auto-reset on `done`), with the action mask of
@@ -206,6 +236,7 @@ class TextCraft(environment.Environment):
         computed once, from the state returned."""
         if params is None:
             params = self.default_params
+        self.check_params(params)
         _, key_reset = jax.random.split(key)  # gymnax's split; the transition is deterministic
         stepped, reward, done, info = self._transition(state, action, params)
         state = self._reset_where(key_reset, stepped, done, params)
@@ -220,6 +251,7 @@ class TextCraft(environment.Environment):
                 pool.get_count[pick])  # fmt: skip
 
     def reset_env(self, key, params: EnvParams):
+        self.check_params(params)
         task, get_item, get_count = self._pick_task(key, params)
         state = EnvState(core=core.reset(self.world, task), get_item=get_item,
                          get_count=get_count, time=jnp.int32(0))  # fmt: skip
@@ -259,6 +291,7 @@ class TextCraft(environment.Environment):
         return state, reward, done, info
 
     def step_env(self, key, state: EnvState, action, params: EnvParams):
+        self.check_params(params)
         state, reward, done, info = self._transition(state, action, params)
         return jax.lax.stop_gradient(self.get_obs(state)), state, reward, done, info
 
@@ -284,7 +317,15 @@ class TextCraft(environment.Environment):
     def decode(self, state: EnvState, action) -> Action:
         """The structured action a discrete action stands for in `state`."""
         world, task = self.world, state.core.task
-        a = jnp.asarray(action, jnp.int32)
+        a = jnp.asarray(action)
+        # Checked at trace time: a float, bool or complex action would be truncated to a
+        # slot without a word, and a batch of actions broadcast against one env's task.
+        if not jnp.issubdtype(a.dtype, jnp.integer):
+            raise TypeError(f"action: expected an integer action index, got dtype {a.dtype}")
+        if a.shape != ():
+            raise ValueError(f"action: expected one index per env (vmap over envs), got "
+                             f"shape {a.shape}")  # fmt: skip
+        a = a.astype(jnp.int32)
         is_craft = (a >= 0) & (a < self.n_slots)
         m = jnp.clip(a, 0, self.n_slots - 1)
         j = jnp.clip(a - self.n_slots, 0, self.n_get - 1)
@@ -404,7 +445,18 @@ def make_params(env: TextCraft, tasks: Task | None = None, n_tasks: int = 4096,
     `first_seed .. first_seed + n_tasks - 1` (the goals in turn, `seed % n_goals`: each
     goal as often as any other or once more; distractors drawn as the reference draws
     them)."""
+    from scope_jax.errors import ConfigError
+
+    if int(max_steps) < 1:
+        raise ConfigError(f"max_steps: an episode needs at least 1 step, got {max_steps}")
     if tasks is None:
+        if int(n_tasks) < 1:
+            raise ConfigError(f"n_tasks: the pool needs at least 1 task, got {n_tasks}")
+        if int(first_seed) < 0:
+            raise ConfigError(f"first_seed: seeds are non-negative (as the reference's "
+                              f"reset), got {first_seed}")  # fmt: skip
         tasks = reference_tasks(env.world, np.arange(first_seed, first_seed + n_tasks))
+    elif tasks.goal.shape[0] < 1:
+        raise ConfigError("tasks: the pool needs at least 1 task, got none")
     return EnvParams(pool=pool_from_tasks(env, tasks), max_steps_in_episode=int(max_steps),
-                     craft_bonus=float(craft_bonus))  # fmt: skip
+                     craft_bonus=float(craft_bonus), world_sizes=env.world_sizes)  # fmt: skip

@@ -45,6 +45,10 @@ class EnvParams:
     pool: TaskPool
     max_steps_in_episode: int = 80
     craft_bonus: float = 0.0
+    # The sizes of the world the pool was made for (`TextCraft.world_sizes`, static): an
+    # env refuses params of another world, whose item and command indices it would read
+    # as its own. None: not recorded (params built by hand), not checked.
+    world_sizes: tuple[int, ...] | None = struct.field(pytree_node=False, default=None)
 
 
 @struct.dataclass

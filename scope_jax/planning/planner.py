@@ -159,9 +159,10 @@ def prepare_plan(world: World, task: Task, capacity: int = PLAN_NODES) -> TaskPl
     n_closure = in_closure.sum().astype(jnp.int32)
     order_key = jnp.where(in_closure, dist * n_global + jnp.arange(n_global), -1)
     # The `capacity` smallest keys, ascending: goal (dist 0) first.
-    neg_top, node = jax.lax.top_k(
-        jnp.where(in_closure, -order_key, jnp.iinfo(jnp.int32).min), capacity
-    )
+    scores = jnp.where(in_closure, -order_key, jnp.iinfo(jnp.int32).min)
+    if n_global < capacity:  # a recipe book smaller than the plan: pad, masked below
+        scores = jnp.pad(scores, (0, capacity - n_global), constant_values=jnp.iinfo(jnp.int32).min)
+    neg_top, node = jax.lax.top_k(scores, capacity)
     local_valid = jnp.arange(capacity) < n_closure
     node = jnp.where(local_valid, node, -1).astype(jnp.int32)
     del neg_top
