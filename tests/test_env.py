@@ -9,6 +9,7 @@ import pytest
 
 from scope_jax.env import core, tasks
 from scope_jax.env.types import Action, ActionKind, Outcome
+from scope_jax.errors import ConfigError
 from scope_jax.reference import reference_env
 
 
@@ -71,7 +72,12 @@ def test_sampled_tasks_hold_tree_plus_at_most_ten_pool_distractors(book, world):
 
 
 @pytest.mark.parametrize("seed", [0, 1, 57, 396, 500])
-def test_seeded_reset_matches_reference_goal_and_commands(seed, book):
+def test_seeded_reset_matches_reference_goal_and_command_tree(seed, book):
+    """The goal of a seed is the reference's; the commands are the goal's tree plus
+    min(10, pool) distractors from its pool on both sides, not the same distractors: ours
+    are drawn from the seed's PRNG key, the reference's by `random.sample` of a set, which
+    differs with PYTHONHASHSEED (a deliberate deviation; explicit task files give both
+    sides the same commands, test_textenv_differential.py)."""
     from scope_jax.text.textenv import TextCraftEnv
 
     env = TextCraftEnv()
@@ -153,6 +159,10 @@ def test_text_env_reset_rejects_bad_options_clearly():
         env.reset(options={"goal": "stick"})
     with pytest.raises(tasks.UnknownTaskItem, match="unknown command 'craft 1 moon'"):
         env.reset(options={"goal": "stick", "commands": ["craft 1 moon"]})
+    with pytest.raises(ConfigError, match=r"commands\[1\] is 5, not a command string"):
+        env.reset(options={"goal": "stick", "commands": ["craft 4 stick using 2 planks", 5]})
+    with pytest.raises(ConfigError, match="unknown key\\(s\\) 'gaol'; known: 'goal'"):
+        env.reset(options={"gaol": "stick", "commands": []})
     with pytest.raises(RuntimeError, match="reset"):
         TextCraftEnv().step("inventory")
     env.reset(seed=3)

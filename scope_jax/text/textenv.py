@@ -28,6 +28,7 @@ import numpy as np
 
 from scope_jax.env import core, tasks
 from scope_jax.env.types import EnvState, Outcome
+from scope_jax.errors import ConfigError
 from scope_jax.text.lexer import INT32_MAX, Lexed, Lexer
 from scope_jax.text.parse import parse_action
 from scope_jax.text.tokenizer import Tokenizer, default_tokenizer
@@ -113,13 +114,21 @@ class TextCraftEnv:
 
     # ------------------------------------------------------------------ reset
     def reset(self, seed: int | None = None, options: dict | None = None):
+        if options and (unknown := sorted(set(options) - {"goal", "commands"}, key=str)):
+            # A misspelt key ("gaol") played a seeded game instead of the task meant.
+            raise ConfigError(f"reset(options=...): unknown key(s) {', '.join(map(repr, unknown))}"
+                              "; known: 'goal', 'commands'")  # fmt: skip
         if options and ("goal" in options or "commands" in options):
             goal, commands = options.get("goal"), options.get("commands")
             if not isinstance(goal, str) or not isinstance(commands, list | tuple):
-                raise ValueError(
+                raise ConfigError(
                     "reset(options=...) needs 'goal' (a display name) and 'commands' "
                     "(a list of command strings)"
                 )
+            for k, command in enumerate(commands):
+                if not isinstance(command, str):
+                    raise ConfigError(f"reset(options=...): commands[{k}] is {command!r}, "
+                                      "not a command string")  # fmt: skip
             task = tasks.make_task(self.book, self.world, goal, list(commands))
         else:
             if seed is None:
