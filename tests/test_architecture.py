@@ -6,6 +6,7 @@ import ast
 import os
 import sys
 
+import numpy as np
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -209,8 +210,10 @@ def test_the_private_name_check_sees_both_forms(tmp_path, monkeypatch):
 
 
 def test_adding_a_stage_changes_no_other_stages_keys_or_identity():
-    """A dummy stage in the middle of the graph: every other stage's seeds, keys and
-    budget identity are what they were."""
+    """A dummy stage in the middle of the graph: every other stage's budget identity is
+    what it was; and a stage's keys are drawn from (seed, stage name, purpose) alone (the
+    context that hands them out holds no graph, so no position can enter), distinct
+    across names, purposes and seeds."""
     import dataclasses
 
     import jax
@@ -224,20 +227,21 @@ def test_adding_a_stage_changes_no_other_stages_keys_or_identity():
                         load=None)  # fmt: skip
     bigger = STAGE_GRAPH[:3] + (dummy,) + STAGE_GRAPH[3:]
     budget = PRESETS["quick"].budget
-    ctx = graph.Context(config=None, dataset=None, out="/nowhere", seed=3)
     for stage in STAGE_GRAPH:
         assert graph.budget_identity(bigger, stage.name, budget) == graph.budget_identity(
             STAGE_GRAPH, stage.name, budget
         )
-        for purpose in (keys.TRAIN, keys.HELDOUT):
-            assert ctx.seed_for(stage.name, purpose) == keys.seed_for(3, stage.name, purpose)
-        for purpose in (keys.MEASURE, keys.CEM_ITERATIONS, keys.RANDOM_ACTIONS):
-            a = jax.random.key_data(ctx.key_for(stage.name, purpose))
-            b = jax.random.key_data(keys.key_for(3, stage.name, purpose))
-            assert (a == b).all()
-    # The keys are named: a stage of another name gets other keys, the same name the same.
-    assert keys.seed_for(3, "dummy", keys.TRAIN) != keys.seed_for(3, "ewm", keys.TRAIN)
-    assert dataclasses.is_dataclass(budget)
+    fields = {f.name for f in dataclasses.fields(graph.Context)}
+    assert not fields & {"graph", "stages", "index", "position"}, fields
+    names = [s.name for s in bigger]
+    purposes = (keys.MEASURE, keys.CEM_ITERATIONS, keys.RANDOM_ACTIONS)
+    drawn = {(seed, name, purpose): tuple(np.asarray(jax.random.key_data(
+                 graph.Context(config=None, dataset=None, out="/x", seed=seed)
+                 .key_for(name, purpose))).tolist())
+             for seed in (3, 4) for name in names for purpose in purposes}  # fmt: skip
+    assert len(set(drawn.values())) == len(drawn)  # no two (seed, name, purpose) share a key
+    seeds = {keys.seed_for(3, name, p) for name in names for p in (keys.TRAIN, keys.HELDOUT)}
+    assert len(seeds) == 2 * len(names)
 
 
 def test_a_stage_needing_a_later_stage_is_refused():

@@ -193,7 +193,10 @@ def test_manager_iteration_in_the_mwm_runs_and_is_deterministic(setup):
     assert _equal(a, b) and _equal(ma, mb)
     assert int(ma["weighted_tuples"]) > 0 and int(ma["updates"]) == 1
     assert not _equal(a.params, state.params)
-    # Frozen: the employee the manager's rollouts run is not what moved.
+    # The state learns the manager alone: its parameters have the manager's tree and its
+    # buffer the manager's token width (the employee is an input, `agent`, that the
+    # iteration cannot hand back changed).
+    assert jax.tree.structure(a.params) == jax.tree.structure(agent.manager)
     assert a.buffer.tokens.shape == (16, models.manager.config.max_len)
     # The stage's MWM figure before and after (other parameters): one compiled program.
     figures = [starts_lib.mwm_success(models, agent.replace(manager=p), world, tables, config,

@@ -10,7 +10,7 @@ import pytest
 
 from scope_jax.env import core
 from scope_jax.env.types import ActionKind, Outcome
-from scope_jax.gymnax import TextCraft, make, make_params, reference_tasks
+from scope_jax.gymnax import TextCraft, make, make_params
 from scope_jax.planning.planner import action_to_text, plan_action, prepare_plan
 from scope_jax.world.compiled import SLOT_TAG, default_book
 
@@ -283,6 +283,51 @@ def test_no_retrace_under_jit(env_all):
     assert traces["step"] == 1
 
 
+def test_params_of_another_world_or_env_and_bad_actions_are_refused_by_name(env_all, tmp_path):
+    """Params carry the sizes of the world and env they were made for; a step or reset with
+    another's is refused at trace time (an env over a 3-recipe world read the default
+    params' goal 363 as an item of its own 50, silently). Actions must be one integer
+    index: a float was truncated to a slot, a batch broadcast against one task."""
+    import shutil
+
+    from scope_jax.errors import ConfigError
+    from scope_jax.world.compiled import compile_world
+    from scope_jax.world.recipes import RecipeBook, default_recipe_dir
+
+    env, params = env_all
+    key = jax.random.key(0)
+    _, state = env.reset(key, params)
+    folder = tmp_path / "recipes"
+    folder.mkdir()
+    for name in ("stick.json", "oak_planks.json", "crafting_table.json"):
+        shutil.copy(f"{default_recipe_dir()}/{name}", folder / name)
+    small = TextCraft(world=compile_world(RecipeBook(str(folder))))
+    small_params = make_params(small, n_tasks=4)
+    assert small.world_sizes != env.world_sizes
+    with pytest.raises(ConfigError, match="another world or env .*items"):
+        small.reset(key, params)
+    with pytest.raises(ConfigError, match="another world or env"):
+        env.step(key, state, 0, small_params)
+    other_env = TextCraft(n_get=env.n_get + 1)
+    with pytest.raises(ConfigError, match="get slots"):
+        env.reset(key, make_params(other_env, n_tasks=4))
+    # Hand-built params (no recorded sizes) are still checked by their shapes.
+    with pytest.raises(ConfigError, match="command slots"):
+        small.reset(key, params.replace(world_sizes=None))
+    for bad, error, words in ((1.7, TypeError, "integer action index, got dtype float"),
+                              (True, TypeError, "got dtype bool"),
+                              (jnp.array([1, 2]), ValueError, "one index per env")):  # fmt: skip
+        with pytest.raises(error, match=words):
+            env.step(key, state, bad, params)
+    for kwargs, words in (({"n_tasks": 0}, "n_tasks"), ({"first_seed": -5}, "first_seed"),
+                          ({"max_steps": 0}, "max_steps")):  # fmt: skip
+        with pytest.raises(ConfigError, match=words):
+            make_params(env, **kwargs)
+    # The right params and an integer action still step.
+    _, _, _, done, _ = env.step(key, state, jnp.int32(0), params)
+    assert done.shape == ()
+
+
 def test_make_names_the_bad_id():
     from scope_jax.errors import ConfigError
 
@@ -351,10 +396,15 @@ def test_make_gives_a_steppable_env_on_the_reference_tasks():
     """`make("TextCraft-v0")` with a small pool: the env and params reset and step, the
     pool is the reference's tasks for the seeds asked, and the keyword arguments reach
     the env (`mask_in_obs`) and the params (`max_steps`)."""
+    from scope_jax.reference import reference_env
+
     env, params = make("TextCraft-v0", n_tasks=3, first_seed=5, max_steps=7, mask_in_obs=True)
     assert env.mask_in_obs and params.max_steps_in_episode == 7
-    expected = reference_tasks(env.world, np.arange(5, 8))
-    assert np.array_equal(np.asarray(params.pool.task.goal), np.asarray(expected.goal))
+    # The goals are the reference package's own for seeds 5, 6 and 7.
+    ref, book = reference_env(), default_book()
+    for k, seed in enumerate(range(5, 8)):
+        ref.reset(seed=seed)
+        assert book.items[int(params.pool.task.goal[k])] == ref.goal, seed
     obs, state = env.reset(jax.random.key(0), params)
     assert obs.shape == env.observation_space(params).shape
     obs, state, reward, done, info = env.step(jax.random.key(1), state, 0, params)

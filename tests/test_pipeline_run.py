@@ -41,7 +41,9 @@ def test_every_stage_finishes_and_the_run_writes_its_results(finished, capsys):
     text = _read(os.path.join(finished, R.RESULTS_FILE)).decode()
     assert "seconds" not in text and "elapsed" not in text
     table = _read(os.path.join(finished, R.TABLE_FILE)).decode()
-    assert "ultimate success, generated test split" in table and "0.56" in table
+    # The table's row holds this run's measured success (beside the paper's 0.56).
+    row = next(line for line in table.splitlines() if "ultimate success, generated test" in line)
+    assert f"| {evaluation['success']:.3f} | 0.56" in row, row
     before = results["stages"]["employee_cem"]["heldout_true_env_before"]
     assert 0.0 <= before["subgoal_success"] <= 1.0
     manager = results["stages"]["manager_cem"]["heldout_true_env_before"]
@@ -56,7 +58,15 @@ def test_every_stage_finishes_and_the_run_writes_its_results(finished, capsys):
     assert 0.0 <= evaluation["random_agent"]["success"] <= 1.0
     by_length = evaluation["report"]["success_by_plan_length"]
     assert sum(cell["games"] for cell in by_length.values()) == 8
-    assert evaluation["report"]["invalid"]["attempts"] >= 0
+    # Every env step is an attempt; a decision is one attempt or two (one retry).
+    invalid = evaluation["report"]["invalid"]
+    assert invalid["attempts"] == round(evaluation["mean_env_steps"] * 8)
+    assert invalid["decisions"] <= invalid["attempts"] <= 2 * invalid["decisions"]
+    assert invalid["invalid_decisions"] <= invalid["invalid_attempts"] <= invalid["attempts"]
+    # (The smoke agent may make no attempt at all: its untrained manager's proposals parse
+    # to nothing; the rate is then None, not a division by zero.)
+    per_attempt = invalid["invalid_attempts"] / invalid["attempts"] if invalid["attempts"] else None
+    assert invalid["invalid_per_attempt"] == per_attempt
     # Games split by whether training shows their goal, for ours and the random agent.
     for coverage, rate in ((evaluation["report"]["goal_coverage"], evaluation["success"]),
                            (evaluation["random_agent"]["goal_coverage"],

@@ -1072,12 +1072,11 @@ def test_proposal_report_counts_unparseable_held_and_repeated():
 
 def test_plan_lengths_are_the_planners_and_minus_one_when_unsolved(world, stick):
     from scope_jax.evaluation.reports import plan_lengths
-    from scope_jax.planning.planner import rollout_plan
 
     task, *_ = stick
     batch = jax.tree.map(lambda x: x[None], task)
-    expected = int(rollout_plan(world, task, 64).length)
-    assert expected >= 3 and plan_lengths(world, batch).tolist() == [expected]
+    # Counted by hand: get 1 oak log, craft 4 oak planks, craft 4 stick.
+    assert plan_lengths(world, batch).tolist() == [3]
     assert plan_lengths(world, batch, max_steps=1).tolist() == [-1]
 
 

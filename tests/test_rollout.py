@@ -101,11 +101,17 @@ def test_employee_stops_at_the_subgoal_and_counts_retries(world, tokenizer, book
             )
         )
     )(jax.random.split(jax.random.key(2), 64))
-    # Each garbage first attempt is retried: steps = 2 + retries, invalid = failed attempts.
+    # Each garbage first attempt is retried (a retry is garbage half the time too): every
+    # failed attempt counts as invalid and as a step, so a game that reaches the planks
+    # took its 2 valid steps plus its invalid ones; a retry follows exactly one failed
+    # first attempt, so the invalid attempts are the retries plus the retries that failed.
     retried = np.asarray(noisy.retried).sum(1)
-    assert retried.max() > 0
-    assert (np.asarray(noisy.steps) >= 2 + retried).all()
-    assert np.asarray(noisy.reached).mean() > 0.9
+    invalid, steps = np.asarray(noisy.invalid), np.asarray(noisy.steps)
+    reached = np.asarray(noisy.reached)
+    assert retried.max() > 0 and (invalid > retried).any()
+    assert (steps[reached] == 2 + invalid[reached]).all()
+    assert (invalid >= retried).all() and (steps >= 2 + retried).all()
+    assert reached.mean() > 0.9
 
 
 def test_hierarchical_evaluation_summarizes_a_batch(world, tokenizer, book, adapt_path):

@@ -143,9 +143,8 @@ def test_the_managers_checkpoints_measure_as_the_stage_measured_before_and_after
                          (points[-1], "heldout_true_env_after")):  # fmt: skip
         measured = metrics[stage]
         for figure in ("success", "subgoal_success", "mwm_success", "mwm_solved", "solved"):
-            if figure in measured:
-                assert point[figure] == measured[figure], (stage, figure)
-        assert "mwm_success" in measured and "solved" in measured
+            assert figure in measured, (stage, figure)  # every one is recorded, none skipped
+            assert point[figure] == measured[figure], (stage, figure)
 
 
 def test_the_world_model_variants_start_from_the_stages_own_before_figures(smoke_run):

@@ -97,9 +97,13 @@ def main() -> None:
                     for k in ("success", "weighted_tuples", "updates", "loss")
                 },
                 "rollout_rows_per_device": parallel.rows_per_device(reached),
+                # Every parameter whole on every device (a shard's shape equal to the
+                # array's; a scalar like `filled` would be equal whatever the sharding).
                 "state_replicated": all(
-                    s.data.shape == shard_state.filled.shape
-                    for s in shard_state.filled.addressable_shards
+                    leaf.sharding.is_fully_replicated
+                    and len(leaf.addressable_shards) == n_dev
+                    and all(s.data.shape == leaf.shape for s in leaf.addressable_shards)
+                    for leaf in jax.tree.leaves(shard_state.params)
                 ),
                 "fit_params_gap": max_gap(fit_one.params, fit_mesh.params),
                 "fit_params_moved": max_gap(training.init(init_key(3)).params, fit_one.params),
