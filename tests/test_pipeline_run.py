@@ -172,6 +172,20 @@ def test_trace_prints_the_game_as_the_appendix(finished, capsys):
     assert main(["trace", "--checkpoint", finished, "--game", "99"]) == 2
 
 
+def test_trace_on_a_task_file_warns_of_dropped_lines_and_names_the_line_shown(
+        finished, adapt_path, tmp_path, capsys):  # fmt: skip
+    """A dropped line shifts the game numbers: the trace says which file line it shows."""
+    with open(adapt_path) as fp:
+        good = fp.read().splitlines()[:2]
+    tasks = tmp_path / "tasks.jsonl"
+    tasks.write_text("\n".join([json.dumps({"goal": "golden unicorn", "commands": []}),
+                                *good]) + "\n")  # fmt: skip
+    assert main(["trace", "--checkpoint", finished, "--tasks", str(tasks), "--game", "0"]) == 0
+    captured = capsys.readouterr()
+    assert "warning: " in captured.err and "golden unicorn" in captured.err
+    assert captured.out.startswith(f"game 0: line 2 of {tasks}\nFinal goal: ")
+
+
 def test_the_results_table_gives_the_ewm_at_the_threshold_the_world_models_use():
     def stages(ewm):
         return {"stages": {"ewm": ewm}, "run": {"preset": "quick", "seed": 0, "subgoals": "llm"}}
