@@ -106,7 +106,9 @@ def main(argv=None) -> int:
     parser.add_argument("--results", default=common.RESULTS)
     args = parser.parse_args(argv)
     began, started = time.perf_counter(), common.now()
-    usable = len(os.sched_getaffinity(0))
+    from scope_jax.provenance import usable_cores
+
+    usable = usable_cores()
     if usable < 2:
         print(f"core_count_probe: this process may use {usable} core; it needs two to "
               "compare", file=sys.stderr)  # fmt: skip

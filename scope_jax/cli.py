@@ -142,8 +142,11 @@ def _data(args) -> int:
         return 2
     # Before the minutes of generation, not after: a path under a file, a file, or a folder
     # that is not a dataset (which --overwrite would delete).
-    if (problem := _out_folder_problem(args.out)) or (problem := overwrite_problem(args.out)):
-        return _error(f"--out: {problem}" if not problem.startswith("--out") else problem)
+    problem = _out_folder_problem(args.out)
+    if problem is None and (refused := overwrite_problem(args.out)):
+        problem = f"--out: {refused}"
+    if problem:
+        return _error(problem)
     preset = get_preset(args.preset).data
     n_train = preset.n_train if args.n is None else args.n
     n_valid = preset.n_valid if args.n_valid is None else args.n_valid

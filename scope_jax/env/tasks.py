@@ -148,7 +148,11 @@ class TaskFile:
     path: str = ""
 
     def stack(self, book: RecipeBook, world: World) -> Task:
-        """All loaded tasks as one batched Task (leading axis = records)."""
+        """All loaded tasks as one batched Task (leading axis = records); a file with none
+        raises `ConfigError` naming each line's reason (there is no batch of no tasks)."""
+        if not self.records:
+            reasons = self.errors or ["the file holds no task lines (it is empty or blank)"]
+            raise ConfigError(f"{self.path}: no task could be loaded:\n  " + "\n  ".join(reasons))
         tasks = [make_task(book, world, r.goal, r.commands) for r in self.records]
         return jax.tree.map(lambda *xs: jnp.stack(xs), *tasks)
 

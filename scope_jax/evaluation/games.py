@@ -24,7 +24,6 @@ from scope_jax.agents import cem, policies
 from scope_jax.data.subgoals import shown_to_true
 from scope_jax.env.tasks import load_task_file
 from scope_jax.env.types import Task
-from scope_jax.errors import ConfigError
 from scope_jax.evaluation.hierarchical import make_evaluate, summarize
 from scope_jax.memo import cached_by_identity
 
@@ -48,11 +47,9 @@ def adapt_path(name: str | None) -> str | None:
 def load_games(path: str, book, world) -> tuple[Task, list[dict], list[str]]:
     """Tasks of a JSONL file (`goal`, `commands`), their metadata and the loader's errors."""
     loaded = load_task_file(path, book, world.max_commands)
-    if not loaded.records:
-        reasons = loaded.errors or ["the file holds no task lines (it is empty or blank)"]
-        raise ConfigError(f"{path}: no task could be loaded:\n  " + "\n  ".join(reasons))
+    task = loaded.stack(book, world)  # refuses a file with no loadable line, by name
     meta = [{"line": r.line, "goal": r.goal, **r.meta} for r in loaded.records]
-    return loaded.stack(book, world), meta, loaded.errors
+    return task, meta, loaded.errors
 
 
 def as_task(starts: cem.TaskStarts) -> Task:

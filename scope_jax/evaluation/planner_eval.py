@@ -13,7 +13,6 @@ import jax
 import numpy as np
 
 from scope_jax.env.tasks import load_task_file
-from scope_jax.errors import ConfigError
 from scope_jax.planning.planner import rollout_plan
 from scope_jax.world.compiled import default_book, default_world
 from scope_jax.world.recipes import display_name
@@ -24,10 +23,7 @@ MAX_STEPS = 64
 def evaluate_planner(tasks_path: str, max_steps: int = MAX_STEPS) -> dict:
     book, world = default_book(), default_world()
     loaded = load_task_file(tasks_path, book, world.max_commands)
-    if not loaded.records:
-        reasons = loaded.errors or ["the file holds no task lines (it is empty or blank)"]
-        raise ConfigError(f"{tasks_path}: no task could be loaded:\n  " + "\n  ".join(reasons))
-    batch = loaded.stack(book, world)
+    batch = loaded.stack(book, world)  # refuses a file with no loadable line, by name
     run = jax.jit(jax.vmap(lambda task: rollout_plan(world, task, max_steps)))
     start = time.perf_counter()
     jax.block_until_ready(run(batch))
